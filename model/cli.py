@@ -1,0 +1,53 @@
+"""The `vxp` command: one subcommand per job.
+
+Each subcommand lives in its own module exposing `add_arguments(parser)` and `run(args)`. Modules are imported
+only when their subcommand runs, so `vxp serve` never imports the training code and `vxp --help` is instant.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+# name -> (module, one-line help). The module is imported lazily.
+SUBCOMMANDS: dict[str, tuple[str, str]] = {
+    "synth": ("model.synth.cli", "generate a synthetic town place dataset (camera + LiDAR, several runs)"),
+    "show": ("model.data.cli", "validate a place dataset and print its summary"),
+}
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="vxp", description="VXP camera-LiDAR place recognition.")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    for name, (module, help_text) in SUBCOMMANDS.items():
+        sub.add_parser(name, help=help_text, description=help_text)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    parser = build_parser()
+    # Parse the command name first, then let the chosen module define its own arguments.
+    if not argv or argv[0] in ("-h", "--help") or argv[0] not in SUBCOMMANDS:
+        parser.parse_args(argv)  # prints help or a usage error and exits
+    name = argv[0]
+    module = importlib.import_module(SUBCOMMANDS[name][0])
+    sub_parser = argparse.ArgumentParser(prog=f"vxp {name}", description=SUBCOMMANDS[name][1])
+    module.add_arguments(sub_parser)
+    args = sub_parser.parse_args(argv[1:])
+    from model.errors import VxpError
+
+    try:
+        result = module.run(args)
+    except VxpError as err:
+        print(f"vxp {name}: error: {err}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"vxp {name}: interrupted", file=sys.stderr)
+        return 130
+    return int(result or 0)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

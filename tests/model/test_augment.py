@@ -1,0 +1,74 @@
+"""Augmentations: reproducible for a seed, identity at zero strength, geometry of mirror and rigid transforms."""
+
+from __future__ import annotations
+
+import math
+
+import torch
+
+from model.augment import (
+    CloudAugmentConfig,
+    ImageAugmentConfig,
+    _hsv_to_rgb,
+    _rgb_to_hsv,
+    augment_image,
+    joint_mirror,
+    random_affine,
+    random_rigid,
+)
+
+def pdist(points: torch.Tensor) -> torch.Tensor:
+    return (points[:, None, :3] - points[None, :, :3]).norm(dim=-1)
+
+
+NONE = ImageAugmentConfig(brightness=0, contrast=0, saturation=0, hue=0, rotation_deg=0, translate=0)
+
+
+def test_same_seed_same_augmentation() -> None:
+    image = torch.rand(3, 24, 32)
+    a = augment_image(image, ImageAugmentConfig(), torch.Generator().manual_seed(3))
+    b = augment_image(image, ImageAugmentConfig(), torch.Generator().manual_seed(3))
+    c = augment_image(image, ImageAugmentConfig(), torch.Generator().manual_seed(4))
+    assert torch.equal(a, b) and not torch.equal(a, c)
+    assert a.min() >= 0 and a.max() <= 1
+
+
+def test_zero_strength_is_identity_and_hsv_round_trips() -> None:
+    image = torch.rand(3, 24, 32)
+    assert torch.allclose(augment_image(image, NONE, torch.Generator().manual_seed(0)), image, atol=1e-5)
+    assert torch.allclose(_hsv_to_rgb(_rgb_to_hsv(image)), image, atol=1e-5)
+
+
+def test_translation_moves_content_by_the_drawn_fraction() -> None:
+    image = torch.zeros(3, 20, 40)
+    image[:, 10, 20] = 1.0
+    cfg = ImageAugmentConfig(brightness=0, contrast=0, saturation=0, hue=0, rotation_deg=0, translate=0.1)
+    g = torch.Generator().manual_seed(1)
+    out = random_affine(image, cfg, g)
+    # Replay the draws: rotation first, then tx, ty (fractions of width/height).
+    g = torch.Generator().manual_seed(1)
+    torch.empty(()).uniform_(0, 0, generator=g)
+    tx = float(torch.empty(()).uniform_(-0.1, 0.1, generator=g))
+    ty = float(torch.empty(()).uniform_(-0.1, 0.1, generator=g))
+    v, u = divmod(int(out[0].argmax()), 40)
+    assert abs(u - (20 + tx * 40)) <= 1 and abs(v - (10 + ty * 20)) <= 1
+
+
+def test_joint_mirror_flips_image_and_negates_lidar_y() -> None:
+    image = torch.arange(6.0).reshape(1, 1, 6).expand(3, 2, 6)
+    points = torch.tensor([[1.0, 2.0, 3.0, 0.5]])
+    flipped, mirrored = joint_mirror(image, points)
+    assert flipped[0, 0].tolist() == [5, 4, 3, 2, 1, 0]
+    assert mirrored.tolist() == [[1.0, -2.0, 3.0, 0.5]]
+
+
+def test_rigid_transform_stays_within_bounds_and_keeps_distances() -> None:
+    points = torch.randn(50, 4) * 10
+    cfg = CloudAugmentConfig()
+    out = random_rigid(points, cfg, torch.Generator().manual_seed(0))
+    assert torch.allclose(pdist(out), pdist(points), atol=1e-3)
+    assert torch.equal(out[:, 3], points[:, 3])
+    centroid_shift = (out[:, :3].mean(0) - points[:, :3].mean(0)).abs()
+    # A rotation of <= 10 deg about the origin moves the centroid by at most |c| * 2 sin(5 deg), plus 1.5 m per axis.
+    bound = points[:, :3].mean(0).norm() * 2 * math.sin(math.radians(5.2)) + 1.5
+    assert (centroid_shift <= bound + 1e-4).all()

@@ -1,0 +1,148 @@
+"""Pictures of results: Recall@K curves, training loss curves, retrieved places on the trajectory.
+
+Figures are drawn on matplotlib's Agg canvas directly (no pyplot): no display, no global figure state, safe
+to call from a training loop or a worker thread.
+"""
+
+from __future__ import annotations
+
+import csv
+from pathlib import Path
+from typing import Any, Mapping, Sequence
+
+import numpy as np
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.figure import Figure
+
+from model.errors import VxpError
+from model.metrics import PairRecall, RunSamples
+
+HIT, MISS = "#2ca02c", "#d62728"
+
+
+def _save(fig: Figure, path: Path | str) -> Path:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    FigureCanvasAgg(fig).print_png(str(path))
+    return path
+
+
+def plot_recall_curves(results: Mapping[str, Sequence[float]], path: Path | str, title: str = "Recall@K") -> Path:
+    """One line per method or mode: label -> [Recall@1, Recall@2, ...] in percent (e.g. MeanRecall.recall_at)."""
+    if not results:
+        raise VxpError("no recall curves to plot: the results are empty")
+    fig = Figure(figsize=(6, 4.5))
+    ax = fig.add_subplot()
+    for label, curve in results.items():
+        y = np.asarray(curve, dtype=np.float64)
+        if y.ndim != 1 or len(y) == 0:
+            raise VxpError(f"recall curve {label!r} must be a non-empty list of Recall@K values, got shape {y.shape}")
+        ax.plot(np.arange(1, len(y) + 1), y, marker="o", markersize=3, label=label)
+    ax.set(title=title, xlabel="K (top-K retrieved)", ylabel="Recall@K (%)", ylim=(0, 100))
+    ax.grid(True, alpha=0.3)
+    ax.legend(loc="lower right")
+    return _save(fig, path)
+
+
+def smooth(values: np.ndarray, weight: float = 0.9) -> np.ndarray:
+    """Exponential moving average, debiased at the start (TensorBoard's smoothing)."""
+    if not 0.0 <= weight < 1.0:
+        raise ValueError(f"smoothing weight must lie in [0, 1), got {weight}")
+    out, acc = np.empty(len(values)), 0.0
+    for t, v in enumerate(values):
+        acc = weight * acc + (1.0 - weight) * v
+        out[t] = acc / (1.0 - weight ** (t + 1))
+    return out
+
+
+def _read_rows(source: Path | str | Sequence[Mapping[str, Any]]) -> tuple[str, list[Mapping[str, Any]]]:
+    if isinstance(source, (str, Path)):
+        path = Path(source)
+        if not path.is_file():
+            raise VxpError(f"{path}: loss CSV not found")
+        with path.open(newline="", encoding="utf-8") as fh:
+            return str(path), list(csv.DictReader(fh))
+    return "loss rows", list(source)
+
+
+def plot_loss_curve(
+    source: Path | str | Sequence[Mapping[str, Any]],
+    path: Path | str,
+    step_key: str = "step",
+    loss_key: str = "loss",
+    title: str = "Training loss",
+    smoothing: float = 0.9,
+) -> Path:
+    """Loss per step from a training CSV (or its rows as dicts), raw and smoothed."""
+    where, rows = _read_rows(source)
+    if not rows:
+        raise VxpError(f"{where}: no loss rows to plot")
+    missing = [k for k in (step_key, loss_key) if k not in rows[0]]
+    if missing:
+        raise VxpError(f"{where}: missing column(s) {', '.join(missing)}; found {', '.join(map(str, rows[0]))}")
+    try:
+        steps = np.array([float(r[step_key]) for r in rows])
+        loss = np.array([float(r[loss_key]) for r in rows])
+    except (TypeError, ValueError) as err:
+        raise VxpError(f"{where}: non-numeric {step_key!r} or {loss_key!r} value: {err}") from None
+    fig = Figure(figsize=(7, 4))
+    ax = fig.add_subplot()
+    ax.plot(steps, loss, color="#1f77b4", alpha=0.3, linewidth=1, label="per step")
+    finite = np.isfinite(loss)
+    smoothed = smooth(loss[finite], smoothing)
+    ax.plot(steps[finite], smoothed, color="#1f77b4", linewidth=2, label=f"smoothed (EMA {smoothing})")
+    ax.set(title=title, xlabel=step_key, ylabel=loss_key)
+    ax.grid(True, alpha=0.3)
+    ax.legend(loc="upper right")
+    return _save(fig, path)
+
+
+def plot_retrievals_on_trajectory(
+    database_xy: np.ndarray,
+    query_xy: np.ndarray,
+    hit_at_1: np.ndarray,
+    path: Path | str,
+    retrieved_xy: np.ndarray | None = None,
+    title: str = "Retrieved places (R@1)",
+) -> Path:
+    """The database trajectory, each query coloured by hit/miss at R@1 and, when given, a line to the place it
+    retrieved first. Positions are (northing, easting); the map shows easting right and northing up."""
+    database_xy, query_xy = np.asarray(database_xy, float).reshape(-1, 2), np.asarray(query_xy, float).reshape(-1, 2)
+    hit = np.asarray(hit_at_1, dtype=bool)
+    if len(query_xy) == 0 or len(database_xy) == 0:
+        raise VxpError("nothing to draw: no queries or an empty database trajectory")
+    if len(hit) != len(query_xy) or (retrieved_xy is not None and len(retrieved_xy) != len(query_xy)):
+        raise VxpError(f"{len(query_xy)} queries but {len(hit)} hit flags / retrieved places")
+    fig = Figure(figsize=(6, 6))
+    ax = fig.add_subplot()
+    ax.plot(database_xy[:, 1], database_xy[:, 0], "-", color="0.6", linewidth=1, zorder=1)
+    ax.scatter(database_xy[:, 1], database_xy[:, 0], s=4, color="0.6", label="database", zorder=1)
+    if retrieved_xy is not None:
+        retrieved_xy = np.asarray(retrieved_xy, float).reshape(-1, 2)
+        for q, r, h in zip(query_xy, retrieved_xy, hit):
+            ax.plot([q[1], r[1]], [q[0], r[0]], color=HIT if h else MISS, linewidth=0.6, alpha=0.6, zorder=2)
+    for flag, colour, name in ((True, HIT, "hit"), (False, MISS, "miss")):
+        sel = hit == flag
+        label = f"query {name} ({sel.sum()})"
+        ax.scatter(query_xy[sel, 1], query_xy[sel, 0], s=16, color=colour, label=label, zorder=3)
+    share = 100.0 * hit.mean()
+    ax.set(title=f"{title}: {share:.1f}% of {len(hit)}", xlabel="easting (m)", ylabel="northing (m)")
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.legend(loc="best", fontsize=8)
+    return _save(fig, path)
+
+
+def plot_pair_on_trajectory(pair: PairRecall, runs: Mapping[str, RunSamples], path: Path | str) -> Path:
+    """`plot_retrievals_on_trajectory` for one evaluated run pair of `metrics.evaluate_run_pairs`."""
+    r = pair.recall
+    if r.num_evaluated == 0:
+        raise VxpError(f"run pair {pair.query_run} -> {pair.database_run} has no evaluated query to draw")
+    db = runs[pair.database_run].positions
+    return plot_retrievals_on_trajectory(
+        db,
+        runs[pair.query_run].positions[r.query_rows],
+        r.hit_at_1,
+        path,
+        retrieved_xy=db[r.top1],
+        title=f"{pair.query_run} ({pair.query_condition}) -> {pair.database_run} ({pair.database_condition})",
+    )

@@ -1,0 +1,131 @@
+"""VXP's image network (stage 1, the "teacher"): backbone local map -> GeM -> Linear global descriptor.
+
+Input: RGB in [0, 1], B x 3 x H x W. ImageNet mean/std normalisation happens inside the module so an exported
+graph (ONNX) carries it. Output: (local map B x D x h x w, descriptor B x 256). The local map is what stage 2
+projects voxels onto; the descriptor is NOT L2-normalised (the reference retrieves by Euclidean distance).
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import torch
+from torch import Tensor, nn
+
+from model.errors import VxpError
+from model.gem import GeM
+from model.mobilenet import TRUNCATION, MobileNetV2Features, load_imagenet_weights
+from model.vit import VisionTransformer, load_dino_checkpoint
+
+IMAGENET_MEAN = (0.485, 0.456, 0.406)
+IMAGENET_STD = (0.229, 0.224, 0.225)
+BACKBONES = ("vit", "mobilenet")
+# The one real pretrained image backbone on these machines (see its SOURCE.md), beside the repository.
+MOBILENET_IMAGENET_WEIGHTS = (
+    Path(__file__).resolve().parents[2] / "shared" / "data" / "mobilenetv2_imagenet" / "mobilenetv2_features.pt"
+)
+
+
+class ImageNetwork(nn.Module):
+    def __init__(self, backbone: nn.Module, feature_dim: int, descriptor_dim: int = 256):
+        super().__init__()
+        self.backbone = backbone
+        self.gem = GeM(p=3.0, eps=1e-6)
+        self.head = nn.Linear(feature_dim, descriptor_dim)
+        # Not persistent: constants of the method, not learned state, so checkpoints hold weights only.
+        self.register_buffer("mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)
+        self.register_buffer("std", torch.tensor(IMAGENET_STD).view(1, 3, 1, 1), persistent=False)
+
+    def forward(self, image: Tensor) -> tuple[Tensor, Tensor]:
+        """image B x 3 x H x W in [0, 1] -> (local map B x D x h x w, descriptor B x descriptor_dim)."""
+        if image.dim() != 4 or image.size(1) != 3:
+            raise ValueError("ImageNetwork expects a B x 3 x H x W RGB batch")
+        local_map = self.backbone.forward_features((image - self.mean) / self.std)
+        return local_map, self.head(self.gem(local_map))
+
+
+@dataclass
+class ImageNetworkConfig:
+    """Everything that fixes the image network's architecture and initial weights."""
+
+    backbone: str = "vit"  # "vit" | "mobilenet"
+    image_height: int = 224
+    image_width: int = 224
+    vit_patch_size: int = 8
+    vit_embed_dim: int = 384
+    vit_depth: int = 12
+    vit_num_heads: int = 6
+    mobilenet_stride: int = 8  # 8 (32 channels) or 16 (96 channels)
+    pretrained: str | None = None  # DINO checkpoint (vit) or torchvision-layout weights (mobilenet); None = random
+    descriptor_dim: int = 256
+
+    def __post_init__(self) -> None:
+        if self.backbone not in BACKBONES:
+            raise VxpError(f"image network: backbone must be one of {', '.join(BACKBONES)}, got {self.backbone!r}")
+        if self.backbone == "mobilenet" and self.mobilenet_stride not in TRUNCATION:
+            raise VxpError(
+                f"image network: mobilenet_stride must be one of {sorted(TRUNCATION)}, got {self.mobilenet_stride}"
+            )
+        if min(self.image_height, self.image_width, self.descriptor_dim) <= 0:
+            raise VxpError("image network: image size and descriptor_dim must be positive")
+        if self.image_height % self.stride or self.image_width % self.stride:
+            raise VxpError(
+                f"image network: image size {self.image_height}x{self.image_width} is not a multiple of the "
+                f"{self.backbone} stride {self.stride}"
+            )
+
+    @property
+    def stride(self) -> int:
+        """Input pixels per local-map cell."""
+        return self.vit_patch_size if self.backbone == "vit" else self.mobilenet_stride
+
+    @property
+    def feature_dim(self) -> int:
+        """Channels D of the local map (= the voxel branch's output channels in stages 2 and 3)."""
+        return self.vit_embed_dim if self.backbone == "vit" else TRUNCATION[self.mobilenet_stride][1]
+
+    @property
+    def grid(self) -> tuple[int, int]:
+        """Local-map size h, w."""
+        return self.image_height // self.stride, self.image_width // self.stride
+
+    def to_dict(self) -> dict[str, object]:
+        return asdict(self)
+
+
+# Presets. `paper` is the reference exactly: DINO ViT-S/8 at 224 x 224 (pass the DINO checkpoint as
+# `pretrained`; None trains from random init). The CPU presets keep stage 1 affordable on 2 cores:
+# - cpu-vit: a from-scratch ViT (patch 16, dim 192, depth 6, 3 heads) at 160 x 128, a 10 x 8 local map;
+# - cpu-mobilenet: ImageNet MobileNetV2 cut at stride 8 at 160 x 128, a 32-channel 20 x 16 local map.
+PRESETS: dict[str, ImageNetworkConfig] = {
+    "paper": ImageNetworkConfig(),
+    "cpu-vit": ImageNetworkConfig(
+        image_height=128, image_width=160, vit_patch_size=16, vit_embed_dim=192, vit_depth=6, vit_num_heads=3
+    ),
+    "cpu-mobilenet": ImageNetworkConfig(
+        backbone="mobilenet", image_height=128, image_width=160, mobilenet_stride=8,
+        pretrained=str(MOBILENET_IMAGENET_WEIGHTS),
+    ),
+}
+
+
+def image_network_preset(name: str) -> ImageNetworkConfig:
+    if name not in PRESETS:
+        raise VxpError(f"unknown image network preset {name!r}; choose one of {', '.join(PRESETS)}")
+    return ImageNetworkConfig(**asdict(PRESETS[name]))  # a copy, so callers may change it
+
+
+def build_image_network(cfg: ImageNetworkConfig) -> ImageNetwork:
+    if cfg.backbone == "vit":
+        backbone: nn.Module = VisionTransformer(
+            img_size=(cfg.image_height, cfg.image_width), patch_size=cfg.vit_patch_size,
+            embed_dim=cfg.vit_embed_dim, depth=cfg.vit_depth, num_heads=cfg.vit_num_heads,
+        )
+        if cfg.pretrained is not None:
+            load_dino_checkpoint(backbone, cfg.pretrained)
+    else:
+        backbone = MobileNetV2Features(stride=cfg.mobilenet_stride)
+        if cfg.pretrained is not None:
+            load_imagenet_weights(backbone, cfg.pretrained)
+    return ImageNetwork(backbone, cfg.feature_dim, cfg.descriptor_dim)

@@ -14,6 +14,7 @@ import sys
 SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "synth": ("model.synth.cli", "generate a synthetic town place dataset (camera + LiDAR, several runs)"),
     "show": ("model.data.cli", "validate a place dataset and print its summary"),
+    "convert": ("model.convert.cli", "convert a downloaded dataset (kitti, oxford, vivid) into a place dataset"),
 }
 
 

@@ -1,0 +1,80 @@
+"""`vxp convert kitti|oxford|vivid RAW_DIR OUT_DIR`: turn a downloaded dataset into a place dataset."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from model.errors import VxpError
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    sub = parser.add_subparsers(dest="dataset", required=True, metavar="DATASET")
+
+    kitti = sub.add_parser("kitti", help="KITTI Odometry (sequences/NN/, poses/NN.txt)")
+    _paths(kitti, "the KITTI odometry 'dataset' folder (holds sequences/ and poses/)")
+    kitti.add_argument("--sequences", nargs="+", default=None, help="sequences to convert (default: 00-10)")
+    kitti.add_argument(
+        "--release-origin",
+        nargs=2,
+        type=float,
+        metavar=("EASTING", "NORTHING"),
+        help="where the first camera-0 pose of sequence 00 lies in the release's UTM frame; places the "
+        "reference's four sequence-00 test regions",
+    )
+    kitti.add_argument(
+        "--regions",
+        type=Path,
+        help="YAML list of test boxes {sequence, name, northing, easting, half_size_m} in the poses frame",
+    )
+
+    oxford = sub.add_parser("oxford", help="Oxford RobotCar (run folders with stereo/centre, lms_front, gps/ins.csv)")
+    _paths(oxford, "folder holding the run folders (e.g. 2014-05-19-13-20-57/)")
+    oxford.add_argument(
+        "--sdk", type=Path, help="robotcar-dataset-sdk folder with extrinsics/ and models/ (default: RAW)"
+    )
+    oxford.add_argument("--runs", nargs="+", default=None, help="runs to convert (default: every run folder in RAW)")
+
+    vivid = sub.add_parser("vivid", help="ViViD++ driving bags (driving_full/{campus,city}_{day1,day2,night}.bag)")
+    _paths(vivid, "the ViViD++ folder holding driving_full/ (or driving_full itself)")
+    vivid.add_argument(
+        "--extrinsic",
+        type=Path,
+        required=True,
+        help="4 x 4 LiDAR-to-camera matrix (text, 4 rows) from the dataset's calibration, for the RGB camera as "
+        "the converter writes it (rotated by 180 degrees: premultiply diag(-1, -1, 1, 1) if yours is for the raw "
+        "image)",
+    )
+    vivid.add_argument("--lidar-topic", help="Ouster PointCloud2 topic (default: the bag's only PointCloud2 topic)")
+
+
+def _paths(parser: argparse.ArgumentParser, raw_help: str) -> None:
+    parser.add_argument("raw", type=Path, help=raw_help)
+    parser.add_argument("out", type=Path, help="output place-dataset folder")
+
+
+def run(args: argparse.Namespace) -> int:
+    if args.dataset == "kitti":
+        from model.convert.kitti import PAPER_SEQUENCES, convert_kitti, read_regions, release_regions
+
+        regions = []
+        if args.release_origin is not None:
+            regions += release_regions(*args.release_origin)
+        if args.regions is not None:
+            regions += read_regions(args.regions)
+        sequences = tuple(f"{int(s):02d}" if s.isdigit() else s for s in (args.sequences or PAPER_SEQUENCES))
+        if not regions:
+            raise VxpError(
+                "KITTI test regions unknown: pass --release-origin EASTING NORTHING (places the reference's "
+                "sequence-00 boxes) and/or --regions FILE (boxes in the poses frame)"
+            )
+        convert_kitti(args.raw, args.out, sequences, regions)
+    elif args.dataset == "oxford":
+        from model.convert.oxford import convert_oxford
+
+        convert_oxford(args.raw, args.out, args.sdk, tuple(args.runs) if args.runs else None)
+    elif args.dataset == "vivid":
+        from model.convert.vivid import convert_vivid
+
+        convert_vivid(args.raw, args.out, args.extrinsic, args.lidar_topic)
+    return 0

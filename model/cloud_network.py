@@ -1,0 +1,107 @@
+"""The VXP point-cloud network (the "student" of stages 2 and 3).
+
+    points -> range crop + voxelisation -> VFE -> sparse 3D convolutions -> V_out (sparse 28^3, D channels)
+    stage 2 (`local_features`): V_out projected onto the image feature map (Voxel-Pixel projection, paper eq. 3,
+             or Ortho-VXP) -> per projected voxel: feature, pixel, depth, for the local loss (eq. 4)
+    stage 3 (`forward`): GeM over the projected voxels of each cloud -> Linear(D, 256), the global descriptor (eq. 5)
+             (not normalised; retrieval uses Euclidean distance)
+The whole module compiles with torch.jit.script, the camera model baked in as buffers, so the exported
+`cloud_encoder.pt` maps a raw N x 3 | N x 4 LiDAR cloud to its descriptor with no outside preprocessing.
+A cloud with no voxel inside the image pools to zeros and gets the head's bias as its descriptor.
+"""
+
+from dataclasses import dataclass, field
+from typing import List, Optional, Union
+
+import torch
+from torch import Tensor, nn
+
+from model.data.format import Calibration
+from model.errors import VxpError
+from model.gem import GeM
+from model.projection import OrthoProjection, PixelFeatures, VoxelPixelProjection
+from model.sparse_conv import SparseTensor
+from model.voxel_network import VoxelNetwork, VoxelNetworkConfig
+from model.voxelize import VoxelConfig, Voxelizer
+
+PROJECTIONS = ("perspective", "ortho")
+
+
+@dataclass(frozen=True)
+class CloudNetworkConfig:
+    voxel: VoxelConfig = field(default_factory=VoxelConfig)
+    network: VoxelNetworkConfig = field(default_factory=VoxelNetworkConfig)
+    projection: str = "perspective"  # "perspective" (VXP) or "ortho" (the Ortho-VXP ablation)
+    feature_map: tuple[int, int] = (28, 28)  # h, w of the image network's local feature map
+    descriptor_dim: int = 256
+    gem_p: float = 3.0
+
+    def __post_init__(self) -> None:
+        if self.projection not in PROJECTIONS:
+            raise VxpError(f"CloudNetworkConfig.projection must be one of {', '.join(PROJECTIONS)}, got {self.projection!r}")
+        if len(self.feature_map) != 2 or min(self.feature_map) < 1:
+            raise VxpError(f"CloudNetworkConfig.feature_map must be (height, width) >= 1, got {self.feature_map!r}")
+        if self.descriptor_dim < 1:
+            raise VxpError(f"CloudNetworkConfig.descriptor_dim must be positive, got {self.descriptor_dim}")
+
+
+class CloudNetwork(nn.Module):
+    def __init__(self, calibration: Calibration, config: CloudNetworkConfig = CloudNetworkConfig()):
+        super().__init__()
+        self.voxelizer = Voxelizer(config.voxel)
+        self.voxel_network = VoxelNetwork(config.voxel, config.network)
+        output_shape = self.voxel_network.output_shape
+        if config.projection == "perspective":
+            self.projection = VoxelPixelProjection(calibration, config.voxel, output_shape)
+        else:
+            self.projection = OrthoProjection(config.voxel, output_shape)
+        self.map_height = int(config.feature_map[0])
+        self.map_width = int(config.feature_map[1])
+        self.gem = GeM(p=config.gem_p)
+        self.head = nn.Linear(config.network.out_channels, config.descriptor_dim)
+
+    def encode(self, clouds: Union[Tensor, List[Tensor]]) -> SparseTensor:
+        """V_out (paper eq. 2) for one cloud or a list of clouds (N_i x 3 | N_i x 4, LiDAR frame, metres)."""
+        return self._encode(_as_list(clouds))
+
+    @torch.jit.export
+    def local_features(
+        self,
+        clouds: Union[Tensor, List[Tensor]],
+        lidar_to_camera: Optional[Tensor] = None,
+        intrinsics: Optional[Tensor] = None,
+    ) -> PixelFeatures:
+        """Stage 2: the projected voxel feature map M_V on the feature_map grid (optional per-sample cameras:
+        lidar_to_camera B x 4 x 4, intrinsics B x 4 normalised fx, fy, cx, cy)."""
+        return self._project(_as_list(clouds), lidar_to_camera, intrinsics)
+
+    def forward(
+        self,
+        clouds: Union[Tensor, List[Tensor]],
+        lidar_to_camera: Optional[Tensor] = None,
+        intrinsics: Optional[Tensor] = None,
+    ) -> Tensor:
+        """Stage 3: B x descriptor_dim global descriptors (B = 1 for a single cloud)."""
+        batch = _as_list(clouds)
+        projected = self._project(batch, lidar_to_camera, intrinsics)
+        return self.head(self.gem.pool_segments(projected.features, projected.batch, len(batch)))
+
+    def _encode(self, batch: List[Tensor]) -> SparseTensor:
+        voxels, num_points, coords = self.voxelizer.batch(batch)
+        return self.voxel_network(voxels, num_points, coords, len(batch))
+
+    def _project(self, batch: List[Tensor], lidar_to_camera: Optional[Tensor], intrinsics: Optional[Tensor]) -> PixelFeatures:
+        return self.projection(self._encode(batch), self.map_height, self.map_width, lidar_to_camera, intrinsics)
+
+
+def _as_list(clouds: Union[Tensor, List[Tensor]]) -> List[Tensor]:
+    """One cloud or a list -> a list of N x 3 float32 (x, y, z; the VFE uses coordinates only)."""
+    batch = [clouds] if isinstance(clouds, Tensor) else clouds
+    if len(batch) == 0:
+        raise VxpError("cloud network: expected at least one point cloud")
+    out: List[Tensor] = []
+    for cloud in batch:
+        if cloud.dim() != 2 or (cloud.size(1) != 3 and cloud.size(1) != 4):
+            raise VxpError("cloud network: a point cloud must be N x 3 or N x 4, got shape " + str(cloud.shape))
+        out.append(cloud[:, :3].to(torch.float32))
+    return out

@@ -1,0 +1,166 @@
+from pathlib import Path
+
+import pytest
+import torch
+import torch.nn.functional as F
+
+from model.data.format import load_cloud
+from model.errors import VxpError
+from model.sparse_conv import (
+    SparseConv3d,
+    SparseTensor,
+    SubMConv3d,
+    densify,
+    site_keys,
+    sparse_conv_output_shape,
+)
+from model.voxelize import VoxelConfig, Voxelizer
+
+KITTI_SCAN = Path(__file__).resolve().parents[3] / "shared/data/kitti_object/velodyne/000000.bin"
+LAYERS = [("subm", 1), ("conv", 1), ("conv", 2)]
+
+
+def random_sparse(shape: list[int], batch: int, density: float, channels: int, seed: int) -> SparseTensor:
+    g = torch.Generator().manual_seed(seed)
+    indices = (torch.rand(batch, *shape, generator=g) < density).nonzero()
+    indices = indices[torch.randperm(len(indices), generator=g)]  # no reliance on sorted input
+    return SparseTensor(torch.randn(len(indices), channels, generator=g), indices, shape, batch)
+
+
+def make_layer(kind: str, stride: int, c_in: int, c_out: int, bias: bool = True):
+    if kind == "subm":
+        return SubMConv3d(c_in, c_out, 3, bias=bias)
+    return SparseConv3d(c_in, c_out, 3, stride=stride, padding=1, bias=bias)
+
+
+def dense_reference(layer, x: SparseTensor) -> torch.Tensor:
+    stride = getattr(layer, "stride", 1)
+    return F.conv3d(densify(x), layer.weight, layer.bias, stride=stride, padding=1)
+
+
+def at_sites(dense: torch.Tensor, indices: torch.Tensor) -> torch.Tensor:
+    return dense[indices[:, 0], :, indices[:, 1], indices[:, 2], indices[:, 3]]
+
+
+def sorted_by_site(indices: torch.Tensor, features: torch.Tensor, shape: list[int]):
+    order = torch.argsort(site_keys(indices.long(), shape))
+    return indices.long()[order], features[order]
+
+
+@pytest.mark.parametrize("kind,stride", LAYERS)
+def test_equals_dense_convolution_at_the_active_sites(kind, stride):
+    x = random_sparse([7, 9, 10], batch=2, density=0.12, channels=5, seed=stride)
+    layer = make_layer(kind, stride, 5, 6)
+    y = layer(x)
+    dense = dense_reference(layer, x)
+    assert y.spatial_shape == list(dense.shape[2:])
+    torch.testing.assert_close(y.features, at_sites(dense, y.indices), rtol=1e-5, atol=1e-5)
+    if kind == "subm":
+        assert torch.equal(y.indices, x.indices)  # submanifold: output sites = input sites, same rows
+    else:  # every other output site sees no active input: the dense result there is the bias alone
+        active = torch.zeros(dense.shape[0], *dense.shape[2:], dtype=torch.bool)
+        active[y.indices[:, 0], y.indices[:, 1], y.indices[:, 2], y.indices[:, 3]] = True
+        reach = F.conv3d(densify(SparseTensor(torch.ones(len(x.indices), 1), x.indices, x.spatial_shape, 2)),
+                         torch.ones(1, 1, 3, 3, 3), stride=stride, padding=1)[:, 0] > 0
+        assert torch.equal(active, reach)
+
+
+def test_weight_gradient_equals_the_dense_one():
+    x = random_sparse([6, 6, 6], batch=1, density=0.2, channels=3, seed=7)
+    layer = SubMConv3d(3, 4)
+    layer(x).features.square().sum().backward()
+    sparse_grad = layer.weight.grad.clone()
+    layer.weight.grad = None
+    at_sites(dense_reference(layer, x), x.indices).square().sum().backward()
+    torch.testing.assert_close(sparse_grad, layer.weight.grad, rtol=1e-4, atol=1e-5)
+
+
+def test_samples_of_a_batch_do_not_interact():
+    x = random_sparse([6, 6, 6], batch=2, density=0.2, channels=3, seed=8)
+    layer = make_layer("conv", 2, 3, 4)
+    both = layer(x)
+    first = x.indices[:, 0] == 0
+    alone = layer(SparseTensor(x.features[first], x.indices[first], x.spatial_shape, 1))
+    keep = both.indices[:, 0] == 0
+    torch.testing.assert_close(both.features[keep], alone.features)
+
+
+def test_grid_sizes_of_the_paper_stack():
+    assert sparse_conv_output_shape([110, 110, 110], 3, 2, 1) == [55, 55, 55]
+    assert sparse_conv_output_shape([55, 55, 55], 3, 1, 1) == [55, 55, 55]
+    assert sparse_conv_output_shape([55, 55, 55], 3, 2, 1) == [28, 28, 28]
+
+
+@pytest.mark.parametrize("kind,stride", LAYERS)
+def test_scripted_equals_eager(kind, stride):
+    x = random_sparse([5, 6, 7], batch=2, density=0.2, channels=3, seed=9)
+    layer = make_layer(kind, stride, 3, 4, bias=False)
+    eager, scripted = layer(x), torch.jit.script(layer)(x)
+    assert torch.equal(eager.indices, scripted.indices) and eager.spatial_shape == scripted.spatial_shape
+    torch.testing.assert_close(eager.features, scripted.features, rtol=0, atol=0)
+
+
+def test_empty_input_and_bad_input():
+    empty = SparseTensor(torch.zeros(0, 3), torch.zeros(0, 4, dtype=torch.long), [4, 4, 4], 1)
+    for kind, stride in LAYERS:
+        assert make_layer(kind, stride, 3, 2)(empty).features.shape == (0, 2)
+    with pytest.raises(VxpError, match="K x 3"):
+        SubMConv3d(3, 2)(SparseTensor(torch.zeros(2, 4), torch.zeros(2, 4, dtype=torch.long), [4, 4, 4], 1))
+    with pytest.raises(VxpError, match="odd"):
+        SubMConv3d(3, 2, kernel_size=2)
+
+
+# ------------------------------------------------------------------------------------------- against spconv
+
+
+def spconv_pair(kind: str, stride: int, c_in: int, c_out: int):
+    """An spconv layer and ours with identical weights (spconv 2.x stores C_out x k x k x k x C_in)."""
+    spconv = pytest.importorskip("spconv.pytorch")
+    torch.manual_seed(stride)
+    if kind == "subm":
+        ref = spconv.SubMConv3d(c_in, c_out, 3, bias=True)
+    else:
+        ref = spconv.SparseConv3d(c_in, c_out, 3, stride=stride, padding=1, bias=True)
+    ours = make_layer(kind, stride, c_in, c_out)
+    with torch.no_grad():
+        ours.weight.copy_(ref.weight.permute(0, 4, 1, 2, 3))
+        ours.bias.copy_(ref.bias)
+    return spconv, ref, ours
+
+
+def run_spconv_single_threaded(spconv, ref, x: SparseTensor):
+    """spconv 2.3.8's CPU submanifold rulebook races with several intra-op threads (one random site per run
+    gets wrong neighbours); with one thread it is exact. It also reads the raw int32 index buffer, so the
+    indices must be contiguous."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        return ref(spconv.SparseConvTensor(x.features, x.indices.int().contiguous(), x.spatial_shape, x.batch_size))
+    finally:
+        torch.set_num_threads(threads)
+
+
+def assert_same_as_spconv(kind: str, stride: int, x: SparseTensor) -> None:
+    spconv, ref, ours = spconv_pair(kind, stride, x.features.shape[1], 8)
+    expected = run_spconv_single_threaded(spconv, ref, x)
+    got = ours(x)
+    torch.testing.assert_close(got.features, at_sites(dense_reference(ours, x), got.indices), rtol=1e-4, atol=1e-5)
+    assert got.spatial_shape == list(expected.spatial_shape)
+    exp_idx, exp_feat = sorted_by_site(expected.indices, expected.features, got.spatial_shape)
+    got_idx, got_feat = sorted_by_site(got.indices, got.features, got.spatial_shape)
+    assert torch.equal(exp_idx, got_idx)
+    torch.testing.assert_close(got_feat, exp_feat, rtol=1e-4, atol=1e-5)
+
+
+@pytest.mark.parametrize("kind,stride", LAYERS)
+def test_matches_spconv_on_random_input(kind, stride):
+    assert_same_as_spconv(kind, stride, random_sparse([12, 13, 11], batch=3, density=0.05, channels=6, seed=10))
+
+
+@pytest.mark.skipif(not KITTI_SCAN.is_file(), reason="the shared KITTI frames are not present")
+@pytest.mark.parametrize("kind,stride", LAYERS)
+def test_matches_spconv_on_a_voxelised_kitti_scan(kind, stride):
+    config = VoxelConfig()
+    _, _, coords = Voxelizer(config).batch([torch.from_numpy(load_cloud(KITTI_SCAN))])
+    features = torch.randn(len(coords), 4, generator=torch.Generator().manual_seed(11))
+    assert_same_as_spconv(kind, stride, SparseTensor(features, coords, config.spatial_shape, 1))

@@ -34,19 +34,20 @@ class CloudAugmentConfig:
     mirror_p: float = 0.5
 
 
-def _uniform(g: torch.Generator, low: float, high: float) -> float:
-    return float(torch.empty(()).uniform_(low, high, generator=g))
+def _uniform(g: torch.Generator, low: float, high: float, n: int | None = None) -> torch.Tensor:
+    shape = () if n is None else (n,)
+    return torch.empty(shape).uniform_(low, high, generator=g)
 
 
-def _grayscale(image: torch.Tensor) -> torch.Tensor:
-    r, g, b = image.unbind(-3)
+def _grayscale(images: torch.Tensor) -> torch.Tensor:
+    r, g, b = images.unbind(-3)
     return (0.299 * r + 0.587 * g + 0.114 * b).unsqueeze(-3)
 
 
-def _rgb_to_hsv(image: torch.Tensor) -> torch.Tensor:
-    r, g, b = image.unbind(-3)
-    maxc, _ = image.max(dim=-3)
-    minc, _ = image.min(dim=-3)
+def _rgb_to_hsv(images: torch.Tensor) -> torch.Tensor:
+    r, g, b = images.unbind(-3)
+    maxc, _ = images.max(dim=-3)
+    minc, _ = images.min(dim=-3)
     delta = maxc - minc
     s = torch.where(maxc > 0, delta / maxc.clamp_min(1e-12), torch.zeros_like(maxc))
     safe = delta.clamp_min(1e-12)
@@ -56,55 +57,60 @@ def _rgb_to_hsv(image: torch.Tensor) -> torch.Tensor:
     return torch.stack([h, s, maxc], dim=-3)
 
 
-def _hsv_to_rgb(image: torch.Tensor) -> torch.Tensor:
-    h, s, v = image.unbind(-3)
-    i = torch.floor(h * 6.0)
-    f = h * 6.0 - i
-    i = i.to(torch.int64) % 6
-    p, q, t = v * (1 - s), v * (1 - s * f), v * (1 - s * (1 - f))
-    choices = [(v, t, p), (q, v, p), (p, v, t), (p, q, v), (t, p, v), (v, p, q)]
-    out = torch.zeros_like(image)
-    for k, (r, g, b) in enumerate(choices):
-        mask = i == k
-        out[0][mask], out[1][mask], out[2][mask] = r[mask], g[mask], b[mask]
-    return out
+def _hsv_to_rgb(images: torch.Tensor) -> torch.Tensor:
+    """Branch-free: channel n in (5, 3, 1) for (r, g, b) is v - v s clamp(min(k, 4 - k), 0, 1), k = (n + 6h) mod 6."""
+    h, s, v = images.unbind(-3)
+    n = torch.tensor([5.0, 3.0, 1.0], dtype=images.dtype).view(3, 1, 1)
+    if images.dim() == 4:
+        n = n.unsqueeze(0)
+    k = (n + 6.0 * h.unsqueeze(-3)) % 6.0
+    return v.unsqueeze(-3) - (v * s).unsqueeze(-3) * torch.minimum(k, 4.0 - k).clamp(0.0, 1.0)
 
 
-def color_jitter(image: torch.Tensor, cfg: ImageAugmentConfig, g: torch.Generator) -> torch.Tensor:
-    """3 x H x W float in [0, 1]; factors drawn as torchvision's ColorJitter, applied in a random order."""
-    order = torch.randperm(4, generator=g).tolist()
-    for op in order:
+def color_jitter(images: torch.Tensor, cfg: ImageAugmentConfig, g: torch.Generator) -> torch.Tensor:
+    """B x 3 x H x W float in [0, 1]; per-image factors drawn as torchvision's ColorJitter, the four operations in
+    one random order per batch (torchvision draws the order per image; batching them is what makes this cheap)."""
+    b = images.size(0)
+
+    def factor(strength: float) -> torch.Tensor:
+        return _uniform(g, 1 - strength, 1 + strength, b).view(b, 1, 1, 1)
+
+    for op in torch.randperm(4, generator=g).tolist():
         if op == 0 and cfg.brightness > 0:
-            image = image * _uniform(g, 1 - cfg.brightness, 1 + cfg.brightness)
+            images = images * factor(cfg.brightness)
         elif op == 1 and cfg.contrast > 0:
-            mean = _grayscale(image).mean()
-            image = (image - mean) * _uniform(g, 1 - cfg.contrast, 1 + cfg.contrast) + mean
+            mean = _grayscale(images).mean(dim=(1, 2, 3), keepdim=True)
+            images = (images - mean) * factor(cfg.contrast) + mean
         elif op == 2 and cfg.saturation > 0:
-            gray = _grayscale(image)
-            image = (image - gray) * _uniform(g, 1 - cfg.saturation, 1 + cfg.saturation) + gray
+            gray = _grayscale(images)
+            images = (images - gray) * factor(cfg.saturation) + gray
         elif op == 3 and cfg.hue > 0:
-            hsv = _rgb_to_hsv(image.clamp(0, 1))
-            hsv[0] = (hsv[0] + _uniform(g, -cfg.hue, cfg.hue)) % 1.0
-            image = _hsv_to_rgb(hsv)
-        image = image.clamp(0, 1)
-    return image
+            hsv = _rgb_to_hsv(images.clamp(0, 1))
+            hue = (hsv[:, 0] + _uniform(g, -cfg.hue, cfg.hue, b).view(b, 1, 1)) % 1.0
+            images = _hsv_to_rgb(torch.cat([hue.unsqueeze(1), hsv[:, 1:]], dim=1))
+        images = images.clamp(0, 1)
+    return images
 
 
-def random_affine(image: torch.Tensor, cfg: ImageAugmentConfig, g: torch.Generator) -> torch.Tensor:
-    """Rotation about the centre and translation (fractions of the size); uncovered pixels become black."""
-    _, h, w = image.shape
-    angle = math.radians(_uniform(g, -cfg.rotation_deg, cfg.rotation_deg))
-    tx = _uniform(g, -cfg.translate, cfg.translate) * 2  # affine_grid works in [-1, 1] normalised coordinates
-    ty = _uniform(g, -cfg.translate, cfg.translate) * 2
-    cos, sin = math.cos(angle), math.sin(angle)
+def random_affine(images: torch.Tensor, cfg: ImageAugmentConfig, g: torch.Generator) -> torch.Tensor:
+    """B x 3 x H x W: per image a rotation about the centre and a translation (fractions of the size);
+    uncovered pixels become black."""
+    b, _, h, w = images.shape
+    angle = torch.deg2rad(_uniform(g, -cfg.rotation_deg, cfg.rotation_deg, b))
+    tx = _uniform(g, -cfg.translate, cfg.translate, b) * 2  # affine_grid works in [-1, 1] normalised coordinates
+    ty = _uniform(g, -cfg.translate, cfg.translate, b) * 2
+    cos, sin = torch.cos(angle), torch.sin(angle)
     # Inverse map (output -> input) in normalised coordinates, with the aspect ratio taken into account.
-    theta = torch.tensor([[cos, sin * h / w, -tx], [-sin * w / h, cos, -ty]], dtype=image.dtype).unsqueeze(0)
-    grid = F.affine_grid(theta, [1, 3, h, w], align_corners=False)
-    return F.grid_sample(image.unsqueeze(0), grid, mode="bilinear", padding_mode="zeros", align_corners=False)[0]
+    theta = torch.stack(
+        [torch.stack([cos, sin * h / w, -tx], dim=1), torch.stack([-sin * w / h, cos, -ty], dim=1)], dim=1
+    ).to(images.dtype)
+    grid = F.affine_grid(theta, [b, 3, h, w], align_corners=False)
+    return F.grid_sample(images, grid, mode="bilinear", padding_mode="zeros", align_corners=False)
 
 
-def augment_image(image: torch.Tensor, cfg: ImageAugmentConfig, g: torch.Generator) -> torch.Tensor:
-    return random_affine(color_jitter(image, cfg, g), cfg, g)
+def augment_images(images: torch.Tensor, cfg: ImageAugmentConfig, g: torch.Generator) -> torch.Tensor:
+    """A batch B x 3 x H x W in [0, 1]: colour jitter, then the random affine transform."""
+    return random_affine(color_jitter(images, cfg, g), cfg, g)
 
 
 def _rotation(yaw: float, pitch: float, roll: float) -> torch.Tensor:
@@ -118,9 +124,8 @@ def _rotation(yaw: float, pitch: float, roll: float) -> torch.Tensor:
 def random_rigid(points: torch.Tensor, cfg: CloudAugmentConfig, g: torch.Generator) -> torch.Tensor:
     """N x C points (x, y, z first): a random rotation about the LiDAR origin and a random translation."""
     pr = math.radians(cfg.pitch_roll_deg)
-    rot = _rotation(
-        math.radians(_uniform(g, -cfg.yaw_deg, cfg.yaw_deg)), _uniform(g, -pr, pr), _uniform(g, -pr, pr)
-    ).to(points.dtype)
+    yaw, pitch, roll = (float(_uniform(g, -a, a)) for a in (math.radians(cfg.yaw_deg), pr, pr))
+    rot = _rotation(yaw, pitch, roll).to(points.dtype)
     shift = torch.empty(3).uniform_(-cfg.translation_m, cfg.translation_m, generator=g).to(points.dtype)
     out = points.clone()
     out[:, :3] = points[:, :3] @ rot.T + shift

@@ -14,6 +14,9 @@ import sys
 SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "synth": ("model.synth.cli", "generate a synthetic town place dataset (camera + LiDAR, several runs)"),
     "show": ("model.data.cli", "validate a place dataset and print its summary"),
+    "train": ("model.train", "train a VXP stage (image, local, global) or all three on a place dataset"),
+    "eval": ("model.evaluate", "evaluate a trained run: 2D-3D, 3D-2D, 2D-2D, 3D-3D Recall@N and Recall@1%%"),
+    "bench": ("model.bench", "run a benchmark (synthetic, service) and write its report under benchmarks/"),
     "convert": ("model.convert.cli", "convert a downloaded dataset (kitti, oxford, vivid) into a place dataset"),
 }
 

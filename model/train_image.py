@@ -10,16 +10,15 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import torch
-from tqdm import tqdm
 
-from model.augment import ImageAugmentConfig, augment_image
+from model.augment import ImageAugmentConfig, augment_images
 from model.data.format import PlaceDataset
 from model.data.geometry import train_test_split
 from model.image_network import ImageNetwork, ImageNetworkConfig, build_image_network
 from model.losses import batch_hard_triplet_loss
 from model.place_data import ImageCache
 from model.sampler import BatchExpansion, PositivePairBatchSampler, batch_masks, epoch_non_zero_share, training_positives
-from model.training import StageRun, load_weights
+from model.training import StageRun, adam_with_step_decay, fit, load_weights
 
 STAGE = "image"
 
@@ -36,16 +35,14 @@ class ImageTrainConfig:
     augment: ImageAugmentConfig = field(default_factory=ImageAugmentConfig)
 
 
-def step_decay(lr: float, decay: float, every: int):
-    """The reference's LambdaLR factor: decay every `every` epochs, never below an absolute lr of 1e-6."""
-    return lambda epoch: max(decay ** (epoch // every), 1e-6 / lr)
-
-
-def load_image_network(run_dir: Path, cfg: ImageNetworkConfig) -> ImageNetwork:
-    """The trained stage-1 network of a run, in eval mode."""
-    net = build_image_network(ImageNetworkConfig(**{**cfg.to_dict(), "pretrained": None}))
-    net.load_state_dict(load_weights(Path(run_dir) / STAGE / "model.pt")["state_dict"])
-    return net.eval()
+def load_image_network(run_dir: Path) -> tuple[ImageNetwork, ImageNetworkConfig]:
+    """The trained stage-1 network of a run folder, frozen (eval mode, no gradients), and its config."""
+    saved = load_weights(Path(run_dir) / STAGE / "model.pt")
+    cfg = ImageNetworkConfig(**{**saved["config"], "pretrained": None})  # the weights come from the checkpoint
+    net = build_image_network(cfg)
+    net.load_state_dict(saved["state_dict"])
+    net.requires_grad_(False)
+    return net.eval(), cfg
 
 
 def train_image(
@@ -57,63 +54,36 @@ def train_image(
     train_idx, _ = train_test_split(dataset)
     sampler = PositivePairBatchSampler(training_positives(dataset, train_idx), cfg.batch, seed=seed, indices=train_idx)
     images = ImageCache(dataset, train_idx, net_cfg.image_width, net_cfg.image_height, progress)
-
     torch.manual_seed(seed)
     net = build_image_network(net_cfg)
-    optimizer = torch.optim.Adam(net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
-    scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, step_decay(cfg.lr, cfg.lr_decay, cfg.lr_decay_every))
-    start_epoch, step = 0, 0
-    state = run.resume()
-    if state is not None:
-        net.load_state_dict(state["model"])
-        optimizer.load_state_dict(state["optimizer"])
-        scheduler.load_state_dict(state["scheduler"])
-        sampler.batch_size = state["batch_size"]
-        start_epoch, step = state["epoch"], state["step"]
+    optimizer, scheduler = adam_with_step_decay(net.parameters(), cfg.lr, cfg.weight_decay, cfg.lr_decay, cfg.lr_decay_every)
+    epoch_stats = []
 
-    net.train()
-    for epoch in range(start_epoch, cfg.epochs):
+    def batches(epoch: int):
         sampler.set_epoch(epoch)
-        # Seeded per epoch, so a run resumed from a checkpoint sees the same augmentations as an uninterrupted one.
-        augment_rng = torch.Generator().manual_seed(seed * 100_003 + epoch)
-        epoch_stats = []
-        bar = tqdm(sampler, desc=f"stage 1 image epoch {epoch + 1}/{cfg.epochs}", disable=not progress, leave=False)
-        for batch in bar:
-            x = torch.stack([augment_image(images.tensor(i), cfg.augment, augment_rng) for i in batch])
-            positive, negative = batch_masks(dataset, batch)
-            _, descriptors = net(x)
-            loss, stats = batch_hard_triplet_loss(descriptors, positive, negative, cfg.margin)
-            optimizer.zero_grad(set_to_none=True)
-            if stats.num_non_zero_triplets:
-                loss.backward()
-                optimizer.step()
-            epoch_stats.append(stats)
-            run.log(
-                {
-                    "epoch": epoch,
-                    "step": step,
-                    "loss": stats.loss,
-                    "batch_size": len(batch),
-                    "non_zero_share": stats.non_zero_share,
-                    "lr": optimizer.param_groups[0]["lr"],
-                }
-            )
-            step += 1
-            bar.set_postfix(loss=f"{stats.loss:.3f}", batch=len(batch))
-        sampler.expand(epoch_non_zero_share(epoch_stats))
-        scheduler.step()
-        run.checkpoint(
-            {
-                "model": net.state_dict(),
-                "optimizer": optimizer.state_dict(),
-                "scheduler": scheduler.state_dict(),
-                "batch_size": sampler.batch_size,
-                "epoch": epoch + 1,
-                "step": step,
-            }
-        )
+        epoch_stats.clear()
+        return list(sampler)
+
+    def step(batch: list[int], rng: torch.Generator):
+        x = augment_images(images.batch(batch), cfg.augment, rng)
+        positive, negative = batch_masks(dataset, batch)
+        _, descriptors = net(x)
+        loss, stats = batch_hard_triplet_loss(descriptors, positive, negative, cfg.margin)
+        epoch_stats.append(stats)
+        row = {"loss": stats.loss, "batch_size": len(batch), "non_zero_share": stats.non_zero_share}
+        return (loss if stats.num_non_zero_triplets else None), row
+
+    def restore(state: dict) -> None:
+        sampler.batch_size = state["batch_size"]
+
+    steps = fit(
+        run, net, optimizer, scheduler, cfg.epochs, batches, step, seed, "stage 1 image", progress,
+        end_epoch=lambda rows: sampler.expand(epoch_non_zero_share(epoch_stats)),
+        extra_state=lambda: {"batch_size": sampler.batch_size},
+        restore=restore,
+    )
     run.finish(
         {"state_dict": net.state_dict(), "config": net_cfg.to_dict()},
-        {"epochs": cfg.epochs, "steps": step, "final_batch_size": sampler.batch_size, "train_samples": len(train_idx)},
+        {"epochs": cfg.epochs, "steps": steps, "final_batch_size": sampler.batch_size, "train_samples": len(train_idx)},
     )
     return run.model_path

@@ -18,10 +18,11 @@ import os
 import random
 import time
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable, Iterable
 
 import numpy as np
 import torch
+from tqdm import tqdm
 
 from model.errors import VxpError
 
@@ -42,6 +43,22 @@ def atomic_torch_save(obj: Any, path: Path) -> None:
         fh.flush()
         os.fsync(fh.fileno())
     os.replace(tmp, path)
+
+
+def adam_with_step_decay(
+    params, lr: float, weight_decay: float, decay: float, every: int
+) -> tuple[torch.optim.Adam, torch.optim.lr_scheduler.LambdaLR]:
+    """The reference's optimiser for every stage: Adam, and a LambdaLR factor decay ** (epoch // every) that
+    never takes the learning rate below 1e-6."""
+    optimizer = torch.optim.Adam(params, lr=lr, weight_decay=weight_decay)
+    scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lambda epoch: max(decay ** (epoch // every), 1e-6 / lr))
+    return optimizer, scheduler
+
+
+def shuffled_batches(indices: np.ndarray, batch_size: int, seed: int, epoch: int) -> list[np.ndarray]:
+    """One epoch of batches over `indices`, in an order fixed by (seed, epoch) so a resumed run repeats it."""
+    order = np.random.default_rng([seed, epoch]).permutation(np.asarray(indices))
+    return [order[i : i + batch_size] for i in range(0, len(order), batch_size)]
 
 
 def load_weights(path: Path) -> dict[str, Any]:
@@ -110,3 +127,65 @@ class StageRun:
             plot_loss_curve(self.csv_path, self.dir / "loss_curve.png")
         summary = {"stage": self.stage, "wall_time_s": round(self.elapsed(), 1), **summary}
         (self.dir / "summary.json").write_text(json.dumps(summary, indent=2))
+
+
+def fit(
+    run: StageRun,
+    model: torch.nn.Module,
+    optimizer: torch.optim.Optimizer,
+    scheduler: torch.optim.lr_scheduler.LRScheduler,
+    epochs: int,
+    batches: Callable[[int], Iterable[Any]],
+    step: Callable[[Any, torch.Generator], tuple[torch.Tensor | None, dict[str, Any]]],
+    seed: int,
+    desc: str,
+    progress: bool = True,
+    end_epoch: Callable[[list[dict[str, Any]]], None] | None = None,
+    extra_state: Callable[[], dict[str, Any]] | None = None,
+    restore: Callable[[dict[str, Any]], None] | None = None,
+) -> int:
+    """The epoch loop every stage shares; returns the number of optimiser steps.
+
+    batches(epoch) gives the epoch's batches; step(batch, rng) returns (loss to back-propagate or None to skip
+    the update, row for losses.csv with at least "loss"). The augmentation rng is seeded per epoch and the state
+    is checkpointed after each epoch (with `extra_state()`), so a resumed run repeats an uninterrupted one.
+    """
+    start_epoch, steps = 0, 0
+    state = run.resume()
+    if state is not None:
+        model.load_state_dict(state["model"])
+        optimizer.load_state_dict(state["optimizer"])
+        scheduler.load_state_dict(state["scheduler"])
+        if restore is not None:
+            restore(state)
+        start_epoch, steps = state["epoch"], state["step"]
+    model.train()
+    for epoch in range(start_epoch, epochs):
+        rng = torch.Generator().manual_seed(seed * 100_003 + epoch)
+        rows = []
+        bar = tqdm(batches(epoch), desc=f"{desc} epoch {epoch + 1}/{epochs}", disable=not progress, leave=False)
+        for batch in bar:
+            loss, row = step(batch, rng)
+            optimizer.zero_grad(set_to_none=True)
+            if loss is not None:
+                loss.backward()
+                optimizer.step()
+            row = {"epoch": epoch, "step": steps, **row, "lr": optimizer.param_groups[0]["lr"]}
+            run.log(row)
+            rows.append(row)
+            steps += 1
+            bar.set_postfix({k: (f"{v:.3f}" if isinstance(v, float) else v) for k, v in row.items() if k not in ("epoch", "step", "lr")})
+        if end_epoch is not None:
+            end_epoch(rows)
+        scheduler.step()
+        run.checkpoint(
+            {
+                "model": model.state_dict(),
+                "optimizer": optimizer.state_dict(),
+                "scheduler": scheduler.state_dict(),
+                "epoch": epoch + 1,
+                "step": steps,
+                **(extra_state() if extra_state is not None else {}),
+            }
+        )
+    return steps

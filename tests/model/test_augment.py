@@ -11,7 +11,7 @@ from model.augment import (
     ImageAugmentConfig,
     _hsv_to_rgb,
     _rgb_to_hsv,
-    augment_image,
+    augment_images,
     joint_mirror,
     random_affine,
     random_rigid,
@@ -24,33 +24,35 @@ def pdist(points: torch.Tensor) -> torch.Tensor:
 NONE = ImageAugmentConfig(brightness=0, contrast=0, saturation=0, hue=0, rotation_deg=0, translate=0)
 
 
-def test_same_seed_same_augmentation() -> None:
-    image = torch.rand(3, 24, 32)
-    a = augment_image(image, ImageAugmentConfig(), torch.Generator().manual_seed(3))
-    b = augment_image(image, ImageAugmentConfig(), torch.Generator().manual_seed(3))
-    c = augment_image(image, ImageAugmentConfig(), torch.Generator().manual_seed(4))
+def test_same_seed_same_augmentation_and_each_image_its_own() -> None:
+    image = torch.rand(1, 3, 24, 32).expand(2, 3, 24, 32)
+    a = augment_images(image, ImageAugmentConfig(), torch.Generator().manual_seed(3))
+    b = augment_images(image, ImageAugmentConfig(), torch.Generator().manual_seed(3))
+    c = augment_images(image, ImageAugmentConfig(), torch.Generator().manual_seed(4))
     assert torch.equal(a, b) and not torch.equal(a, c)
+    assert not torch.allclose(a[0], a[1])  # two copies of one image get different factors
     assert a.min() >= 0 and a.max() <= 1
 
 
 def test_zero_strength_is_identity_and_hsv_round_trips() -> None:
-    image = torch.rand(3, 24, 32)
-    assert torch.allclose(augment_image(image, NONE, torch.Generator().manual_seed(0)), image, atol=1e-5)
+    image = torch.rand(2, 3, 24, 32)
+    assert torch.allclose(augment_images(image, NONE, torch.Generator().manual_seed(0)), image, atol=1e-5)
     assert torch.allclose(_hsv_to_rgb(_rgb_to_hsv(image)), image, atol=1e-5)
+    assert torch.allclose(_hsv_to_rgb(_rgb_to_hsv(image[0])), image[0], atol=1e-5)
 
 
 def test_translation_moves_content_by_the_drawn_fraction() -> None:
-    image = torch.zeros(3, 20, 40)
-    image[:, 10, 20] = 1.0
+    image = torch.zeros(1, 3, 20, 40)
+    image[:, :, 10, 20] = 1.0
     cfg = ImageAugmentConfig(brightness=0, contrast=0, saturation=0, hue=0, rotation_deg=0, translate=0.1)
     g = torch.Generator().manual_seed(1)
     out = random_affine(image, cfg, g)
     # Replay the draws: rotation first, then tx, ty (fractions of width/height).
     g = torch.Generator().manual_seed(1)
-    torch.empty(()).uniform_(0, 0, generator=g)
-    tx = float(torch.empty(()).uniform_(-0.1, 0.1, generator=g))
-    ty = float(torch.empty(()).uniform_(-0.1, 0.1, generator=g))
-    v, u = divmod(int(out[0].argmax()), 40)
+    torch.empty(1).uniform_(0, 0, generator=g)
+    tx = float(torch.empty(1).uniform_(-0.1, 0.1, generator=g))
+    ty = float(torch.empty(1).uniform_(-0.1, 0.1, generator=g))
+    v, u = divmod(int(out[0, 0].argmax()), 40)
     assert abs(u - (20 + tx * 40)) <= 1 and abs(v - (10 + ty * 20)) <= 1
 
 

@@ -1,0 +1,153 @@
+"""`vxp bench synthetic`: the whole study on the `small` synthetic town, written to benchmarks/synthetic.md.
+
+From a fixed seed: generate the town, train the image network twice (the CPU preset's ImageNet MobileNetV2 and
+a from-scratch small ViT, the backbone comparison), then with the preset's image network train
+- VXP: stage 2 (local) then stage 3 (global, initialised from stage 2),
+- global-only: stage 3 from scratch (the paper's first ablation),
+- Ortho-VXP: stages 2 and 3 with the orthographic projection (the paper's second ablation),
+and evaluate every variant in all four modes on the test regions. Finished stages are reused, so an
+interrupted study resumes. Nothing is tuned on the test regions: every value comes from the `cpu` preset.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import time
+from pathlib import Path
+
+import numpy as np
+
+from model.data.format import HEADER_NAME, read_dataset
+from model.evaluate import MODES, evaluate_run
+from model.metrics import Evaluation
+from model.run_config import CONFIG_NAME, new_run_config, read_run_config, save_run_config
+from model.train import reuse_image_network
+from model.train_global import train_global
+from model.train_image import train_image
+from model.train_local import train_local
+
+# variant -> (overrides of the cpu preset, stages trained, run whose image network it reuses)
+VARIANTS: dict[str, tuple[list[str], tuple[str, ...], str | None]] = {
+    "vxp": ([], ("image", "local", "global"), None),
+    "global-only": (["train_global.init=scratch"], ("global",), "vxp"),
+    "ortho-vxp": (["cloud.projection=ortho"], ("local", "global"), "vxp"),
+    "vit-image": (
+        ["image.backbone=vit", "image.pretrained=null", "image.vit_patch_size=16", "image.vit_embed_dim=192",
+         "image.vit_depth=6", "image.vit_num_heads=3"],
+        ("image",),
+        None,
+    ),
+}
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--data", type=Path, default=Path("data/town-small"), help="synthetic town folder (made if missing)")
+    parser.add_argument("--runs", type=Path, default=Path("runs/bench-synthetic"), help="folder for the run folders")
+    parser.add_argument("--out", type=Path, default=Path("benchmarks/synthetic.md"), help="report to write")
+    parser.add_argument("--seed", type=int, default=0, help="town and training seed")
+    parser.add_argument("--quiet", action="store_true", help="no progress bars")
+
+
+def _train(run_dir: Path, dataset, overrides: list[str], stages: tuple[str, ...], image_from: Path | None, data: Path, seed: int, progress: bool) -> None:
+    if (run_dir / CONFIG_NAME).is_file():
+        cfg = read_run_config(run_dir)
+    else:
+        cfg = new_run_config(data, "cpu", [f"seed={seed}", *overrides])
+        save_run_config(run_dir, cfg)
+    if image_from is not None:
+        reuse_image_network(run_dir, image_from, cfg)
+    for stage in stages:
+        if stage == "image":
+            train_image(run_dir, dataset, cfg.image, cfg.train_image, cfg.seed, progress)
+        elif stage == "local":
+            train_local(run_dir, dataset, cfg.cloud, cfg.train_local, cfg.seed, progress)
+        else:
+            train_global(run_dir, dataset, cfg.cloud, cfg.train_global, cfg.seed, progress)
+
+
+def _stage_time(run_dir: Path, stage: str) -> float | None:
+    path = run_dir / stage / "summary.json"
+    return json.loads(path.read_text())["wall_time_s"] if path.is_file() else None
+
+
+def _pct(x: float) -> str:
+    return "n/a" if np.isnan(x) else f"{x:.1f}"
+
+
+def _machine() -> str:
+    cpu = platform.processor() or platform.machine()
+    try:
+        model = next(line.split(":", 1)[1].strip() for line in open("/proc/cpuinfo") if line.startswith("model name"))
+        cpu = model
+    except (OSError, StopIteration):
+        pass
+    import torch
+
+    return f"{cpu}, {os.cpu_count()} cores visible, torch {torch.__version__}, {torch.get_num_threads()} threads"
+
+
+def write_report(path: Path, results: dict[str, dict[str, Evaluation]], runs: Path, command: str, synth_s: float | None) -> None:
+    lines = [
+        "# Synthetic-town benchmark (CPU preset)",
+        "",
+        f"Command: `{command}`",
+        f"Machine: {_machine()}.",
+        "Protocol: queries are the query run's samples inside the 4 test regions, the database is the whole other run;"
+        " every ordered pair of different runs, averaged (model/metrics.py). Positives within 20 m and 0.5 rad.",
+        "",
+        "## Mean over run pairs (R@1 / R@1%, percent)",
+        "",
+        "| variant | " + " | ".join(MODES) + " |",
+        "|---|" + "---|" * len(MODES),
+    ]
+    for variant, by_mode in results.items():
+        cells = [
+            f"{_pct(by_mode[m].mean.recall_at[0])} / {_pct(by_mode[m].mean.recall_at_1_percent)}" if m in by_mode else "-"
+            for m in MODES
+        ]
+        lines.append(f"| {variant} | " + " | ".join(cells) + " |")
+    if "vxp" in results:
+        lines += ["", "## VXP per condition pair (query condition -> database condition; R@1 / R@1%)", ""]
+        modes = list(results["vxp"])
+        lines += ["| query -> database | " + " | ".join(modes) + " |", "|---|" + "---|" * len(modes)]
+        keys = sorted({k for m in modes for k in results["vxp"][m].by_condition})
+        for key in keys:
+            cells = []
+            for m in modes:
+                r = results["vxp"][m].by_condition.get(key)
+                cells.append("-" if r is None else f"{_pct(r.recall_at[0])} / {_pct(r.recall_at_1_percent)}")
+            lines.append(f"| {key[0]} -> {key[1]} | " + " | ".join(cells) + " |")
+    lines += ["", "## Training time per stage (wall clock, seconds)", "", "| run | image | local | global |", "|---|---|---|---|"]
+    for variant in VARIANTS:
+        times = [_stage_time(runs / variant, s) for s in ("image", "local", "global")]
+        lines.append(f"| {variant} | " + " | ".join("-" if t is None else f"{t:.0f}" for t in times) + " |")
+    if synth_s is not None:
+        lines += ["", f"Generating the town took {synth_s:.0f} s."]
+    lines += ["", "Per-run details: `RUN/eval/results.md`, recall curves `RUN/eval/recall_at_k.png`, loss curves `RUN/<stage>/loss_curve.png`."]
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text("\n".join(lines) + "\n", encoding="utf-8")
+
+
+def run(args: argparse.Namespace) -> int:
+    progress = not args.quiet
+    synth_s = None
+    if not (args.data / HEADER_NAME).is_file():
+        from model.synth.town import generate, preset
+
+        start = time.time()
+        generate(preset("small", args.seed), args.data, progress)
+        synth_s = time.time() - start
+    dataset = read_dataset(args.data)
+    results: dict[str, dict[str, Evaluation]] = {}
+    for variant, (overrides, stages, image_from) in VARIANTS.items():
+        run_dir = args.runs / variant
+        _train(run_dir, dataset, overrides, stages, None if image_from is None else args.runs / image_from, args.data, args.seed, progress)
+        modes = ["2D-2D"] if stages == ("image",) else list(MODES)
+        results[variant] = evaluate_run(run_dir, dataset, modes, progress=progress)
+    command = "vxp bench synthetic " + " ".join(f"--{k} {v}" for k, v in (("data", args.data), ("runs", args.runs), ("out", args.out), ("seed", args.seed)))
+    write_report(args.out, results, args.runs, command, synth_s)
+    print(f"wrote {args.out}")
+    return 0

@@ -1,0 +1,136 @@
+"""Evaluation of a trained run: 2D-3D, 3D-2D, 2D-2D and 3D-3D retrieval with Recall@N and Recall@1%.
+
+Descriptors are computed once per run and modality with the trained networks (images: stage 1; clouds: stage 3)
+and cached in RUN/eval/descriptors/, keyed by the checkpoint's hash so retraining invalidates them. Every ordered
+pair of different runs is evaluated (queries: the query run's samples inside the test regions; database: the
+whole database run) and averaged, per mode and per condition pair (model/metrics.py holds the conventions).
+Outputs: RUN/eval/results.json, results.md, recall_at_k.png, and one retrievals-on-trajectory PNG per mode.
+"""
+
+from __future__ import annotations
+
+import hashlib
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from model.data.format import PlaceDataset
+from model.errors import VxpError
+from model.metrics import Evaluation, RunSamples, evaluate_run_pairs, write_results_json, write_results_markdown
+from model.place_data import ImageCache, cloud_tensor
+from model.plots import plot_pair_on_trajectory, plot_recall_curves
+from model.train_image import STAGE as IMAGE_STAGE
+from model.train_image import load_image_network
+from model.train_global import STAGE as GLOBAL_STAGE
+from model.train_local import load_cloud_network
+
+# mode -> (query modality, database modality)
+MODES: dict[str, tuple[str, str]] = {
+    "2D-3D": ("image", "cloud"),
+    "3D-2D": ("cloud", "image"),
+    "2D-2D": ("image", "image"),
+    "3D-3D": ("cloud", "cloud"),
+}
+CHECKPOINTS = {"image": (IMAGE_STAGE, "model.pt"), "cloud": (GLOBAL_STAGE, "model.pt")}
+
+
+def _file_hash(path: Path) -> str:
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()[:16]
+
+
+def _image_encoder(run_dir: Path, dataset: PlaceDataset, batch_size: int = 32) -> Callable[[np.ndarray], np.ndarray]:
+    net, cfg = load_image_network(run_dir)
+
+    def encode(indices: np.ndarray) -> np.ndarray:
+        cache = ImageCache(dataset, indices, cfg.image_width, cfg.image_height, progress=False)
+        out = []
+        with torch.no_grad():
+            for start in range(0, len(indices), batch_size):
+                out.append(net(cache.batch(indices[start : start + batch_size]))[1].numpy())
+        return np.concatenate(out)
+
+    return encode
+
+
+def _cloud_encoder(run_dir: Path, dataset: PlaceDataset, batch_size: int = 8) -> Callable[[np.ndarray], np.ndarray]:
+    net = load_cloud_network(Path(run_dir) / GLOBAL_STAGE / "model.pt")
+
+    def encode(indices: np.ndarray) -> np.ndarray:
+        out = []
+        with torch.no_grad():
+            for start in range(0, len(indices), batch_size):
+                out.append(net([cloud_tensor(dataset, i) for i in indices[start : start + batch_size]]).numpy())
+        return np.concatenate(out)
+
+    return encode
+
+
+def run_descriptors(
+    run_dir: Path, dataset: PlaceDataset, modality: str, progress: bool = True
+) -> dict[str, np.ndarray]:
+    """Per run of the dataset, one descriptor row per sample (in the run's sample order), cached on disk."""
+    stage, name = CHECKPOINTS[modality]
+    checkpoint = Path(run_dir) / stage / name
+    if not checkpoint.is_file():
+        raise VxpError(f"{checkpoint}: missing; train stage '{stage}' of this run first")
+    cache_dir = Path(run_dir) / "eval" / "descriptors"
+    cache_dir.mkdir(parents=True, exist_ok=True)
+    key = _file_hash(checkpoint)
+    encoder = None
+    result = {}
+    for run in tqdm(dataset.runs, desc=f"{modality} descriptors", unit="run", disable=not progress):
+        path = cache_dir / f"{run}.{modality}.{key}.npy"
+        if not path.is_file():
+            if encoder is None:
+                encoder = (_image_encoder if modality == "image" else _cloud_encoder)(run_dir, dataset)
+            np.save(path, encoder(dataset.run_indices(run)).astype(np.float32))
+        result[run] = np.load(path)
+    return result
+
+
+def evaluate_run(
+    run_dir: Path, dataset: PlaceDataset, modes: list[str] | None = None, out_dir: Path | None = None, progress: bool = True
+) -> dict[str, Evaluation]:
+    """Evaluate the given modes (default: all four) and write the JSON, markdown and plots."""
+    modes = list(MODES) if modes is None else modes
+    unknown = [m for m in modes if m not in MODES]
+    if unknown:
+        raise VxpError(f"unknown mode(s) {', '.join(unknown)}; choose from {', '.join(MODES)}")
+    out_dir = Path(run_dir) / "eval" if out_dir is None else Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    runs = {run: RunSamples.from_dataset(dataset, run) for run in dataset.runs}
+    descriptors = {m: run_descriptors(run_dir, dataset, m, progress) for m in sorted({x for mode in modes for x in MODES[mode]})}
+    results = {}
+    for mode in modes:
+        query, database = MODES[mode]
+        results[mode] = evaluate_run_pairs(descriptors[query], descriptors[database], runs, dataset.header.eval, progress=progress)
+        first = next((p for p in results[mode].pairs if p.recall.num_evaluated), None)
+        if first is not None:
+            plot_pair_on_trajectory(first, runs, out_dir / f"retrievals_{mode}.png")
+    meta = {"run": str(Path(run_dir).resolve()), "dataset": dataset.header.name, "eval_thresholds": str(dataset.header.eval)}
+    write_results_json(results, out_dir / "results.json", meta)
+    write_results_markdown(results, out_dir / "results.md")
+    plot_recall_curves({m: r.mean.recall_at for m, r in results.items()}, out_dir / "recall_at_k.png", title=f"Recall@K: {Path(run_dir).name}")
+    return results
+
+
+def add_arguments(parser) -> None:
+    parser.add_argument("run", type=Path, help="a trained run folder")
+    parser.add_argument("--dataset", type=Path, help="place dataset to evaluate on (default: the run's own)")
+    parser.add_argument("--modes", nargs="+", default=list(MODES), choices=list(MODES), help="retrieval modes")
+    parser.add_argument("--out", type=Path, help="output folder (default RUN/eval)")
+    parser.add_argument("--quiet", action="store_true", help="no progress bars")
+
+
+def run(args) -> int:
+    from model.data.format import read_dataset
+    from model.metrics import markdown_tables
+    from model.run_config import read_run_config
+
+    dataset = read_dataset(args.dataset if args.dataset is not None else read_run_config(args.run).dataset)
+    results = evaluate_run(args.run, dataset, args.modes, args.out, progress=not args.quiet)
+    print(markdown_tables(results))
+    return 0

@@ -1,0 +1,94 @@
+"""The configuration of a VXP run: both networks and the three training stages, read from a preset.
+
+Presets live in model/presets/: `paper` holds every value of the reference; `cpu` is the CPU-sized variant that
+trains all three stages on the `small` synthetic town on 2 cores (what it shrinks is written in the file).
+The cloud network's output channels and feature-map size are not configured: they are derived from the image
+network (D and h x w of its local map), since stage 2 regresses exactly that map.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Literal
+
+from model.augment import CloudAugmentConfig
+from model.cloud_network import CloudNetworkConfig
+from model.config import config_from_file, load_config, save_config
+from model.errors import VxpError
+from model.image_network import ImageNetworkConfig
+from model.train_image import ImageTrainConfig
+
+CONFIG_NAME = "config.yaml"
+
+
+@dataclass(frozen=True)
+class LocalTrainConfig:
+    """Stage 2 (reference: Adam lr 1e-4, weight decay 1e-6, batch 8, 30 epochs, x0.95 every 2 epochs)."""
+
+    epochs: int = 30
+    lr: float = 1e-4
+    weight_decay: float = 1e-6
+    lr_decay: float = 0.95
+    lr_decay_every: int = 2
+    batch_size: int = 8
+
+
+@dataclass(frozen=True)
+class GlobalTrainConfig:
+    """Stage 3. The reference gives no optimiser values for this stage; stage 2's are used.
+    init: "local" starts from the stage-2 weights (VXP); "scratch" is the paper's global-only ablation."""
+
+    epochs: int = 30
+    lr: float = 1e-4
+    weight_decay: float = 1e-6
+    lr_decay: float = 0.95
+    lr_decay_every: int = 2
+    batch_size: int = 8
+    init: Literal["local", "scratch"] = "local"
+    augment: CloudAugmentConfig = field(default_factory=CloudAugmentConfig)
+
+
+@dataclass(frozen=True)
+class RunConfig:
+    dataset: str
+    seed: int = 0
+    image: ImageNetworkConfig = field(default_factory=ImageNetworkConfig)
+    cloud: CloudNetworkConfig = field(default_factory=CloudNetworkConfig)
+    train_image: ImageTrainConfig = field(default_factory=ImageTrainConfig)
+    train_local: LocalTrainConfig = field(default_factory=LocalTrainConfig)
+    train_global: GlobalTrainConfig = field(default_factory=GlobalTrainConfig)
+
+    def __post_init__(self) -> None:
+        # Derived from the image network (see the module docstring): whatever a file says is replaced.
+        network = dataclasses.replace(self.cloud.network, out_channels=self.image.feature_dim)
+        object.__setattr__(self, "cloud", dataclasses.replace(self.cloud, feature_map=self.image.grid, network=network))
+
+
+REPOSITORY = Path(__file__).resolve().parents[1]
+
+
+def new_run_config(dataset: Path | str, preset: str = "cpu", overrides: list[str] | None = None) -> RunConfig:
+    """A preset (or YAML file) plus overrides, for a dataset. A relative `image.pretrained` path in a preset is
+    relative to the repository root; the run's config.yaml records it absolute."""
+    cfg = load_config(RunConfig, preset, [f"dataset={Path(dataset).resolve()}", *(overrides or [])])
+    pretrained = cfg.image.pretrained
+    if pretrained is not None and not Path(pretrained).is_absolute():
+        image = dataclasses.replace(cfg.image, pretrained=str((REPOSITORY / pretrained).resolve()))
+        cfg = dataclasses.replace(cfg, image=image)
+    if cfg.image.pretrained is not None and not Path(cfg.image.pretrained).is_file():
+        raise VxpError(f"image.pretrained: weights file {cfg.image.pretrained} not found")
+    return cfg
+
+
+def save_run_config(run_dir: Path, cfg: RunConfig) -> str:
+    Path(run_dir).mkdir(parents=True, exist_ok=True)
+    return save_config(cfg, Path(run_dir) / CONFIG_NAME)
+
+
+def read_run_config(run_dir: Path) -> RunConfig:
+    path = Path(run_dir) / CONFIG_NAME
+    if not path.is_file():
+        raise VxpError(f"{path}: not a VXP run folder (no {CONFIG_NAME}); start one with `vxp train image`")
+    return config_from_file(RunConfig, path)

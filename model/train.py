@@ -1,0 +1,77 @@
+"""`vxp train image|local|global|all --run RUN_DIR`: the three VXP training stages on a place dataset.
+
+The first stage of a new run folder needs `--dataset` (and optionally `--preset`, `--set key=value`); the run's
+resolved config.yaml then fixes every later stage. A finished stage is skipped; an interrupted one resumes from
+its last checkpoint. `--image-from OTHER_RUN` reuses another run's trained image network (ablations train only
+the voxel branch differently).
+"""
+
+from __future__ import annotations
+
+import argparse
+import shutil
+from pathlib import Path
+
+from model.data.format import read_dataset
+from model.errors import VxpError
+from model.run_config import CONFIG_NAME, RunConfig, new_run_config, read_run_config, save_run_config
+from model.train_global import train_global
+from model.train_image import STAGE as IMAGE_STAGE
+from model.train_image import train_image
+from model.train_local import train_local
+
+STAGES = ("image", "local", "global")
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("stage", choices=[*STAGES, "all"], help="which stage to train ('all': the three in order)")
+    parser.add_argument("--run", required=True, type=Path, help="run folder (created on first use)")
+    parser.add_argument("--dataset", type=Path, help="place-dataset folder (needed when the run folder is new)")
+    parser.add_argument("--preset", default="cpu", help="config preset name (paper, cpu) or a YAML file; new runs only")
+    parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                        help="override a config value, e.g. train_image.epochs=5 (new runs only; repeatable)")
+    parser.add_argument("--image-from", type=Path, help="reuse the trained image network of another run folder")
+    parser.add_argument("--quiet", action="store_true", help="no progress bars")
+
+
+def prepare_run(run_dir: Path, dataset: Path | None, preset: str, overrides: list[str]) -> RunConfig:
+    """The run's config: created from the preset for a new folder, read back (and never changed) otherwise."""
+    if (Path(run_dir) / CONFIG_NAME).is_file():
+        cfg = read_run_config(run_dir)
+        if overrides or (dataset is not None and Path(dataset).resolve() != Path(cfg.dataset)):
+            raise VxpError(f"{run_dir}: this run's config is fixed by its {CONFIG_NAME}; use a new run folder to change it")
+        return cfg
+    if dataset is None:
+        raise VxpError(f"{run_dir}: new run folder: pass --dataset")
+    cfg = new_run_config(dataset, preset, overrides)
+    save_run_config(run_dir, cfg)
+    return cfg
+
+
+def reuse_image_network(run_dir: Path, source: Path, cfg: RunConfig) -> None:
+    source_cfg = read_run_config(source)
+    if source_cfg.image != cfg.image or source_cfg.dataset != cfg.dataset:
+        raise VxpError(f"--image-from {source}: its image network or dataset differs from this run's config")
+    src, dst = Path(source) / IMAGE_STAGE, Path(run_dir) / IMAGE_STAGE
+    if not (src / "model.pt").is_file():
+        raise VxpError(f"--image-from {source}: its image stage has not finished")
+    if not (dst / "model.pt").is_file():
+        shutil.copytree(src, dst, dirs_exist_ok=True)
+
+
+def run(args: argparse.Namespace) -> int:
+    cfg = prepare_run(args.run, args.dataset, args.preset, args.overrides)
+    if args.image_from is not None:
+        reuse_image_network(args.run, args.image_from, cfg)
+    dataset = read_dataset(cfg.dataset)
+    progress = not args.quiet
+    stages = STAGES if args.stage == "all" else (args.stage,)
+    for stage in stages:
+        if stage == "image":
+            path = train_image(args.run, dataset, cfg.image, cfg.train_image, cfg.seed, progress)
+        elif stage == "local":
+            path = train_local(args.run, dataset, cfg.cloud, cfg.train_local, cfg.seed, progress)
+        else:
+            path = train_global(args.run, dataset, cfg.cloud, cfg.train_global, cfg.seed, progress)
+        print(f"stage {stage}: {path}")
+    return 0

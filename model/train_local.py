@@ -1,0 +1,70 @@
+"""Stage 2: cross-modal local feature training (paper Sec. "Cross-modal Local Feature Training", eq. 4).
+
+The frozen stage-1 image network gives the local feature map M_I of each image; the voxel branch's output V_out,
+projected through the camera (Voxel-Pixel projection) onto the same h x w grid, must regress M_I at every
+projected voxel (inverse-depth-weighted Smooth L1).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from model.cloud_network import CloudNetwork, CloudNetworkConfig
+from model.config import from_dict, to_dict
+from model.data.format import Calibration, PlaceDataset
+from model.data.geometry import train_test_split
+from model.losses import local_loss
+from model.place_data import ImageCache, cloud_tensor
+from model.run_config import LocalTrainConfig
+from model.train_image import load_image_network
+from model.training import StageRun, adam_with_step_decay, fit, load_weights, shuffled_batches
+
+STAGE = "local"
+
+
+def cloud_checkpoint(net: CloudNetwork, cfg: CloudNetworkConfig, calibration: Calibration) -> dict:
+    """What a trained cloud network is saved as: weights plus what rebuilds it (config and camera)."""
+    return {"state_dict": net.state_dict(), "config": to_dict(cfg), "calibration": dataclasses.asdict(calibration)}
+
+
+def load_cloud_network(path: Path) -> CloudNetwork:
+    """A cloud network saved by stage 2 or 3 (`cloud_checkpoint`), in eval mode."""
+    saved = load_weights(path)
+    net = CloudNetwork(from_dict(Calibration, saved["calibration"]), from_dict(CloudNetworkConfig, saved["config"]))
+    net.load_state_dict(saved["state_dict"])
+    return net.eval()
+
+
+def train_local(
+    run_dir: Path, dataset: PlaceDataset, cloud_cfg: CloudNetworkConfig, cfg: LocalTrainConfig, seed: int, progress: bool = True
+) -> Path:
+    run = StageRun(run_dir, STAGE, ["voxels", "lr"])
+    if run.finished:
+        return run.model_path
+    teacher, image_cfg = load_image_network(run_dir)
+    train_idx, _ = train_test_split(dataset)
+    images = ImageCache(dataset, train_idx, image_cfg.image_width, image_cfg.image_height, progress)
+    calibration = dataset.header.calibration
+    torch.manual_seed(seed)
+    net = CloudNetwork(calibration, cloud_cfg)
+    optimizer, scheduler = adam_with_step_decay(net.parameters(), cfg.lr, cfg.weight_decay, cfg.lr_decay, cfg.lr_decay_every)
+
+    def step(batch: np.ndarray, rng: torch.Generator):
+        with torch.no_grad():
+            image_map, _ = teacher(images.batch(batch))
+        projected = net.local_features([cloud_tensor(dataset, i) for i in batch])
+        loss = local_loss(projected.features, image_map, projected.batch, projected.v, projected.u, projected.depth)
+        return loss, {"loss": float(loss.detach()), "voxels": int(projected.features.shape[0])}
+
+    steps = fit(
+        run, net, optimizer, scheduler, cfg.epochs,
+        lambda epoch: shuffled_batches(train_idx, cfg.batch_size, seed, epoch),
+        step, seed, "stage 2 local", progress,
+    )
+    run.finish(cloud_checkpoint(net, cloud_cfg, calibration), {"epochs": cfg.epochs, "steps": steps, "train_samples": len(train_idx)})
+    return run.model_path
+

@@ -1,0 +1,123 @@
+"""The three training stages and evaluation end to end on the tiny synthetic town, with resume and the CLI."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from model.cli import main
+from model.data.format import read_dataset
+from model.errors import VxpError
+from model.evaluate import evaluate_run
+from model.run_config import new_run_config, read_run_config, save_run_config
+from model.synth.town import generate, preset
+from model.train_global import train_global
+from model.train_image import train_image
+from model.train_local import load_cloud_network, train_local
+
+# Small enough for the test suite: 64 x 48 images (an 8 x 6 local map), a narrow voxel stack, short epochs.
+TINY = [
+    "image.image_width=64",
+    "image.image_height=48",
+    "cloud.network.vfe_channels=[8, 16]",
+    "cloud.network.conv_input=8",
+    "cloud.network.encoder1=[8]",
+    "cloud.network.encoder2=[16, 16]",
+    "cloud.network.encoder3=[16, 16]",
+    "cloud.voxel.voxel_size=[0.8, 0.8, 0.4]",
+    "cloud.voxel.max_voxels=3000",
+    "train_image.epochs=2",
+    "train_image.batch={start: 8, rate: 1.4, threshold: 0.7, maximum: 12}",
+    "train_local.epochs=1",
+    "train_local.batch_size=8",
+    "train_global.epochs=1",
+    "train_global.batch_size=8",
+]
+
+
+@pytest.fixture(scope="module")
+def town(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("town")
+    generate(preset("tiny", 0), out, progress=False)
+    return out
+
+
+@pytest.fixture(scope="module")
+def trained(town: Path, tmp_path_factory) -> Path:
+    run = tmp_path_factory.mktemp("run")
+    cfg = new_run_config(town, "cpu", TINY)
+    save_run_config(run, cfg)
+    ds = read_dataset(town)
+    train_image(run, ds, cfg.image, cfg.train_image, cfg.seed, progress=False)
+    train_local(run, ds, cfg.cloud, cfg.train_local, cfg.seed, progress=False)
+    train_global(run, ds, cfg.cloud, cfg.train_global, cfg.seed, progress=False)
+    return run
+
+
+def test_each_stage_writes_weights_losses_and_a_curve(trained: Path) -> None:
+    for stage in ("image", "local", "global"):
+        folder = trained / stage
+        assert (folder / "model.pt").is_file() and (folder / "loss_curve.png").stat().st_size > 0
+        rows = (folder / "losses.csv").read_text().splitlines()
+        assert rows[0].startswith("epoch,step,loss") and len(rows) > 1
+        losses = [float(r.split(",")[2]) for r in rows[1:]]
+        assert all(np.isfinite(losses))
+        assert json.loads((folder / "summary.json").read_text())["wall_time_s"] >= 0
+    cfg = read_run_config(trained)
+    assert cfg.cloud.network.out_channels == 32 and cfg.cloud.feature_map == (6, 8)  # derived from MobileNet
+
+
+def test_stage_three_starts_from_stage_two(trained: Path, town: Path, tmp_path: Path) -> None:
+    local = load_cloud_network(trained / "local" / "model.pt").state_dict()
+    final = load_cloud_network(trained / "global" / "model.pt").state_dict()
+    # The voxel stack was fine-tuned from stage 2 (close, not equal); the head was trained.
+    name = next(k for k in local if k.startswith("voxel_network") and k.endswith("weight"))
+    assert not torch.equal(local[name], final[name])
+    assert torch.allclose(local[name], final[name], atol=0.2)
+
+
+def test_resume_repeats_an_uninterrupted_run(town: Path, tmp_path: Path) -> None:
+    ds = read_dataset(town)
+    cfg = new_run_config(town, "cpu", TINY)
+    straight, resumed = tmp_path / "straight", tmp_path / "resumed"
+    train_image(straight, ds, cfg.image, cfg.train_image, cfg.seed, progress=False)
+    one_epoch = type(cfg.train_image)(**{**cfg.train_image.__dict__, "epochs": 1})
+    train_image(resumed, ds, cfg.image, one_epoch, cfg.seed, progress=False)
+    (resumed / "image" / "model.pt").unlink()  # as if it had stopped after epoch 1
+    train_image(resumed, ds, cfg.image, cfg.train_image, cfg.seed, progress=False)
+    a = torch.load(straight / "image" / "model.pt", weights_only=False)["state_dict"]
+    b = torch.load(resumed / "image" / "model.pt", weights_only=False)["state_dict"]
+    assert all(torch.allclose(a[k].float(), b[k].float(), atol=1e-5) for k in a)
+    assert (straight / "image" / "losses.csv").read_text() == (resumed / "image" / "losses.csv").read_text()
+
+
+def test_evaluation_writes_every_mode_and_caches_descriptors(trained: Path, town: Path) -> None:
+    ds = read_dataset(town)
+    results = evaluate_run(trained, ds, progress=False)
+    assert set(results) == {"2D-3D", "3D-2D", "2D-2D", "3D-3D"}
+    for evaluation in results.values():
+        assert 0.0 <= evaluation.mean.recall_at_1_percent <= 100.0
+        assert np.all(np.diff(evaluation.mean.recall_at) >= 0)  # Recall@N never falls as N grows
+    report = json.loads((trained / "eval" / "results.json").read_text())
+    assert "2D-3D" in json.dumps(report)
+    assert (trained / "eval" / "recall_at_k.png").stat().st_size > 0
+    cached = sorted(p.name for p in (trained / "eval" / "descriptors").iterdir())
+    assert len(cached) == 2 * len(ds.runs)  # one file per run and modality, reused on the next call
+    before = {p: p.stat().st_mtime_ns for p in (trained / "eval" / "descriptors").iterdir()}
+    evaluate_run(trained, ds, ["2D-3D"], progress=False)
+    assert before == {p: p.stat().st_mtime_ns for p in (trained / "eval" / "descriptors").iterdir()}
+
+
+def test_cli_refuses_to_change_a_fixed_run_and_needs_a_dataset(trained: Path, tmp_path: Path, capsys) -> None:
+    assert main(["train", "image", "--run", str(trained), "--set", "train_image.epochs=9", "--quiet"]) == 2
+    assert "fixed by its config.yaml" in capsys.readouterr().err
+    assert main(["train", "image", "--run", str(tmp_path / "new"), "--quiet"]) == 2
+    assert "pass --dataset" in capsys.readouterr().err
+    assert main(["train", "image", "--run", str(tmp_path / "bad"), "--dataset", str(tmp_path), "--quiet"]) == 2
+    assert "dataset.yaml: missing" in capsys.readouterr().err
+    with pytest.raises(VxpError, match="unknown key"):
+        new_run_config(tmp_path, "cpu", ["train_image.epoch=3"])

@@ -48,7 +48,7 @@ def _coerce(value: Any, hint: Any, where: str) -> Any:
     if dataclasses.is_dataclass(hint):
         if not isinstance(value, dict):
             raise VxpError(f"{where}: expected a mapping, got {value!r}")
-        return _build(hint, value, where)
+        return from_dict(hint, value, where)
     if origin in (tuple, list):
         args = typing.get_args(hint)
         if not isinstance(value, (list, tuple)):
@@ -81,7 +81,8 @@ def _coerce(value: Any, hint: Any, where: str) -> Any:
     raise TypeError(f"{where}: unsupported config type {hint!r}")
 
 
-def _build(cls: type[T], data: dict[str, Any], where: str) -> T:
+def from_dict(cls: type[T], data: dict[str, Any], where: str = "") -> T:
+    """A dataclass tree from plain data (as YAML or a checkpoint holds it), strictly checked."""
     hints = typing.get_type_hints(cls)
     names = {f.name for f in dataclasses.fields(cls)}
     unknown = sorted(set(data) - names)
@@ -151,7 +152,7 @@ def load_config(cls: type[T], preset: str | Path, overrides: list[str] | dict[st
         raise VxpError(f"{path}: config file not found")
     data = read_yaml(path)
     extra = overrides if isinstance(overrides, dict) else parse_overrides(overrides)
-    return _build(cls, _merge(data, extra), "")
+    return from_dict(cls, _merge(data, extra), "")
 
 
 def save_config(config: Any, path: Path) -> str:
@@ -162,4 +163,4 @@ def save_config(config: Any, path: Path) -> str:
 
 
 def config_from_file(cls: type[T], path: Path) -> T:
-    return _build(cls, read_yaml(Path(path)), "")
+    return from_dict(cls, read_yaml(Path(path)), "")

@@ -106,7 +106,9 @@ def evaluate_run(
     results = {}
     for mode in modes:
         query, database = MODES[mode]
-        results[mode] = evaluate_run_pairs(descriptors[query], descriptors[database], runs, dataset.header.eval, progress=progress)
+        results[mode] = evaluate_run_pairs(
+            descriptors[query], descriptors[database], runs, dataset.header.eval, progress=progress, pairs=dataset.header.eval_pairs
+        )
         first = next((p for p in results[mode].pairs if p.recall.num_evaluated), None)
         if first is not None:
             plot_pair_on_trajectory(first, runs, out_dir / f"retrievals_{mode}.png")

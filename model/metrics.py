@@ -196,8 +196,10 @@ def evaluate_run_pairs(
     thresholds: Thresholds,
     max_n: int = MAX_N,
     progress: bool = True,
+    pairs: Sequence[tuple[str, str]] = (),
 ) -> Evaluation:
-    """Evaluate every ordered (query run, database run) pair of different runs and average.
+    """Evaluate every ordered (query run, database run) pair of different runs (or only `pairs`, when given, as
+    a dataset header's eval_pairs prescribe, e.g. ViViD++ day1 -> day2 and night -> day2) and average.
 
     query_descriptors / database_descriptors: per run, one row per sample of `runs[run]` (the two modalities
     of a cross-modal mode, or the same arrays for 2D-2D / 3D-3D). Queries are a run's samples with `is_query`
@@ -211,7 +213,8 @@ def evaluate_run_pairs(
                 raise VxpError(f"{side} descriptors given for unknown run {run!r}")
             if len(desc) != len(runs[run].positions):
                 raise VxpError(f"run {run!r}: {len(desc)} {side} descriptors for {len(runs[run].positions)} samples")
-    pairs = [(q, d) for q in query_descriptors for d in database_descriptors if q != d]
+    wanted = {tuple(p) for p in pairs}
+    pairs = [(q, d) for q in query_descriptors for d in database_descriptors if q != d and (not wanted or (q, d) in wanted)]
     if not pairs:
         raise VxpError("evaluation needs at least two runs (one query run and a different database run)")
     results = []

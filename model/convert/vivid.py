@@ -16,7 +16,7 @@ the trajectory (GPS has none) over +-2.5 m of travel. A sample every 5 m at a ca
 nearest in time (within 50 ms). Protocol (vxp-reference.md): train on day1; evaluate day1 -> day2 and
 night -> day2 per environment; positives within 25 m. Written as two place datasets: OUT/eval (the day1, day2
 and night runs; one test region around each environment, so every sample of a query run is a query; the
-evaluation pairs are listed in its description) and OUT/train (the day1 runs, no test regions, hard links to
+evaluation pairs are its header's eval_pairs) and OUT/train (the day1 runs, no test regions, hard links to
 OUT/eval's files). Evening runs are not part of the protocol and are not converted.
 """
 
@@ -413,9 +413,12 @@ def _header(calib: Calibration, runs: list[str], regions: tuple[Region, ...], wh
         test_regions=regions,
         runs=tuple(runs),
         cloud_frame="Ouster frame as published: x forward, y left, z up, metres (single scan)",
-        description=(
-            "ViViD++ driving, RGB 640x360 undistorted + Ouster scan every 5 m (UTM). Evaluation pairs (query -> "
-            "database) per environment: " + ", ".join(f"{q}->{d}" for q, d in EVAL_PAIRS)
+        description="ViViD++ driving, RGB 640x360 undistorted + Ouster scan every 5 m (UTM).",
+        eval_pairs=tuple(
+            (f"{env}_{q}", f"{env}_{d}")
+            for env in sorted({r.split("_", 1)[0] for r in runs})
+            for q, d in EVAL_PAIRS
+            if f"{env}_{q}" in runs and f"{env}_{d}" in runs
         ),
     )
 

@@ -117,6 +117,8 @@ class Header:
     runs: tuple[str, ...]
     cloud_frame: str = "lidar: x forward, y left, z up, metres"
     description: str = ""
+    # (query run, database run) pairs that evaluation averages over; empty: every ordered pair of different runs
+    eval_pairs: tuple[tuple[str, str], ...] = ()
 
 
 @dataclass(frozen=True)
@@ -343,6 +345,13 @@ def _parse_header(path: Path) -> Header:
         dup = next(r for r in runs if runs.count(r) > 1)
         raise doc.fail(["runs"], f"duplicate run {dup!r}")
 
+    pairs = doc.get(["eval_pairs"], required=False) or []
+    if not isinstance(pairs, list):
+        raise doc.fail(["eval_pairs"], "expected a list of [query_run, database_run] pairs")
+    for i, pair in enumerate(pairs):
+        if not (isinstance(pair, list) and len(pair) == 2 and all(p in runs for p in pair) and pair[0] != pair[1]):
+            raise doc.fail(["eval_pairs", i], f"expected [query_run, database_run] of two different listed runs, got {pair!r}")
+
     return Header(
         name=doc.text(["name"]),
         calibration=calibration,
@@ -352,6 +361,7 @@ def _parse_header(path: Path) -> Header:
         runs=tuple(runs),
         cloud_frame=doc.text(["cloud_frame"], required=False) or Header.cloud_frame,
         description=str(doc.get(["description"], required=False) or ""),
+        eval_pairs=tuple((str(q), str(d)) for q, d in pairs),
     )
 
 
@@ -464,6 +474,7 @@ def _header_dict(header: Header) -> dict[str, Any]:
         "eval": thresholds(header.eval),
         "test_regions": [asdict(r) for r in header.test_regions],
         "runs": list(header.runs),
+        **({"eval_pairs": [list(p) for p in header.eval_pairs]} if header.eval_pairs else {}),
     }
 
 

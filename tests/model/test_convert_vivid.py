@@ -64,7 +64,8 @@ def test_vivid_counts_runs_and_split(converted):
     _, test = train_test_split(evaluation)
     assert len(test) == len(evaluation)  # every evaluation sample is a query candidate
     assert {s.condition for s in evaluation.samples} == {"day1", "day2", "night"}
-    assert "day1->day2, night->day2" in evaluation.header.description
+    assert evaluation.header.eval_pairs == (("campus_day1", "campus_day2"), ("campus_night", "campus_day2"))
+    assert train.header.eval_pairs == ()
     for directory in (train.root, evaluation.root):
         assert (Path(directory) / "contact_sheet.png").is_file()
 

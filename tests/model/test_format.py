@@ -174,6 +174,14 @@ def test_inverted_test_region(dataset_dir: Path) -> None:
     assert_error(dataset_dir, r"test_regions\.0: each _min must be below its _max")
 
 
+def test_eval_pairs_round_trip_and_must_name_two_listed_runs(dataset_dir: Path) -> None:
+    header = dataset_dir / "dataset.yaml"
+    header.write_text(header.read_text() + "eval_pairs:\n- [r1, r0]\n")
+    assert read_dataset(dataset_dir).header.eval_pairs == (("r1", "r0"),)
+    rewrite(header, "- [r1, r0]", "- [r1, r9]")
+    assert_error(dataset_dir, r"eval_pairs\.0: expected \[query_run, database_run\] of two different listed runs")
+
+
 def test_duplicate_run(dataset_dir: Path) -> None:
     rewrite(dataset_dir / "dataset.yaml", "runs: [r0, r1]", "runs: [r0, r0]")
     assert_error(dataset_dir, r"runs: duplicate run 'r0'")

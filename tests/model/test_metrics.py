@@ -202,3 +202,10 @@ def test_writers(tmp_path):
     assert "| 2D-2D | night | day | 0.0 | 0.0 | 2 |" in text
     with pytest.raises(VxpError, match="no evaluation results"):
         markdown_tables({})
+
+
+def test_run_pairs_restricted_to_the_header_eval_pairs():
+    runs, desc = _runs()
+    ev = evaluate_run_pairs(desc, desc, runs, EVAL, progress=False, pairs=(("a", "b"), ("c", "b")))
+    assert [(p.query_run, p.database_run) for p in ev.pairs] == [("a", "b"), ("c", "b")]
+    assert ev.mean.recall_at[0] == pytest.approx(50.0)  # a->b hits everything, the reversed night run c misses

@@ -1,0 +1,212 @@
+"""`vxp bench service`: retrieval-service speed, written to benchmarks/service.md.
+
+Two parts. (1) FAISS search time per query (one query at a time, as the service searches) for maps of synthetic
+descriptors, exact vs HNSW vs IVF with the service's own index parameters, and their recall@1 against exact.
+(2) With --artifacts: end-to-end HTTP query latency (p50/p95) for image and cloud queries and the throughput of
+concurrent clients, against a server started on loopback over a temporary store.
+
+Synthetic descriptors are clustered (places seen again look alike): 1 centre per 20 places plus noise, and each
+query is a stored descriptor perturbed by noise, like a revisit.
+"""
+
+from __future__ import annotations
+
+import argparse
+import io
+import json
+import os
+import socket
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+
+import faiss
+import numpy as np
+from tqdm import tqdm
+
+from service.index import INDEX_KINDS, build_index
+
+PLACES_PER_CLUSTER = 20
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--sizes", default="10000,100000,1000000", help="map sizes (comma separated)")
+    parser.add_argument("--dim", type=int, default=256, help="descriptor dimension (the paper's 256)")
+    parser.add_argument("--queries", type=int, default=500, help="queries per map size")
+    parser.add_argument("--threads", type=int, default=1, help="FAISS threads (OpenMP)")
+    parser.add_argument("--artifacts", type=Path, help="artifact folder; with it, HTTP latency is measured too")
+    parser.add_argument("--http-queries", type=int, default=100, help="HTTP queries per modality")
+    parser.add_argument("--clients", type=int, default=8, help="concurrent HTTP clients for the throughput run")
+    parser.add_argument("--out", type=Path, default=Path("benchmarks/service.md"))
+
+
+def synthetic(n: int, dim: int, queries: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    rng = np.random.default_rng(seed)
+    centres = rng.normal(size=(max(1, n // PLACES_PER_CLUSTER), dim)).astype(np.float32)
+    base = centres[rng.integers(0, len(centres), n)] + 0.3 * rng.normal(size=(n, dim)).astype(np.float32)
+    picks = rng.integers(0, n, queries)
+    query = base[picks] + 0.1 * rng.normal(size=(queries, dim)).astype(np.float32)
+    return base, query
+
+
+def faiss_rows(sizes: list[int], dim: int, queries: int) -> list[dict[str, object]]:
+    rows = []
+    for n in sizes:
+        base, query = synthetic(n, dim, queries)
+        ids = np.arange(1, n + 1, dtype=np.int64)
+        truth = None
+        for kind in INDEX_KINDS:
+            start = time.perf_counter()
+            index = build_index(kind, dim, ids, base)
+            build = time.perf_counter() - start
+            found = np.empty(queries, dtype=np.int64)
+            times = np.empty(queries)
+            for i in tqdm(range(queries), desc=f"{kind} n={n}", leave=False):
+                start = time.perf_counter()
+                found[i] = index.search(query[i : i + 1], 1)[1][0, 0]
+                times[i] = time.perf_counter() - start
+            if kind == "exact":
+                truth = found.copy()
+            recall = float((found == truth).mean())
+            rows.append({"places": n, "kind": kind, "build_s": build, "p50_ms": 1e3 * np.percentile(times, 50),
+                         "p95_ms": 1e3 * np.percentile(times, 95), "recall": recall,
+                         "index": type(faiss.downcast_index(index.index)).__name__})
+            tqdm.write(f"{kind} n={n}: build {build:.1f} s, p50 {rows[-1]['p50_ms']:.3f} ms, recall@1 {recall:.3f}")
+            del index
+    return rows
+
+
+def _free_port() -> int:
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return sock.getsockname()[1]
+
+
+def http_rows(artifacts: Path, http_queries: int, clients: int) -> list[dict[str, object]]:
+    """Latency and throughput over loopback against a fresh server process with a 200-place cloud map."""
+    import httpx
+    from PIL import Image
+
+    from service.encoders import Manifest
+
+    manifest = Manifest.read(artifacts)
+    low, high = np.array(manifest.point_cloud_range[:3]), np.array(manifest.point_cloud_range[3:])
+
+    def image(i: int) -> bytes:
+        pixels = np.random.default_rng(i).integers(0, 256, (manifest.image_height, manifest.image_width, 3), np.uint8)
+        buffer = io.BytesIO()
+        Image.fromarray(pixels).save(buffer, format="JPEG")
+        return buffer.getvalue()
+
+    def cloud(i: int) -> bytes:
+        points = np.random.default_rng(i).uniform(low, high, size=(20_000, 3)).astype(np.float32)
+        return np.hstack([points, np.zeros((len(points), 1), np.float32)]).tobytes()  # KITTI .bin
+
+    token = "bench-admin-token"
+    headers = {"Authorization": f"Bearer {token}"}
+    with tempfile.TemporaryDirectory(prefix="vxp-bench-") as store:
+        # A separate process, so the clients' threads do not share the server's interpreter lock.
+        port = _free_port()
+        url = f"http://127.0.0.1:{port}"
+        env = {**os.environ, "VXP_ADMIN_TOKEN": token}
+        server = subprocess.Popen([sys.executable, "-m", "service", "--artifacts", str(artifacts), "--store", store,
+                                   "--port", str(port), "--log-level", "warning"], env=env)
+        try:
+            with httpx.Client(base_url=url, timeout=60) as client:
+                _wait_ready(client, server)
+                client.post("/v1/maps", json={"name": "bench", "modality": "cloud"}, headers=headers).raise_for_status()
+                rng = np.random.default_rng(0)
+                for i in tqdm(range(200), desc="filling the map", leave=False):
+                    client.post("/v1/maps/bench/places", files={"file": ("c.bin", cloud(i))},
+                                data={"northing": float(rng.uniform(0, 1000)), "easting": 0.0},
+                                headers=headers).raise_for_status()
+                rows = []
+                for modality, make in (("image (JPEG)", image), ("cloud (KITTI .bin, 20k points)", cloud)):
+                    files = [make(10_000 + i) for i in range(http_queries)]
+                    times = [_timed_query(client, data) for data in tqdm(files, desc=modality, leave=False)]
+                    rows.append({"query": modality, "p50_ms": 1e3 * np.percentile(times, 50),
+                                 "p95_ms": 1e3 * np.percentile(times, 95),
+                                 "qps": len(files) / _throughput(url, files, clients)})
+        finally:
+            server.terminate()
+            server.wait(timeout=60)
+    return rows
+
+
+def _wait_ready(client, server: subprocess.Popen) -> None:
+    import httpx
+
+    while True:
+        if server.poll() is not None:
+            raise RuntimeError("the benchmark server exited during start-up")
+        try:
+            if client.get("/v1/ready").status_code == 200:
+                return
+        except httpx.TransportError:
+            pass
+        time.sleep(0.1)
+
+
+def _timed_query(client, data: bytes) -> float:
+    start = time.perf_counter()
+    client.post("/v1/maps/bench/query", files={"file": ("q", data)}, data={"k": 5}).raise_for_status()
+    return time.perf_counter() - start
+
+
+def _throughput(url: str, files: list[bytes], clients: int) -> float:
+    """Seconds for `clients` threads, each with its own keep-alive connection, to send all the queries."""
+    import httpx
+
+    local = threading.local()
+
+    def one(data: bytes) -> float:
+        if not hasattr(local, "client"):
+            local.client = httpx.Client(base_url=url, timeout=60)
+        return _timed_query(local.client, data)
+
+    start = time.perf_counter()
+    with ThreadPoolExecutor(clients) as pool:
+        list(pool.map(one, files))
+    return time.perf_counter() - start
+
+
+def report(faiss_table: list[dict[str, object]], http_table: list[dict[str, object]], args: argparse.Namespace) -> str:
+    command = (f"vxp bench service --sizes {args.sizes} --dim {args.dim} --queries {args.queries}"
+               f" --threads {args.threads}{' --artifacts ' + str(args.artifacts) if args.artifacts else ''}")
+    lines = ["# Retrieval service benchmark", "",
+             f"Written by `{command}` on {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}, CPU only.", "",
+             "## FAISS search per query (one query at a time, synthetic clustered descriptors)", "",
+             "Target: a 1M-place map answers in <= 5 ms per query (search alone) with recall@1 >= 0.99 vs exact.", "",
+             "| places | kind | FAISS index | build s | p50 ms | p95 ms | recall@1 vs exact |",
+             "|---:|---|---|---:|---:|---:|---:|"]
+    for row in faiss_table:
+        lines.append(f"| {row['places']:,} | {row['kind']} | {row['index']} | {row['build_s']:.1f} |"
+                     f" {row['p50_ms']:.3f} | {row['p95_ms']:.3f} | {row['recall']:.3f} |")
+    lines += ["", "## End-to-end HTTP query over loopback (encode + search + JSON), 200-place cloud map", ""]
+    if args.artifacts:
+        source = json.loads((args.artifacts / "manifest.json").read_text()).get("source", {})
+        lines += [(f"Artifacts: run `{source.get('run', '?')}` ({args.artifacts}); one server process, VXP_THREADS"
+                   " default; latency is sequential, throughput from concurrent clients each on its own connection."),
+                  ""]
+    if http_table:
+        lines += [f"| query | p50 ms | p95 ms | throughput with {args.clients} clients, queries/s |", "|---|---:|---:|---:|"]
+        for row in http_table:
+            lines.append(f"| {row['query']} | {row['p50_ms']:.1f} | {row['p95_ms']:.1f} | {row['qps']:.1f} |")
+    else:
+        lines.append("Not measured: run with `--artifacts DIR` (an artifact folder written by `vxp export`).")
+    return "\n".join(lines) + "\n"
+
+
+def run(args: argparse.Namespace) -> int:
+    faiss.omp_set_num_threads(args.threads)
+    sizes = [int(s) for s in args.sizes.split(",") if s.strip()]
+    faiss_table = faiss_rows(sizes, args.dim, args.queries)
+    http_table = http_rows(args.artifacts, args.http_queries, args.clients) if args.artifacts else []
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(report(faiss_table, http_table, args))
+    print(args.out.read_text())
+    return 0

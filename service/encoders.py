@@ -1,0 +1,144 @@
+"""The two encoders of an artifact folder (docs/artifacts.md): ONNX image encoder and TorchScript cloud encoder.
+
+The service knows the model only through this folder: the manifest says the descriptor size, the image size the
+ONNX graph expects and the point-cloud range the TorchScript module crops to.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from PIL import Image
+
+from service.errors import BadInput, ConfigError
+from service.formats import Decoded
+
+ARTIFACT_FORMAT = "vxp-artifacts/1"
+
+
+@dataclass(frozen=True)
+class Manifest:
+    descriptor_dim: int
+    metric: str
+    image_file: str
+    image_input: str
+    image_output: str
+    image_width: int
+    image_height: int
+    cloud_file: str
+    point_cloud_range: tuple[float, float, float, float, float, float]
+    model_hash: str
+
+    @classmethod
+    def read(cls, folder: Path) -> Manifest:
+        path = folder / "manifest.json"
+        try:
+            raw = json.loads(path.read_text())
+            if raw.get("format") != ARTIFACT_FORMAT:
+                raise ConfigError(f"{path}: format is {raw.get('format')!r}, expected {ARTIFACT_FORMAT!r}")
+            if raw["metric"] != "l2":
+                raise ConfigError(f"{path}: metric {raw['metric']!r} is not supported (only 'l2')")
+            image, cloud = raw["image_encoder"], raw["cloud_encoder"]
+            return cls(
+                descriptor_dim=int(raw["descriptor_dim"]),
+                metric=raw["metric"],
+                image_file=image["file"],
+                image_input=image["input"],
+                image_output=image["output"],
+                image_width=int(image["width"]),
+                image_height=int(image["height"]),
+                cloud_file=cloud["file"],
+                point_cloud_range=tuple(float(v) for v in cloud["point_cloud_range"]),  # type: ignore[arg-type]
+                model_hash=str(raw["model_hash"]).removeprefix("sha256:"),
+            )
+        except FileNotFoundError:
+            raise ConfigError(f"{path} does not exist: --artifacts must be a folder written by `vxp export`") from None
+        except (json.JSONDecodeError, KeyError, TypeError, ValueError) as err:
+            raise ConfigError(f"{path} is not a valid artifact manifest: {err!r}") from None
+
+
+def model_hash(folder: Path, manifest: Manifest) -> str:
+    """sha256 of the image encoder's bytes followed by the cloud encoder's, as the manifest records it."""
+    digest = hashlib.sha256()
+    for name in (manifest.image_file, manifest.cloud_file):
+        digest.update((folder / name).read_bytes())
+    return digest.hexdigest()
+
+
+def check_artifacts(folder: Path) -> Manifest:
+    """The folder's manifest, once its encoder files exist and match the recorded model hash."""
+    manifest = Manifest.read(folder)
+    for name in (manifest.image_file, manifest.cloud_file):
+        if not (folder / name).is_file():
+            raise ConfigError(f"{folder / name} does not exist (named in manifest.json)")
+    actual = model_hash(folder, manifest)
+    if actual != manifest.model_hash:
+        raise ConfigError(
+            f"{folder}: the encoders' sha256 is {actual}, manifest.json says {manifest.model_hash};"
+            " the folder was modified after export"
+        )
+    return manifest
+
+
+class Encoders:
+    """Loaded encoders; `encode` is safe to call from many threads (onnxruntime and TorchScript inference are)."""
+
+    def __init__(self, folder: Path, threads: int) -> None:
+        import onnxruntime
+        import torch
+
+        self.manifest = check_artifacts(folder)
+        options = onnxruntime.SessionOptions()
+        options.intra_op_num_threads = threads
+        options.inter_op_num_threads = 1
+        self._image = onnxruntime.InferenceSession(
+            str(folder / self.manifest.image_file), options, providers=["CPUExecutionProvider"]
+        )
+        torch.set_num_threads(threads)
+        self._torch = torch
+        self._cloud = torch.jit.load(str(folder / self.manifest.cloud_file), map_location="cpu").eval()
+
+    @property
+    def model_hash(self) -> str:
+        return self.manifest.model_hash
+
+    def encode(self, decoded: Decoded) -> tuple[np.ndarray, float]:
+        """The descriptor float32 [D] of an image or cloud, and the seconds it took."""
+        start = time.perf_counter()
+        if decoded.modality == "image":
+            descriptor = self._encode_image(decoded.array)
+        else:
+            descriptor = self._encode_cloud(decoded.array)
+        descriptor = np.asarray(descriptor, dtype=np.float32).reshape(-1)
+        if descriptor.shape[0] != self.manifest.descriptor_dim:
+            raise ConfigError(
+                f"the {decoded.modality} encoder returned {descriptor.shape[0]} values,"
+                f" manifest.json says descriptor_dim {self.manifest.descriptor_dim}"
+            )
+        if not np.isfinite(descriptor).all():
+            raise BadInput(f"the {decoded.modality} encoder produced a non-finite descriptor for this input")
+        return descriptor, time.perf_counter() - start
+
+    def _encode_image(self, rgb: np.ndarray) -> np.ndarray:
+        size = (self.manifest.image_width, self.manifest.image_height)
+        if (rgb.shape[1], rgb.shape[0]) != size:
+            rgb = np.asarray(Image.fromarray(rgb).resize(size, Image.Resampling.BILINEAR))
+        batch = np.ascontiguousarray(rgb[None], dtype=np.uint8)
+        return self._image.run([self.manifest.image_output], {self.manifest.image_input: batch})[0][0]
+
+    def _encode_cloud(self, points: np.ndarray) -> np.ndarray:
+        low, high = np.array(self.manifest.point_cloud_range[:3]), np.array(self.manifest.point_cloud_range[3:])
+        inside = ((points[:, :3] >= low) & (points[:, :3] < high)).all(axis=1)
+        if not inside.any():
+            raise BadInput(
+                f"no point of the cloud lies inside the encoder's range {list(self.manifest.point_cloud_range)}"
+                " (x_min, y_min, z_min, x_max, y_max, z_max in the LiDAR frame, metres)"
+            )
+        with self._torch.inference_mode():
+            # np.require copies only a read-only array (one parsed straight from the upload's bytes).
+            return self._cloud(self._torch.from_numpy(np.require(points, requirements="W"))).numpy()

@@ -1,0 +1,253 @@
+"""FAISS indexes of the maps, derived from the SQLite record (service/store.py).
+
+One index per map, over the places' descriptors with the place ids as FAISS ids (IndexIDMap2): exact L2 by
+default, HNSW or IVF for large maps. The file `indexes/map_<id>.faiss` is only a cache: it is written atomically
+a moment after changes, and at start an index whose ids differ from the record's is rebuilt from the record.
+A rebuild builds a new index beside the old one and swaps it in whole, so searches never see one half-built.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import threading
+import time
+from collections.abc import Iterator
+from contextlib import contextmanager
+from pathlib import Path
+
+import faiss
+import numpy as np
+
+from service.errors import NotReady
+from service.fsio import write_atomic
+from service.store import MapRecord, Store
+
+INDEX_KINDS = ("exact", "hnsw", "ivf")
+HNSW_M = 32  # neighbours per node
+HNSW_EF_CONSTRUCTION = 80
+HNSW_EF_SEARCH = 128  # search breadth: recall@1 vs exact 0.997 at 100k places, 0.980 at 1M (benchmarks/service.md)
+IVF_MIN_PLACES = 10_000  # below this an IVF map is searched exactly (exact is already sub-millisecond there)
+IVF_NPROBE_FRACTION = 1 / 16  # lists probed out of nlist
+SAVE_DUTY_FACTOR = 20  # periodic saves take at most ~1/20 of the time
+
+log = logging.getLogger("vxp.service")
+
+
+class ReadWriteLock:
+    """Many searches at once, or one writer (FAISS allows concurrent searches but not a search during an add)."""
+
+    def __init__(self) -> None:
+        self._cond = threading.Condition()
+        self._readers = 0
+        self._writing = False
+
+    @contextmanager
+    def read(self) -> Iterator[None]:
+        with self._cond:
+            while self._writing:
+                self._cond.wait()
+            self._readers += 1
+        try:
+            yield
+        finally:
+            with self._cond:
+                self._readers -= 1
+                self._cond.notify_all()
+
+    @contextmanager
+    def write(self) -> Iterator[None]:
+        with self._cond:
+            while self._writing or self._readers:
+                self._cond.wait()
+            self._writing = True
+        try:
+            yield
+        finally:
+            with self._cond:
+                self._writing = False
+                self._cond.notify_all()
+
+
+def build_index(kind: str, dim: int, ids: np.ndarray, vectors: np.ndarray) -> faiss.IndexIDMap2:
+    """A new index of `kind` holding `vectors` under `ids`."""
+    if kind == "hnsw":
+        inner = faiss.IndexHNSWFlat(dim, HNSW_M)
+        inner.hnsw.efConstruction = HNSW_EF_CONSTRUCTION
+        inner.hnsw.efSearch = HNSW_EF_SEARCH
+    elif kind == "ivf" and len(ids) >= IVF_MIN_PLACES:
+        # The usual 4 sqrt(n) lists, but at least 39 training points per list (FAISS's k-means minimum).
+        nlist = int(min(4 * math.sqrt(len(ids)), len(ids) / 39))
+        inner = faiss.IndexIVFFlat(faiss.IndexFlatL2(dim), dim, nlist)
+        inner.train(vectors)
+        inner.nprobe = max(1, int(nlist * IVF_NPROBE_FRACTION))
+    else:
+        inner = faiss.IndexFlatL2(dim)
+    index = faiss.IndexIDMap2(inner)
+    if len(ids):
+        index.add_with_ids(vectors, ids)
+    return index
+
+
+def index_ids(index: faiss.IndexIDMap2) -> np.ndarray:
+    return faiss.vector_to_array(index.id_map).astype(np.int64)
+
+
+def _is_ivf(index: faiss.IndexIDMap2) -> bool:
+    return isinstance(faiss.downcast_index(index.index), faiss.IndexIVFFlat)
+
+
+class MapIndex:
+    """The searchable index of one map. Writers (add, remove, rebuild) are serialised; searches run concurrently."""
+
+    def __init__(self, record: MapRecord, store: Store, folder: Path) -> None:
+        self.map_id = record.id
+        self.kind = record.index_kind
+        self.dim = record.descriptor_dim
+        self.path = folder / f"map_{record.id}.faiss"
+        self._store = store
+        self._index: faiss.IndexIDMap2 | None = None  # None until loaded
+        self._ids: set[int] = set()
+        self._lock = ReadWriteLock()  # guards self._index against searches during an add
+        self._writer = threading.Lock()  # one writer at a time; a rebuild holds it while building off-lock
+        self._version = 0  # bumped by every change; compared with the saved version
+        self._saved_version = 0
+        self._trained_size = 0  # places an IVF index was trained on; retrained when the map doubles
+        self._retraining = False
+        self._next_save = 0.0  # monotonic time before which a periodic save is skipped
+
+    @property
+    def loaded(self) -> bool:
+        return self._index is not None
+
+    @property
+    def size(self) -> int:
+        return len(self._ids)
+
+    def load(self) -> str:
+        """Load the saved index if its ids equal the record's, else rebuild it; returns 'loaded' or 'rebuilt'."""
+        with self._writer:
+            expected = self._store.place_ids(self.map_id)
+            saved = self._read_saved()
+            if saved is not None and np.array_equal(np.sort(index_ids(saved)), expected):
+                self._swap(saved)
+                self._saved_version = self._version
+                return "loaded"
+            log.info("index of map %d disagrees with the record (or is missing); rebuilding", self.map_id)
+            self._rebuild_locked()
+            return "rebuilt"
+
+    def _read_saved(self) -> faiss.IndexIDMap2 | None:
+        if not self.path.is_file():
+            return None
+        try:
+            # deserialize_index already returns the concrete class; a second downcast wrapper would free it twice.
+            index = faiss.deserialize_index(np.fromfile(self.path, dtype=np.uint8))
+        except RuntimeError as err:
+            log.warning("index file %s is unreadable (%s); rebuilding", self.path, err)
+            return None
+        if not isinstance(index, faiss.IndexIDMap2) or index.d != self.dim:
+            return None
+        inner = faiss.downcast_index(index.index)
+        wanted = {"exact": (faiss.IndexFlatL2,), "hnsw": (faiss.IndexHNSWFlat,),
+                  "ivf": (faiss.IndexFlatL2, faiss.IndexIVFFlat)}[self.kind]
+        return index if isinstance(inner, wanted) else None
+
+    def rebuild(self) -> None:
+        with self._writer:
+            self._rebuild_locked()
+
+    def _rebuild_locked(self) -> None:
+        ids, vectors = self._store.descriptors(self.map_id, self.dim)
+        self._swap(build_index(self.kind, self.dim, ids, vectors))
+
+    def _swap(self, index: faiss.IndexIDMap2) -> None:
+        ids = set(index_ids(index).tolist())
+        with self._lock.write():
+            self._index, self._ids = index, ids
+            self._version += 1
+        self._trained_size = index.ntotal if _is_ivf(index) else 0
+
+    def add(self, place_id: int, vector: np.ndarray) -> None:
+        """Add a committed place. Before the index is loaded this is a no-op: loading reads the record after it."""
+        with self._writer:
+            if self._index is None or place_id in self._ids:
+                return  # a rebuild that read the record after the commit already holds it
+            with self._lock.write():
+                self._index.add_with_ids(vector.reshape(1, -1).astype(np.float32), np.array([place_id], np.int64))
+                self._ids.add(place_id)
+                self._version += 1
+        if self._needs_retraining():
+            self._retrain_in_background()
+
+    def remove(self, place_id: int) -> None:
+        """Drop a place deleted from the record (exact: in place; HNSW and IVF: a rebuild, swapped in whole)."""
+        with self._writer:
+            if self._index is None or place_id not in self._ids:
+                return
+            if self.kind == "exact":
+                with self._lock.write():
+                    self._index.remove_ids(np.array([place_id], dtype=np.int64))
+                    self._ids.discard(place_id)
+                    self._version += 1
+            else:
+                self._rebuild_locked()
+
+    def _needs_retraining(self) -> bool:
+        if self.kind != "ivf" or self._retraining:
+            return False
+        if self._trained_size == 0:
+            return self.size >= IVF_MIN_PLACES
+        return self.size >= 2 * self._trained_size
+
+    def _retrain_in_background(self) -> None:
+        """IVF lists are trained once; when the map has doubled, new lists are trained off the request path."""
+        self._retraining = True
+
+        def work() -> None:
+            try:
+                self.rebuild()
+            finally:
+                self._retraining = False
+
+        threading.Thread(target=work, name=f"vxp-retrain-{self.map_id}", daemon=True).start()
+
+    def search(self, vector: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+        """(distances, ids) of the k nearest places; L2 distances (not squared), ids -1 past the map's size."""
+        with self._lock.read():
+            if self._index is None:
+                raise NotReady(f"the index of map {self.map_id} is still loading; retry in a moment")
+            squared, ids = self._index.search(vector.reshape(1, -1).astype(np.float32), k)
+        return np.sqrt(np.maximum(squared[0], 0)), ids[0]
+
+    def save_if_changed(self, force: bool = False) -> bool:
+        """Write the index atomically if it changed since the last save; True if it wrote.
+
+        A save rewrites the whole index, so after one that took t seconds the next waits SAVE_DUTY_FACTOR * t
+        (unless forced, as at shutdown): a large map under constant uploads spends little time saving.
+        """
+        if not force and time.monotonic() < self._next_save:
+            return False
+        with self._lock.read():
+            if self._index is None or self._version == self._saved_version:
+                return False
+            version = self._version
+            start = time.monotonic()
+            data = faiss.serialize_index(self._index)
+        write_atomic(self.path, memoryview(data))
+        self._saved_version = version
+        self._next_save = time.monotonic() + SAVE_DUTY_FACTOR * (time.monotonic() - start)
+        return True
+
+    def discard(self) -> None:
+        """Forget the index and delete its file (the map was deleted)."""
+        with self._writer, self._lock.write():
+            self._index, self._ids = None, set()
+        self.path.unlink(missing_ok=True)
+
+
+def exact_search(query: np.ndarray, ids: np.ndarray, vectors: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+    """Exact L2 top-k over a candidate set (used for searches restricted by a position prior)."""
+    distances = np.linalg.norm(vectors - query[None, :], axis=1)
+    order = np.argsort(distances, kind="stable")[:k]
+    return distances[order], ids[order]

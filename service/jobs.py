@@ -1,0 +1,327 @@
+"""Bulk upload: a tar or zip archive of files plus a manifest CSV, added to a map as a background job.
+
+The archive is written durably under `store/uploads/` and its listing validated before the job is acknowledged
+(limits on members and unpacked size against archive bombs; member names that would escape the archive, links
+and devices rejected). One worker thread runs jobs in order. A job interrupted by a kill is run again at the
+next start; places already recorded are recognised by their content hash, so nothing is added twice.
+
+Manifest `places.csv` at the archive's root, one row per place:
+    file,northing,easting[,height][,yaw][,timestamp][,tags]
+`file` is the member's path inside the archive; `tags` a JSON object of strings.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import logging
+import posixpath
+import tarfile
+import threading
+import time
+import uuid
+import zipfile
+from collections import defaultdict
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import BinaryIO
+
+from service import metrics
+from service.errors import BadInput, NotFound, ServiceError, TooLarge, UnsupportedFormat
+from service.fsio import copy_atomic, fsync_folder
+from service.retrieval import Retrieval
+from service.store import JobRecord, MapRecord, Pose
+
+MANIFEST_NAME = "places.csv"
+REQUIRED_COLUMNS = ("file", "northing", "easting")
+OPTIONAL_COLUMNS = ("height", "yaw", "timestamp", "tags")
+MAX_MANIFEST_BYTES = 64 << 20
+MAX_REPORTED_ERRORS = 100
+PROGRESS_EVERY = 10  # rows between progress writes to the record
+
+log = logging.getLogger("vxp.service")
+
+
+@dataclass(frozen=True)
+class Row:
+    line: int
+    file: str
+    pose: Pose
+    tags: dict[str, str]
+
+
+@dataclass(frozen=True)
+class Member:
+    name: str
+    size: int
+
+
+def safe_name(name: str) -> str:
+    """The normalised member path; names that are absolute or climb out of the archive are refused."""
+    if "\\" in name or name.startswith("/") or (len(name) > 1 and name[1] == ":"):
+        raise BadInput(f"archive member {name!r} has an absolute or Windows path; paths must be relative")
+    normal = posixpath.normpath(name)
+    if normal == ".." or normal.startswith("../"):
+        raise BadInput(f"archive member {name!r} escapes the archive (path traversal)")
+    return normal
+
+
+def _archive_kind(path: Path) -> str:
+    with open(path, "rb") as handle:
+        head = handle.read(4)
+    if head in (b"PK\x03\x04", b"PK\x05\x06"):
+        return "zip"
+    if tarfile.is_tarfile(path):
+        return "tar"
+    raise UnsupportedFormat("the bulk upload is not a zip or tar archive (tar may be gzip, bzip2 or xz compressed)")
+
+
+def list_members(path: Path, max_members: int, max_unpacked: int) -> list[Member]:
+    """The archive's regular files, checked against the limits while reading (a bomb is stopped early)."""
+    members: list[Member] = []
+    total = 0
+
+    def admit(name: str, size: int) -> None:
+        nonlocal total
+        total += size
+        if len(members) >= max_members:
+            raise TooLarge(f"the archive has more than {max_members} members (VXP_MAX_ARCHIVE_MEMBERS)")
+        if total > max_unpacked:
+            raise TooLarge(f"the archive unpacks to more than {max_unpacked} bytes (VXP_MAX_UNPACKED_BYTES)")
+        members.append(Member(safe_name(name), size))
+
+    try:
+        if _archive_kind(path) == "zip":
+            with zipfile.ZipFile(path) as archive:
+                for info in archive.infolist():
+                    if not info.is_dir():
+                        admit(info.filename, info.file_size)
+        else:
+            with tarfile.open(path, "r:*") as archive:
+                for info in archive:
+                    if info.isdir():
+                        continue
+                    if not info.isfile():
+                        raise BadInput(f"archive member {info.name!r} is a link or device; only regular files are allowed")
+                    admit(info.name, info.size)
+    except (zipfile.BadZipFile, tarfile.TarError, EOFError, OSError) as err:
+        raise BadInput(f"the archive is corrupt: {err}") from None
+    names = [m.name for m in members]
+    if len(set(names)) != len(names):
+        duplicate = next(n for n in names if names.count(n) > 1)
+        raise BadInput(f"archive member {duplicate!r} appears twice")
+    return members
+
+
+def read_members(path: Path, wanted: set[str], max_bytes: int) -> Iterator[tuple[str, bytes]]:
+    """(name, bytes) of the wanted members in archive order (one sequential pass, cheap for compressed tar)."""
+    if _archive_kind(path) == "zip":
+        with zipfile.ZipFile(path) as archive:
+            for info in archive.infolist():
+                name = safe_name(info.filename)
+                if name in wanted:
+                    yield name, _bounded(archive.open(info), name, max_bytes)
+    else:
+        with tarfile.open(path, "r:*") as archive:
+            for info in archive:
+                name = safe_name(info.name)
+                if info.isfile() and name in wanted:
+                    handle = archive.extractfile(info)
+                    assert handle is not None  # a regular file always has data
+                    yield name, _bounded(handle, name, max_bytes)
+
+
+def _bounded(handle: BinaryIO, name: str, max_bytes: int) -> bytes:
+    """Read at most max_bytes: the size in an archive header may lie."""
+    with handle:
+        data = handle.read(max_bytes + 1)
+    if len(data) > max_bytes:
+        raise TooLarge(f"archive member {name!r} is larger than {max_bytes} bytes (VXP_MAX_BODY_BYTES)")
+    return data
+
+
+def parse_manifest(text: str, members: set[str]) -> list[Row]:
+    """Rows of places.csv; every problem names its line."""
+    reader = csv.DictReader(io.StringIO(text))
+    columns = reader.fieldnames or []
+    missing = [c for c in REQUIRED_COLUMNS if c not in columns]
+    if missing:
+        raise BadInput(f"{MANIFEST_NAME} lacks the columns {missing}; it needs {list(REQUIRED_COLUMNS)}")
+    unknown = [c for c in columns if c not in REQUIRED_COLUMNS + OPTIONAL_COLUMNS]
+    if unknown:
+        raise BadInput(f"{MANIFEST_NAME} has unknown columns {unknown}")
+    rows = []
+    for line, raw in enumerate(reader, start=2):
+        where = f"{MANIFEST_NAME} line {line}"
+        file = safe_name((raw.get("file") or "").strip())
+        if file not in members:
+            raise BadInput(f"{where}: file {file!r} is not in the archive")
+        rows.append(Row(line, file, _pose(raw, where), parse_tags(raw.get("tags"), where)))
+    if not rows:
+        raise BadInput(f"{MANIFEST_NAME} has no rows")
+    return rows
+
+
+def _pose(raw: dict[str, str | None], where: str) -> Pose:
+    values: dict[str, float | None] = {}
+    for name in ("northing", "easting", "height", "yaw", "timestamp"):
+        text = (raw.get(name) or "").strip()
+        if not text:
+            if name in REQUIRED_COLUMNS:
+                raise BadInput(f"{where}: {name} is empty")
+            values[name] = None
+            continue
+        try:
+            values[name] = float(text)
+        except ValueError:
+            raise BadInput(f"{where}: {name} {text!r} is not a number") from None
+    return Pose(**values)  # type: ignore[arg-type]
+
+
+def parse_tags(text: str | None, where: str) -> dict[str, str]:
+    """Tags are a JSON object of strings, e.g. {"run": "2019-01-10", "weather": "rain"}."""
+    if text is None or not text.strip():
+        return {}
+    try:
+        tags = json.loads(text)
+    except json.JSONDecodeError as err:
+        raise BadInput(f"{where}: tags are not JSON ({err.msg})") from None
+    except RecursionError:
+        raise BadInput(f"{where}: tags are nested too deeply") from None
+    if not isinstance(tags, dict) or not all(isinstance(k, str) and isinstance(v, str) for k, v in tags.items()):
+        raise BadInput(f'{where}: tags must be a JSON object of strings, e.g. {{"run": "a"}}')
+    return tags
+
+
+
+def inspect_archive(path: Path, max_members: int, max_unpacked: int) -> list[Row]:
+    """Validate the archive's listing and manifest; returns the rows to add."""
+    members = list_members(path, max_members, max_unpacked)
+    names = {m.name for m in members}
+    if MANIFEST_NAME not in names:
+        raise BadInput(f"the archive has no {MANIFEST_NAME} at its root")
+    manifest = dict(read_members(path, {MANIFEST_NAME}, MAX_MANIFEST_BYTES))[MANIFEST_NAME]
+    try:
+        text = manifest.decode("utf-8-sig")
+    except UnicodeDecodeError:
+        raise BadInput(f"{MANIFEST_NAME} is not UTF-8 text") from None
+    return parse_manifest(text, names - {MANIFEST_NAME})
+
+
+class JobRunner:
+    """Accepts bulk uploads and runs them one after another on a worker thread."""
+
+    def __init__(self, retrieval: Retrieval) -> None:
+        self.retrieval = retrieval
+        self.store = retrieval.store
+        self.settings = retrieval.settings
+        self.folder = self.settings.store / "uploads"
+        self.folder.mkdir(exist_ok=True)
+        self._queue: list[str] = []
+        self._wake = threading.Condition()
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._work, name="vxp-jobs", daemon=True)
+
+    def start(self) -> None:
+        """Queue the jobs a previous process left unfinished and start the worker."""
+        unfinished = self.store.unfinished_jobs()
+        known = {Path(job.archive).name for job in unfinished}
+        for orphan in self.folder.iterdir():  # an upload killed before its job was recorded
+            if orphan.name not in known:
+                orphan.unlink()
+        for job in unfinished:
+            log.info("resuming bulk job %s (%d/%d rows were done)", job.id, job.processed, job.total)
+            self._enqueue(job.id)
+        self._thread.start()
+
+    def stop(self) -> None:
+        self._stop.set()
+        with self._wake:
+            self._wake.notify_all()
+        if self._thread.is_alive():
+            self._thread.join(timeout=30)
+
+    def submit(self, record: MapRecord, upload: BinaryIO) -> JobRecord:
+        """Store the archive durably, validate it and record the job; the job runs in the background."""
+        job_id = uuid.uuid4().hex
+        path = self.folder / f"{job_id}.archive"
+        copy_atomic(upload, path)
+        try:
+            rows = inspect_archive(path, self.settings.max_archive_members, self.settings.max_unpacked_bytes)
+            job = self.store.create_job(job_id, record.id, str(path), len(rows))
+        except BaseException:
+            path.unlink(missing_ok=True)
+            raise
+        self._enqueue(job_id)
+        return job
+
+    def _enqueue(self, job_id: str) -> None:
+        with self._wake:
+            if job_id not in self._queue:
+                self._queue.append(job_id)
+            self._wake.notify_all()
+
+    def _work(self) -> None:
+        while not self._stop.is_set():
+            with self._wake:
+                while not self._queue and not self._stop.is_set():
+                    self._wake.wait()
+                if self._stop.is_set():
+                    return
+                job_id = self._queue.pop(0)
+            try:
+                self._run(self.store.get_job(job_id))
+            except NotFound:
+                log.info("bulk job %s stopped: its map was deleted", job_id)
+            except Exception:  # a bug must not kill the worker; the job is marked failed with the reason
+                log.exception("bulk job %s failed", job_id)
+                self._finish(job_id, "failed", "internal error while processing the archive")
+
+    def _run(self, job: JobRecord) -> None:
+        if job.status in ("done", "failed"):
+            return
+        record = self.store.get_map(self.store.map_name(job.map_id))
+        path = Path(job.archive)
+        rows = inspect_archive(path, self.settings.max_archive_members, self.settings.max_unpacked_bytes)
+        by_file: dict[str, list[Row]] = defaultdict(list)
+        for row in rows:
+            by_file[row.file].append(row)
+        # A resumed job starts its counts afresh: rows recorded before the kill now count as existing.
+        counts = {"processed": 0, "added": 0, "existing": 0, "failed": 0}
+        errors: list[dict[str, object]] = []
+        self.store.update_job(job.id, status="running", starts=job.starts + 1, errors=errors, **counts)
+        for name, data in read_members(path, set(by_file), self.settings.max_body_bytes):
+            for row in by_file[name]:
+                if self._stop.is_set():
+                    self.store.update_job(job.id, errors=errors, **counts)
+                    return  # still 'running' in the record: the next start resumes it
+                outcome = self._add(record, row, data, errors)
+                counts[outcome] += 1
+                counts["processed"] += 1
+                metrics.JOB_PLACES.inc(outcome=outcome)
+                if counts["processed"] % PROGRESS_EVERY == 0:
+                    self.store.update_job(job.id, errors=errors, **counts)
+        self.store.update_job(job.id, status="done", errors=errors, finished_at=time.time(), **counts)
+        path.unlink(missing_ok=True)
+        fsync_folder(self.folder)
+
+    def _add(self, record: MapRecord, row: Row, data: bytes, errors: list[dict[str, object]]) -> str:
+        try:
+            _, created = self.retrieval.add_place(record, data, row.pose, row.tags, name=row.file)
+        except NotFound:
+            raise
+        except ServiceError as err:
+            if len(errors) < MAX_REPORTED_ERRORS:
+                errors.append({"line": row.line, "file": row.file, "error": err.message})
+            return "failed"
+        return "added" if created else "existing"
+
+    def _finish(self, job_id: str, status: str, message: str) -> None:
+        try:
+            job = self.store.get_job(job_id)
+        except NotFound:
+            return
+        errors = job.errors + [{"line": 0, "file": "", "error": message}]
+        self.store.update_job(job_id, status=status, errors=errors, finished_at=time.time())

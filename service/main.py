@@ -1,0 +1,193 @@
+"""Builds the FastAPI app: routes, error handlers, body-size and metrics middleware, and the lifespan that loads
+the encoders, the record and the indexes.
+
+Run it with `vxp serve --artifacts DIR --store DIR` or `uvicorn --factory service.main:create_app` (settings from
+VXP_* environment variables, see service/settings.py).
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections.abc import AsyncIterator
+from contextlib import asynccontextmanager
+
+from fastapi import FastAPI, Request
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import JSONResponse
+from starlette.exceptions import HTTPException
+from starlette.types import ASGIApp, Message, Receive, Scope, Send
+
+from service import metrics
+from service.errors import ServiceError, TooLarge
+from service.jobs import JobRunner
+from service.retrieval import Retrieval
+from service.routes import jobs, maps, places, query, system
+from service.settings import Settings
+
+log = logging.getLogger("vxp.service")
+
+DESCRIPTION = """Camera-LiDAR place recognition (VXP): geo-tagged maps of images or LiDAR scans in FAISS indexes.
+Query a map with an image or a point cloud (the modality is detected from the file) and get the nearest places.
+Writes need `Authorization: Bearer <admin token>`; queries need the read token when one is configured."""
+
+
+@asynccontextmanager
+async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+    settings: Settings = app.state.settings
+    retrieval = Retrieval(settings)  # loads and checks the encoders: a bad artifact folder stops the start here
+    runner = JobRunner(retrieval)
+    app.state.retrieval, app.state.jobs = retrieval, runner
+    stop = threading.Event()
+
+    def load() -> None:
+        try:
+            retrieval.load_indexes()
+            runner.start()
+            if settings.seed_archive is not None:
+                seed(retrieval, runner, settings)
+        except Exception:  # the process stays up (health answers) but never reports ready; the log says why
+            log.exception("loading the indexes failed; the service will not become ready")
+            return
+        retrieval.ready.set()  # /v1/ready answered 503 until now
+
+    def save_periodically() -> None:
+        while not stop.wait(settings.index_save_seconds):
+            retrieval.save_indexes()
+
+    threads = [threading.Thread(target=load, name="vxp-load", daemon=True),
+               threading.Thread(target=save_periodically, name="vxp-save", daemon=True)]
+    for thread in threads:
+        thread.start()
+    try:
+        yield
+    finally:
+        stop.set()
+        runner.stop()
+        for thread in threads:
+            thread.join(timeout=60)
+        retrieval.close()
+
+
+def seed(retrieval: Retrieval, runner: JobRunner, settings: Settings) -> None:
+    """Fill the seed map from the seed archive on the first start (or a later one that finds it empty and idle)."""
+    assert settings.seed_archive is not None
+    record = next((m for m in retrieval.store.list_maps() if m.name == settings.seed_map), None)
+    if record is not None and (record.size or any(j.map_id == record.id for j in retrieval.store.unfinished_jobs())):
+        return
+    try:
+        if record is None:
+            record = retrieval.create_map(settings.seed_map, settings.seed_modality, "exact")
+        with open(settings.seed_archive, "rb") as archive:
+            job = runner.submit(record, archive)
+    except ServiceError as err:
+        log.error("the seed archive %s was refused: %s", settings.seed_archive, err.message)
+        return
+    log.warning("filling map %r from %s: job %s, %d places", record.name, settings.seed_archive, job.id, job.total)
+
+
+class BodyLimit:
+    """Refuse bodies over the limit with 413, by Content-Length up front or by counting a streamed body."""
+
+    def __init__(self, app: ASGIApp, settings: Settings) -> None:
+        self.app, self.settings = app, settings
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+        bulk = scope["path"].endswith("/places/bulk")
+        limit = self.settings.max_archive_bytes if bulk else self.settings.max_body_bytes
+        env = "VXP_MAX_ARCHIVE_BYTES" if bulk else "VXP_MAX_BODY_BYTES"
+        message = f"the request body is larger than {limit} bytes ({env})"
+        headers = dict(scope["headers"])
+        length = headers.get(b"content-length")
+        if length is not None and length.isdigit() and int(length) > limit:
+            await JSONResponse({"error": message}, status_code=413)(scope, receive, send)
+            return
+        received = 0
+
+        async def counted() -> Message:
+            nonlocal received
+            event = await receive()
+            received += len(event.get("body", b""))
+            if received > limit:
+                raise TooLarge(message)
+            return event
+
+        await self.app(scope, counted, send)
+
+
+class Metrics:
+    """Count requests and time them, labelled by the route's path template (not the raw path)."""
+
+    def __init__(self, app: ASGIApp) -> None:
+        self.app = app
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+        start = time.perf_counter()
+        status = 500
+
+        async def recorded(event: Message) -> None:
+            nonlocal status
+            if event["type"] == "http.response.start":
+                status = event["status"]
+            await send(event)
+
+        try:
+            await self.app(scope, receive, recorded)
+        finally:
+            route = scope.get("route")
+            path = getattr(route, "path", "unmatched")
+            metrics.REQUESTS.inc(method=scope["method"], route=path, status=str(status))
+            metrics.LATENCY.observe(time.perf_counter() - start, method=scope["method"], route=path)
+
+
+def _validation_message(err: RequestValidationError) -> str:
+    parts = []
+    for problem in err.errors()[:5]:
+        where = ".".join(str(p) for p in problem.get("loc", ()) if p not in ("body",)) or "request"
+        parts.append(f"{where}: {problem.get('msg', 'invalid')}")
+    return "invalid request: " + "; ".join(parts)
+
+
+def install_error_handlers(app: FastAPI) -> None:
+    """Every error is JSON `{"error": "..."}`; bad input never becomes a 500."""
+
+    @app.exception_handler(ServiceError)
+    async def service_error(_: Request, err: ServiceError) -> JSONResponse:
+        return JSONResponse({"error": err.message}, status_code=err.status)
+
+    @app.exception_handler(RequestValidationError)
+    async def validation_error(_: Request, err: RequestValidationError) -> JSONResponse:
+        detail = [{"loc": [str(p) for p in e.get("loc", ())], "msg": str(e.get("msg", "")),
+                   "type": str(e.get("type", ""))} for e in err.errors()]
+        return JSONResponse({"error": _validation_message(err), "detail": detail}, status_code=422)
+
+    @app.exception_handler(HTTPException)
+    async def http_error(_: Request, err: HTTPException) -> JSONResponse:
+        if isinstance(err.__cause__, ServiceError):  # FastAPI wraps errors raised while reading the body
+            return JSONResponse({"error": err.__cause__.message}, status_code=err.__cause__.status)
+        return JSONResponse({"error": str(err.detail)}, status_code=err.status_code, headers=err.headers)
+
+    @app.exception_handler(Exception)
+    async def internal_error(request: Request, err: Exception) -> JSONResponse:
+        log.exception("internal error on %s %s", request.method, request.url.path)
+        return JSONResponse({"error": "internal error; see the server log"}, status_code=500)
+
+
+def create_app(settings: Settings | None = None) -> FastAPI:
+    """The app; settings default to the VXP_* environment variables."""
+    settings = settings or Settings.from_env()
+    app = FastAPI(title="VXP place recognition service", version="1", description=DESCRIPTION, lifespan=lifespan)
+    app.state.settings = settings
+    for module in (system, maps, places, query, jobs):
+        app.include_router(module.router)
+    install_error_handlers(app)
+    app.add_middleware(BodyLimit, settings=settings)
+    app.add_middleware(Metrics)
+    return app

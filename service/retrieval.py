@@ -1,0 +1,225 @@
+"""The retrieval service's operations, independent of HTTP: maps, places, encoding and top-k queries.
+
+A place is written to the SQLite record first (durable on return) and only then added to its map's FAISS index,
+so the index can always be rebuilt from the record and never holds a place the record lacks.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import math
+import threading
+import time
+from dataclasses import dataclass
+
+import faiss
+import numpy as np
+
+from service import metrics
+from service.encoders import Encoders
+from service.errors import BadInput, Conflict, NotFound, NotReady
+from service.formats import Decoded, Limits, decode
+from service.index import INDEX_KINDS, MapIndex, exact_search
+from service.settings import Settings
+from service.store import MapRecord, PlaceRecord, Pose, Store, check_map_name
+
+log = logging.getLogger("vxp.service")
+MODALITIES = ("image", "cloud")
+MAX_K = 100
+
+
+@dataclass(frozen=True)
+class Prior:
+    """Restrict a query to places within `radius` metres of (northing, easting)."""
+
+    northing: float
+    easting: float
+    radius: float
+
+
+@dataclass(frozen=True)
+class Hit:
+    place: PlaceRecord
+    distance: float
+
+
+def content_hash(data: bytes, pose: Pose) -> str:
+    """sha256 of the file's bytes and its pose: the same file at the same pose is the same place."""
+    digest = hashlib.sha256(data)
+    digest.update(json.dumps([pose.northing, pose.easting, pose.height, pose.yaw]).encode())
+    return digest.hexdigest()
+
+
+def check_pose(pose: Pose) -> Pose:
+    for name in ("northing", "easting", "height", "yaw", "timestamp"):
+        value = getattr(pose, name)
+        if value is not None and not math.isfinite(value):
+            raise BadInput(f"{name} must be a finite number, got {value}")
+    return pose
+
+
+class Retrieval:
+    """Owns the record, the encoders and one index per map; every method is safe to call from many threads."""
+
+    def __init__(self, settings: Settings) -> None:
+        self.settings = settings
+        self.limits = Limits(settings.max_points, settings.max_image_pixels)
+        self.encoders = Encoders(settings.artifacts, settings.threads)
+        faiss.omp_set_num_threads(settings.threads)
+        self.store = Store(settings.store)
+        self.index_folder = settings.store / "indexes"
+        self.index_folder.mkdir(exist_ok=True)
+        self._indexes: dict[int, MapIndex] = {}
+        self._indexes_lock = threading.Lock()
+        self.ready = threading.Event()
+        for record in self.store.list_maps():
+            self._indexes[record.id] = MapIndex(record, self.store, self.index_folder)
+
+    @property
+    def model_hash(self) -> str:
+        return self.encoders.model_hash
+
+    @property
+    def dim(self) -> int:
+        return self.encoders.manifest.descriptor_dim
+
+    def load_indexes(self) -> None:
+        """Load (or rebuild from the record) every map's index."""
+        for record in self.store.list_maps():
+            index = self.index_of(record)
+            outcome = index.load()
+            log.info("map %s: index %s with %d places", record.name, outcome, index.size)
+            metrics.INDEX_SIZE.set(index.size, map=record.name)
+
+    def save_indexes(self, force: bool = False) -> None:
+        with self._indexes_lock:
+            indexes = list(self._indexes.values())
+        for index in indexes:
+            index.save_if_changed(force)
+
+    def close(self) -> None:
+        self.save_indexes(force=True)
+        self.store.close()
+
+    # --- maps -------------------------------------------------------------------------------------------------
+
+    def create_map(self, name: str, modality: str, index_kind: str) -> MapRecord:
+        if modality not in MODALITIES:
+            raise BadInput(f"modality {modality!r} is not one of {list(MODALITIES)}")
+        if index_kind not in INDEX_KINDS:
+            raise BadInput(f"index kind {index_kind!r} is not one of {list(INDEX_KINDS)}")
+        record = self.store.create_map(name, modality, index_kind, self.model_hash, self.dim)
+        index = MapIndex(record, self.store, self.index_folder)
+        index.load()
+        with self._indexes_lock:
+            self._indexes[record.id] = index
+        return record
+
+    def get_map(self, name: str) -> MapRecord:
+        return self.store.get_map(check_map_name(name))
+
+    def index_of(self, record: MapRecord) -> MapIndex:
+        with self._indexes_lock:
+            index = self._indexes.get(record.id)
+        if index is None:
+            raise NotFound(f"map {record.name!r} was deleted")
+        return index
+
+    def delete_map(self, name: str) -> None:
+        record = self.get_map(name)
+        self.store.delete_map(record.id)
+        with self._indexes_lock:
+            index = self._indexes.pop(record.id)
+        index.discard()
+        metrics.INDEX_SIZE.remove(map=record.name)
+
+    def check_model(self, record: MapRecord) -> None:
+        if record.model_hash != self.model_hash:
+            raise Conflict(
+                f"map {record.name!r} was filled by model {record.model_hash[:12]}, the loaded artifacts are model"
+                f" {self.model_hash[:12]}: its descriptors are not comparable; create a new map and upload again"
+            )
+
+    # --- places -----------------------------------------------------------------------------------------------
+
+    def decode(self, data: bytes, name: str = "file") -> Decoded:
+        return decode(data, self.limits, name)
+
+    def encode(self, decoded: Decoded) -> np.ndarray:
+        descriptor, seconds = self.encoders.encode(decoded)
+        metrics.ENCODE_SECONDS.observe(seconds, modality=decoded.modality)
+        return descriptor
+
+    def add_place(
+        self, record: MapRecord, data: bytes, pose: Pose, tags: dict[str, str], name: str = "file"
+    ) -> tuple[PlaceRecord, bool]:
+        """Decode, encode and durably record one place; returns it and whether it is new (not a duplicate)."""
+        self.check_model(record)
+        check_pose(pose)
+        decoded = self.decode(data, name)
+        if decoded.modality != record.modality:
+            raise BadInput(
+                f"map {record.name!r} holds {record.modality} places; {name} is {decoded.format.upper()},"
+                f" a {decoded.modality}"
+            )
+        digest = content_hash(data, pose)
+        existing = self.store.find_place(record.id, digest)
+        if existing is not None:  # a retried or resumed upload: no need to encode it again
+            return existing, False
+        descriptor = self.encode(decoded)
+        place, created = self.store.add_place(record.id, digest, pose, tags, descriptor)
+        index = self.index_of(record)
+        index.add(place.id, descriptor)
+        metrics.INDEX_SIZE.set(index.size, map=record.name)
+        return place, created
+
+    def delete_place(self, record: MapRecord, place_id: int) -> None:
+        self.store.delete_place(record.id, place_id)
+        index = self.index_of(record)
+        index.remove(place_id)
+        metrics.INDEX_SIZE.set(index.size, map=record.name)
+
+    # --- queries ----------------------------------------------------------------------------------------------
+
+    def check_descriptor(self, values: list[float]) -> np.ndarray:
+        descriptor = np.asarray(values, dtype=np.float32)
+        if descriptor.shape != (self.dim,):
+            raise BadInput(f"the descriptor has {descriptor.size} values; this model's descriptors have {self.dim}")
+        if not np.isfinite(descriptor).all():
+            raise BadInput("the descriptor has NaN or infinite values")
+        return descriptor
+
+    def query(self, record: MapRecord, descriptor: np.ndarray, k: int, prior: Prior | None) -> list[Hit]:
+        """The k places of the map nearest to `descriptor` (L2), nearest first, optionally within a prior."""
+        self.check_model(record)
+        if not 1 <= k <= MAX_K:
+            raise BadInput(f"k must be between 1 and {MAX_K}, got {k}")
+        index = self.index_of(record)
+        if not index.loaded:
+            raise NotReady(f"the index of map {record.name!r} is still loading; retry in a moment")
+        start = time.perf_counter()
+        if prior is None:
+            distances, ids = index.search(descriptor, k)
+        else:
+            distances, ids = self._prior_search(record, descriptor, k, prior)
+        metrics.SEARCH_SECONDS.observe(time.perf_counter() - start, kind="prior" if prior else record.index_kind)
+        found = [(float(d), int(i)) for d, i in zip(distances, ids) if i >= 0]
+        places = self.store.places_by_id(record.id, [i for _, i in found])
+        # A place deleted between the search and this read is dropped rather than returned half-known.
+        return [Hit(places[i], d) for d, i in found if i in places]
+
+    def _prior_search(
+        self, record: MapRecord, descriptor: np.ndarray, k: int, prior: Prior
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Exact search over the places inside the prior circle (exact whatever the index kind, so HNSW's
+        weakness with restrictive filters does not apply)."""
+        for name in ("northing", "easting", "radius"):
+            if not math.isfinite(getattr(prior, name)):
+                raise BadInput(f"prior {name} must be a finite number")
+        if prior.radius <= 0:
+            raise BadInput(f"prior radius must be positive, got {prior.radius}")
+        candidates = self.store.ids_within(record.id, prior.northing, prior.easting, prior.radius)
+        ids, vectors = self.store.descriptors(record.id, self.dim, only=candidates)
+        return exact_search(descriptor, ids, vectors, k)

@@ -1,0 +1,92 @@
+"""Places of a map: add one (multipart), bulk add from an archive (a job), list, show, delete."""
+
+from __future__ import annotations
+
+from typing import Annotated
+
+from fastapi import APIRouter, File, Form, Path, Query, Response, UploadFile
+from fastapi.responses import JSONResponse
+
+from service.deps import Admin, JobsDep, Reader, ServiceDep, SettingsDep, read_upload
+from service.jobs import parse_tags
+from service.routes import READ_ERRORS, WRITE_ERRORS, MapPath, errors
+from service.schemas import JobOut, PlaceList, PlaceOut
+from service.store import Pose
+
+router = APIRouter(prefix="/v1/maps/{name}/places", tags=["places"])
+
+PlaceId = Annotated[int, Path(ge=1, le=2**62, description="The place's id.")]
+OptionalForm = Annotated[float | None, Form(allow_inf_nan=False)]
+UPLOAD_DOC = "An image (JPEG, PNG) or point cloud (LAS, LAZ, PLY, PCD, .npy, KITTI .bin); the format is detected from the bytes."
+
+
+@router.post(
+    "", status_code=201, response_model=PlaceOut, dependencies=Admin,
+    responses={200: {"model": PlaceOut, "description": "The same file at the same pose was already in the map."},
+               **errors(*WRITE_ERRORS)},
+    summary="Add one place; returns once it is durable",
+)
+def add_place(
+    name: MapPath,
+    service: ServiceDep,
+    settings: SettingsDep,
+    file: Annotated[UploadFile, File(description=UPLOAD_DOC)],
+    northing: Annotated[float, Form(allow_inf_nan=False, description="Metres.")],
+    easting: Annotated[float, Form(allow_inf_nan=False, description="Metres.")],
+    height: OptionalForm = None,
+    yaw: Annotated[float | None, Form(allow_inf_nan=False, description="Heading in radians.")] = None,
+    timestamp: OptionalForm = None,
+    tags: Annotated[str | None, Form(description='A JSON object of strings, e.g. {"run": "day-1"}.')] = None,
+) -> JSONResponse:
+    record = service.get_map(name)
+    data = read_upload(file, settings.max_body_bytes)
+    pose = Pose(northing, easting, height, yaw, timestamp)
+    place, created = service.add_place(record, data, pose, parse_tags(tags, "tags"), name=file.filename or "file")
+    body = PlaceOut.of(place, record.name).model_dump(mode="json")
+    return JSONResponse(body, status_code=201 if created else 200)
+
+
+@router.post(
+    "/bulk", status_code=202, response_model=JobOut, dependencies=Admin, responses=errors(*WRITE_ERRORS),
+    summary="Add many places from a tar or zip archive with a places.csv manifest, as a job",
+    description="places.csv at the archive's root: `file,northing,easting[,height][,yaw][,timestamp][,tags]`."
+    " Follow the job's progress with GET /v1/jobs/{id}.",
+)
+def add_places_bulk(
+    name: MapPath,
+    service: ServiceDep,
+    jobs: JobsDep,
+    archive: Annotated[UploadFile, File(description="tar (optionally gzip/bzip2/xz) or zip archive.")],
+) -> JobOut:
+    record = service.get_map(name)
+    service.check_model(record)
+    return JobOut.of(jobs.submit(record, archive.file), record.name)
+
+
+@router.get("", response_model=PlaceList, dependencies=Reader, responses=errors(*READ_ERRORS),
+            summary="List a map's places in id order")
+def list_places(
+    name: MapPath,
+    service: ServiceDep,
+    offset: Annotated[int, Query(ge=0, le=2**62)] = 0,
+    limit: Annotated[int, Query(ge=1, le=1000)] = 100,
+) -> PlaceList:
+    record = service.get_map(name)
+    places = service.store.list_places(record.id, offset, limit)
+    return PlaceList(places=[PlaceOut.of(p, record.name) for p in places], total=record.size, offset=offset,
+                     limit=limit)
+
+
+@router.get("/{place_id}", response_model=PlaceOut, dependencies=Reader, responses=errors(*READ_ERRORS),
+            summary="Show one place")
+def show_place(name: MapPath, place_id: PlaceId, service: ServiceDep) -> PlaceOut:
+    record = service.get_map(name)
+    return PlaceOut.of(service.store.get_place(record.id, place_id), record.name)
+
+
+@router.delete("/{place_id}", status_code=204, dependencies=Admin, responses=errors(*WRITE_ERRORS),
+               summary="Delete one place (from the record, then from the index)")
+def delete_place(name: MapPath, place_id: PlaceId, service: ServiceDep) -> Response:
+    record = service.get_map(name)
+    service.delete_place(record, place_id)
+    return Response(status_code=204)

@@ -1,0 +1,74 @@
+"""Encode a file to its descriptor; query a map with a file (any modality) or a descriptor."""
+
+from __future__ import annotations
+
+from typing import Annotated
+
+from fastapi import APIRouter, File, Form, UploadFile
+
+from service.deps import Reader, ServiceDep, SettingsDep, read_upload
+from service.errors import BadInput, Conflict
+from service.retrieval import MAX_K, Prior
+from service.routes import READ_ERRORS, MapPath, errors
+from service.routes.places import UPLOAD_DOC
+from service.schemas import DescriptorQuery, EncodeOut, QueryOut
+
+router = APIRouter(tags=["query"])
+FILE_ERRORS = errors(*READ_ERRORS, 409, 413, 415)
+OptionalForm = Annotated[float | None, Form(allow_inf_nan=False)]
+
+
+@router.post("/v1/encode", response_model=EncodeOut, dependencies=Reader, responses=FILE_ERRORS,
+             summary="Encode an image or a point cloud to its descriptor")
+def encode(
+    service: ServiceDep, settings: SettingsDep, file: Annotated[UploadFile, File(description=UPLOAD_DOC)]
+) -> EncodeOut:
+    decoded = service.decode(read_upload(file, settings.max_body_bytes), file.filename or "file")
+    descriptor = service.encode(decoded)
+    return EncodeOut(modality=decoded.modality, format=decoded.format, dim=descriptor.shape[0],
+                     descriptor=descriptor.tolist(), model_hash=service.model_hash)
+
+
+@router.post(
+    "/v1/maps/{name}/query", response_model=QueryOut, dependencies=Reader, responses=FILE_ERRORS,
+    summary="Top-k places of a map for an image or a point cloud (2D-3D, 3D-2D, 2D-2D, 3D-3D)",
+    description="The query's modality is detected from the file. A prior (northing, easting, radius: all three)"
+    " restricts the answer to places within radius metres.",
+)
+def query_file(
+    name: MapPath,
+    service: ServiceDep,
+    settings: SettingsDep,
+    file: Annotated[UploadFile, File(description=UPLOAD_DOC)],
+    k: Annotated[int, Form(ge=1, le=MAX_K)] = 5,
+    prior_northing: OptionalForm = None,
+    prior_easting: OptionalForm = None,
+    prior_radius: Annotated[float | None, Form(gt=0, allow_inf_nan=False)] = None,
+) -> QueryOut:
+    record = service.get_map(name)
+    service.check_model(record)
+    prior = _prior(prior_northing, prior_easting, prior_radius)
+    decoded = service.decode(read_upload(file, settings.max_body_bytes), file.filename or "file")
+    hits = service.query(record, service.encode(decoded), k, prior)
+    return QueryOut.of(record.name, decoded.modality, decoded.format, k, hits)
+
+
+@router.post("/v1/maps/{name}/query/descriptor", response_model=QueryOut, dependencies=Reader,
+             responses=errors(*READ_ERRORS, 409), summary="Top-k places of a map for a descriptor")
+def query_descriptor(name: MapPath, body: DescriptorQuery, service: ServiceDep) -> QueryOut:
+    record = service.get_map(name)
+    if body.model_hash is not None and body.model_hash.removeprefix("sha256:") != service.model_hash:
+        raise Conflict(f"the descriptor comes from model {body.model_hash[:12]}; the loaded model is {service.model_hash[:12]}")
+    descriptor = service.check_descriptor(body.descriptor)
+    prior = Prior(body.prior.northing, body.prior.easting, body.prior.radius) if body.prior else None
+    hits = service.query(record, descriptor, body.k, prior)
+    return QueryOut.of(record.name, "descriptor", "json", body.k, hits)
+
+
+def _prior(northing: float | None, easting: float | None, radius: float | None) -> Prior | None:
+    given = [v is not None for v in (northing, easting, radius)]
+    if not any(given):
+        return None
+    if not all(given):
+        raise BadInput("a prior needs all three of prior_northing, prior_easting and prior_radius")
+    return Prior(northing, easting, radius)  # type: ignore[arg-type]

@@ -1,0 +1,165 @@
+"""Request and response bodies of the HTTP API (they make up the OpenAPI spec, with examples)."""
+
+from __future__ import annotations
+
+from typing import Annotated, Literal
+
+from pydantic import BaseModel, ConfigDict, Field
+
+from service.retrieval import MAX_K, Hit
+from service.store import JobRecord, MapRecord, PlaceRecord
+
+Finite = Annotated[float, Field(allow_inf_nan=False)]
+NAME_PATTERN = r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$"
+MapName = Annotated[str, Field(pattern=NAME_PATTERN, examples=["town-day"])]
+Modality = Literal["image", "cloud"]
+IndexKind = Literal["exact", "hnsw", "ivf"]
+SHA256 = "3f2a9c1e5b7d4f608a1b2c3d4e5f60718293a4b5c6d7e8f90a1b2c3d4e5f6071"
+
+
+class ErrorBody(BaseModel):
+    error: str = Field(description="What was wrong, in one sentence.", examples=["map 'town' does not exist"])
+    detail: list[dict[str, object]] | None = Field(None, description="Per-field problems of a request that failed validation.")
+
+
+class Health(BaseModel):
+    status: Literal["ok"] = "ok"
+
+
+class Ready(BaseModel):
+    ready: bool
+    model_hash: str = Field(examples=[SHA256])
+    descriptor_dim: int = Field(examples=[256])
+    maps: int = Field(description="Maps whose index is loaded.", examples=[2])
+
+
+class MapCreate(BaseModel):
+    model_config = ConfigDict(extra="forbid", json_schema_extra={
+        "examples": [{"name": "town-day", "modality": "cloud", "index_kind": "exact"}]})
+
+    name: MapName
+    modality: Modality = Field(description="What the map's places are: camera images or LiDAR clouds.")
+    index_kind: IndexKind = Field("exact", description="exact L2 (default), or HNSW / IVF for large maps.")
+
+
+class MapOut(BaseModel):
+    name: str = Field(examples=["town-day"])
+    modality: Modality
+    index_kind: IndexKind
+    model_hash: str = Field(description="The encoders that filled the map.", examples=[SHA256])
+    descriptor_dim: int = Field(examples=[256])
+    size: int = Field(description="Places in the record.", examples=[1200])
+    index_size: int = Field(description="Places in the loaded index (equals size once loaded).", examples=[1200])
+    comparable: bool = Field(description="False when the map was filled by a model other than the loaded one.")
+    created_at: float = Field(description="Unix time.", examples=[1767225600.0])
+
+    @classmethod
+    def of(cls, record: MapRecord, index_size: int, model_hash: str) -> MapOut:
+        return cls(name=record.name, modality=record.modality, index_kind=record.index_kind,  # type: ignore[arg-type]
+                   model_hash=record.model_hash, descriptor_dim=record.descriptor_dim, size=record.size,
+                   index_size=index_size, comparable=record.model_hash == model_hash, created_at=record.created_at)
+
+
+class MapList(BaseModel):
+    maps: list[MapOut]
+
+
+class PlaceOut(BaseModel):
+    id: int = Field(examples=[17])
+    map: str = Field(examples=["town-day"])
+    northing: float = Field(description="Metres.", examples=[5735123.4])
+    easting: float = Field(description="Metres.", examples=[620412.9])
+    height: float | None = Field(None, examples=[64.2])
+    yaw: float | None = Field(None, description="Heading in radians.", examples=[1.57])
+    timestamp: float | None = Field(None, description="Seconds (Unix time or the run's clock).", examples=[1547206396.5])
+    tags: dict[str, str] = Field(default_factory=dict, examples=[{"run": "2019-01-11", "weather": "sun"}])
+    content_hash: str = Field(description="sha256 of the file and pose; the same file at the same pose is one place.")
+    created_at: float
+
+    @classmethod
+    def of(cls, place: PlaceRecord, map_name: str) -> PlaceOut:
+        pose = place.pose
+        return cls(id=place.id, map=map_name, northing=pose.northing, easting=pose.easting, height=pose.height,
+                   yaw=pose.yaw, timestamp=pose.timestamp, tags=place.tags, content_hash=place.content_hash,
+                   created_at=place.created_at)
+
+
+class PlaceList(BaseModel):
+    places: list[PlaceOut]
+    total: int
+    offset: int
+    limit: int
+
+
+class EncodeOut(BaseModel):
+    modality: Modality
+    format: str = Field(description="Detected from the bytes.", examples=["las"])
+    dim: int = Field(examples=[256])
+    descriptor: list[float]
+    model_hash: str = Field(examples=[SHA256])
+
+
+class PriorIn(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    northing: Finite
+    easting: Finite
+    radius: Annotated[float, Field(gt=0, allow_inf_nan=False, description="Metres.")]
+
+
+class DescriptorQuery(BaseModel):
+    model_config = ConfigDict(extra="forbid", json_schema_extra={
+        "examples": [{"descriptor": [0.1] * 4, "k": 5, "prior": {"northing": 10.0, "easting": 20.0, "radius": 50.0}}]})
+
+    descriptor: list[Finite] = Field(description="A descriptor of this model's length (descriptor_dim).")
+    k: Annotated[int, Field(ge=1, le=MAX_K)] = 5
+    prior: PriorIn | None = None
+    model_hash: str | None = Field(None, description="If given, must be the loaded model's hash.")
+
+
+class HitOut(BaseModel):
+    rank: int = Field(examples=[1])
+    distance: float = Field(description="Euclidean distance between descriptors.", examples=[0.83])
+    place: PlaceOut
+
+
+class QueryOut(BaseModel):
+    map: str
+    query_modality: Modality | Literal["descriptor"]
+    query_format: str = Field(examples=["jpeg"])
+    k: int
+    results: list[HitOut]
+
+    @classmethod
+    def of(cls, map_name: str, modality: str, fmt: str, k: int, hits: list[Hit]) -> QueryOut:
+        results = [HitOut(rank=i + 1, distance=h.distance, place=PlaceOut.of(h.place, map_name))
+                   for i, h in enumerate(hits)]
+        return cls(map=map_name, query_modality=modality, query_format=fmt, k=k, results=results)  # type: ignore[arg-type]
+
+
+class JobError(BaseModel):
+    line: int
+    file: str
+    error: str
+
+
+class JobOut(BaseModel):
+    id: str
+    map: str
+    status: Literal["queued", "running", "done", "failed"]
+    total: int = Field(description="Rows in the manifest.")
+    processed: int
+    added: int
+    existing: int = Field(description="Rows whose place was already in the map (same file and pose).")
+    failed: int
+    errors: list[JobError] = Field(description="The first rows that failed, with the reason.")
+    starts: int = Field(description="Times the job was started; above 1 after a restart resumed it.")
+    created_at: float
+    finished_at: float | None
+
+    @classmethod
+    def of(cls, job: JobRecord, map_name: str) -> JobOut:
+        return cls(id=job.id, map=map_name, status=job.status, total=job.total,  # type: ignore[arg-type]
+                   processed=job.processed, added=job.added, existing=job.existing, failed=job.failed,
+                   errors=[JobError(**e) for e in job.errors], starts=job.starts, created_at=job.created_at,
+                   finished_at=job.finished_at)

@@ -1,0 +1,65 @@
+"""Service settings, read from `VXP_*` environment variables in one place (the CLI sets the same variables)."""
+
+from __future__ import annotations
+
+import os
+from dataclasses import MISSING, dataclass, fields
+from pathlib import Path
+
+from service.errors import ConfigError
+
+ENV_PREFIX = "VXP_"
+ADMIN_TOKEN_ENV = "VXP_ADMIN_TOKEN"
+
+MIB = 1 << 20
+
+
+@dataclass(frozen=True)
+class Settings:
+    """Everything the service can be configured with; each field is the environment variable VXP_<FIELD>."""
+
+    artifacts: Path
+    store: Path
+    admin_token: str | None = None  # no token: every write is refused (with a message saying how to set one)
+    read_token: str | None = None  # set: queries, encodes and reads need it (or the admin token)
+    max_body_bytes: int = 64 * MIB  # one uploaded file (413 above)
+    max_archive_bytes: int = 2048 * MIB  # one bulk archive upload (413 above)
+    max_points: int = 2_000_000  # points per cloud
+    max_image_pixels: int = 50_000_000  # width x height of an uploaded image, checked before decoding
+    max_archive_members: int = 100_000
+    max_unpacked_bytes: int = 8192 * MIB  # sum of an archive's member sizes (archive bombs)
+    threads: int = 4  # intra-op threads of onnxruntime and torch
+    index_save_seconds: float = 2.0  # how often changed FAISS indexes are written back (they are derived data)
+    seed_archive: Path | None = None  # a bulk archive (places.csv + files) to fill `seed_map` on first start
+    seed_map: str = "demo"
+    seed_modality: str = "cloud"
+
+    @classmethod
+    def from_env(cls, environ: dict[str, str] | None = None) -> Settings:
+        environ = dict(os.environ if environ is None else environ)
+        values: dict[str, object] = {}
+        for field in fields(cls):
+            name = ENV_PREFIX + field.name.upper()
+            raw = environ.get(name)
+            if raw is None or raw == "":
+                if field.name in ("artifacts", "store"):
+                    raise ConfigError(f"{name} is not set: give the {field.name} folder (vxp serve --{field.name} DIR)")
+                continue
+            values[field.name] = _parse(name, raw, field.default)
+        for name in ("artifacts", "store", "seed_archive"):
+            if name in values:
+                values[name] = Path(str(values[name]))
+        return cls(**values)  # type: ignore[arg-type]
+
+
+def _parse(name: str, raw: str, default: object) -> object:
+    """Convert one environment value to the type of its default; a bad number is a configuration error."""
+    if default is MISSING or default is None or isinstance(default, str | Path):
+        return raw
+    try:
+        value = type(default)(raw)
+    except ValueError:
+        raise ConfigError(f"{name}={raw!r} is not a {type(default).__name__}") from None
+    if value <= 0:
+        raise ConfigError(f"{name}={raw!r} must be positive")
+    return value

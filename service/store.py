@@ -1,0 +1,351 @@
+"""The durable record: maps, places and their descriptors, and bulk jobs, in SQLite.
+
+WAL mode with synchronous=FULL: a committed transaction is on disk before `commit` returns, so a place is
+acknowledged only once it survives a kill. The FAISS indexes are derived from this record (service/index.py).
+Each thread gets its own connection (FastAPI runs plain `def` endpoints in a thread pool); writes are
+serialised by one lock so they never wait on SQLite's busy handler.
+"""
+
+from __future__ import annotations
+
+import json
+import re
+import sqlite3
+import threading
+import time
+from collections.abc import Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from service.errors import BadInput, Conflict, NotFound
+
+SCHEMA = """
+CREATE TABLE IF NOT EXISTS maps (
+    id INTEGER PRIMARY KEY AUTOINCREMENT,
+    name TEXT NOT NULL UNIQUE,
+    modality TEXT NOT NULL CHECK (modality IN ('image', 'cloud')),
+    index_kind TEXT NOT NULL CHECK (index_kind IN ('exact', 'hnsw', 'ivf')),
+    model_hash TEXT NOT NULL,
+    descriptor_dim INTEGER NOT NULL,
+    created_at REAL NOT NULL
+);
+CREATE TABLE IF NOT EXISTS places (
+    -- AUTOINCREMENT: ids are never reused, so an index holding the same ids as the record holds the same places.
+    id INTEGER PRIMARY KEY AUTOINCREMENT,
+    map_id INTEGER NOT NULL REFERENCES maps(id) ON DELETE CASCADE,
+    content_hash TEXT NOT NULL,
+    northing REAL NOT NULL,
+    easting REAL NOT NULL,
+    height REAL,
+    yaw REAL,
+    timestamp REAL,
+    tags TEXT NOT NULL,
+    descriptor BLOB NOT NULL,
+    created_at REAL NOT NULL,
+    UNIQUE (map_id, content_hash)
+);
+CREATE INDEX IF NOT EXISTS places_position ON places (map_id, northing, easting);
+CREATE TABLE IF NOT EXISTS jobs (
+    id TEXT PRIMARY KEY,
+    map_id INTEGER NOT NULL REFERENCES maps(id) ON DELETE CASCADE,
+    archive TEXT NOT NULL,
+    status TEXT NOT NULL,
+    total INTEGER NOT NULL,
+    processed INTEGER NOT NULL DEFAULT 0,
+    added INTEGER NOT NULL DEFAULT 0,
+    existing INTEGER NOT NULL DEFAULT 0,
+    failed INTEGER NOT NULL DEFAULT 0,
+    errors TEXT NOT NULL DEFAULT '[]',
+    starts INTEGER NOT NULL DEFAULT 0,
+    created_at REAL NOT NULL,
+    finished_at REAL
+);
+"""
+
+_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$")
+
+
+@dataclass(frozen=True)
+class MapRecord:
+    id: int
+    name: str
+    modality: str
+    index_kind: str
+    model_hash: str
+    descriptor_dim: int
+    created_at: float
+    size: int
+
+
+@dataclass(frozen=True)
+class Pose:
+    northing: float
+    easting: float
+    height: float | None = None
+    yaw: float | None = None
+    timestamp: float | None = None
+
+
+@dataclass(frozen=True)
+class PlaceRecord:
+    id: int
+    map_id: int
+    content_hash: str
+    pose: Pose
+    tags: dict[str, str]
+    created_at: float
+
+
+@dataclass(frozen=True)
+class JobRecord:
+    id: str
+    map_id: int
+    archive: str
+    status: str  # queued, running, done, failed
+    total: int
+    processed: int
+    added: int
+    existing: int
+    failed: int
+    errors: list[dict[str, Any]]
+    starts: int
+    created_at: float
+    finished_at: float | None
+
+
+def check_map_name(name: str) -> str:
+    if not _NAME.match(name):
+        raise BadInput(
+            f"map name {name!r} is invalid: use 1-64 letters, digits, '_', '.' or '-', starting with a letter or digit"
+        )
+    return name
+
+
+class Store:
+    """The SQLite record in `folder/vxp.sqlite3`."""
+
+    def __init__(self, folder: Path) -> None:
+        folder.mkdir(parents=True, exist_ok=True)
+        self.path = folder / "vxp.sqlite3"
+        self._local = threading.local()
+        self._write_lock = threading.Lock()
+        self._connections: list[sqlite3.Connection] = []
+        self._connections_lock = threading.Lock()
+        self._conn().executescript(SCHEMA)
+
+    def _conn(self) -> sqlite3.Connection:
+        conn = getattr(self._local, "conn", None)
+        if conn is None:
+            # Autocommit mode: transactions are explicit (BEGIN IMMEDIATE ... COMMIT in `_write`).
+            conn = sqlite3.connect(self.path, isolation_level=None, check_same_thread=False, timeout=30)
+            conn.execute("PRAGMA journal_mode=WAL")
+            conn.execute("PRAGMA synchronous=FULL")
+            conn.execute("PRAGMA foreign_keys=ON")
+            conn.row_factory = sqlite3.Row
+            self._local.conn = conn
+            with self._connections_lock:
+                self._connections.append(conn)
+        return conn
+
+    @contextmanager
+    def _write(self) -> Iterator[sqlite3.Connection]:
+        """One write transaction; durable on disk once the block exits without an exception."""
+        with self._write_lock:
+            conn = self._conn()
+            conn.execute("BEGIN IMMEDIATE")
+            try:
+                yield conn
+            except BaseException:
+                conn.execute("ROLLBACK")
+                raise
+            conn.execute("COMMIT")
+
+    def close(self) -> None:
+        with self._connections_lock:
+            for conn in self._connections:
+                conn.close()
+            self._connections.clear()
+        self._local = threading.local()
+
+    # --- maps -------------------------------------------------------------------------------------------------
+
+    def create_map(self, name: str, modality: str, index_kind: str, model_hash: str, dim: int) -> MapRecord:
+        check_map_name(name)
+        with self._write() as conn:
+            try:
+                conn.execute(
+                    "INSERT INTO maps (name, modality, index_kind, model_hash, descriptor_dim, created_at)"
+                    " VALUES (?, ?, ?, ?, ?, ?)",
+                    (name, modality, index_kind, model_hash, dim, time.time()),
+                )
+            except sqlite3.IntegrityError:
+                raise Conflict(f"map {name!r} already exists") from None
+        return self.get_map(name)
+
+    def list_maps(self) -> list[MapRecord]:
+        rows = self._conn().execute(
+            "SELECT maps.*, (SELECT COUNT(*) FROM places WHERE map_id = maps.id) AS size FROM maps ORDER BY name"
+        )
+        return [MapRecord(**dict(row)) for row in rows]
+
+    def get_map(self, name: str) -> MapRecord:
+        row = self._conn().execute(
+            "SELECT maps.*, (SELECT COUNT(*) FROM places WHERE map_id = maps.id) AS size FROM maps WHERE name = ?",
+            (name,),
+        ).fetchone()
+        if row is None:
+            raise NotFound(f"map {name!r} does not exist")
+        return MapRecord(**dict(row))
+
+    def map_name(self, map_id: int) -> str:
+        row = self._conn().execute("SELECT name FROM maps WHERE id = ?", (map_id,)).fetchone()
+        if row is None:
+            raise NotFound(f"map {map_id} does not exist")
+        return row[0]
+
+    def delete_map(self, map_id: int) -> None:
+        with self._write() as conn:
+            conn.execute("DELETE FROM maps WHERE id = ?", (map_id,))
+
+    # --- places -----------------------------------------------------------------------------------------------
+
+    def add_place(
+        self, map_id: int, content_hash: str, pose: Pose, tags: dict[str, str], descriptor: np.ndarray
+    ) -> tuple[PlaceRecord, bool]:
+        """Insert a place (durable on return); the same content hash in the same map returns the existing one."""
+        with self._write() as conn:
+            if conn.execute("SELECT 1 FROM maps WHERE id = ?", (map_id,)).fetchone() is None:
+                raise NotFound(f"map {map_id} was deleted")
+            cursor = conn.execute(
+                "INSERT INTO places (map_id, content_hash, northing, easting, height, yaw, timestamp, tags,"
+                " descriptor, created_at) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?)"
+                " ON CONFLICT (map_id, content_hash) DO NOTHING",
+                (map_id, content_hash, pose.northing, pose.easting, pose.height, pose.yaw, pose.timestamp,
+                 json.dumps(tags, sort_keys=True), np.asarray(descriptor, dtype="<f4").tobytes(), time.time()),
+            )
+            created = cursor.rowcount == 1
+            row = conn.execute(
+                f"SELECT {_PLACE_COLUMNS} FROM places WHERE map_id = ? AND content_hash = ?", (map_id, content_hash)
+            ).fetchone()
+        return _place(row), created
+
+    def find_place(self, map_id: int, content_hash: str) -> PlaceRecord | None:
+        row = self._conn().execute(
+            f"SELECT {_PLACE_COLUMNS} FROM places WHERE map_id = ? AND content_hash = ?", (map_id, content_hash)
+        ).fetchone()
+        return None if row is None else _place(row)
+
+    def get_place(self, map_id: int, place_id: int) -> PlaceRecord:
+        row = self._conn().execute(
+            f"SELECT {_PLACE_COLUMNS} FROM places WHERE map_id = ? AND id = ?", (map_id, place_id)
+        ).fetchone()
+        if row is None:
+            raise NotFound(f"place {place_id} does not exist in this map")
+        return _place(row)
+
+    def list_places(self, map_id: int, offset: int, limit: int) -> list[PlaceRecord]:
+        rows = self._conn().execute(
+            f"SELECT {_PLACE_COLUMNS} FROM places WHERE map_id = ? ORDER BY id LIMIT ? OFFSET ?",
+            (map_id, limit, offset),
+        )
+        return [_place(row) for row in rows]
+
+    def places_by_id(self, map_id: int, ids: list[int]) -> dict[int, PlaceRecord]:
+        if not ids:
+            return {}
+        marks = ",".join("?" * len(ids))
+        rows = self._conn().execute(
+            f"SELECT {_PLACE_COLUMNS} FROM places WHERE map_id = ? AND id IN ({marks})", (map_id, *ids)
+        )
+        return {row["id"]: _place(row) for row in rows}
+
+    def delete_place(self, map_id: int, place_id: int) -> None:
+        with self._write() as conn:
+            cursor = conn.execute("DELETE FROM places WHERE map_id = ? AND id = ?", (map_id, place_id))
+            if cursor.rowcount == 0:
+                raise NotFound(f"place {place_id} does not exist in this map")
+
+    def place_ids(self, map_id: int) -> np.ndarray:
+        rows = self._conn().execute("SELECT id FROM places WHERE map_id = ? ORDER BY id", (map_id,))
+        return np.fromiter((row[0] for row in rows), dtype=np.int64)
+
+    def descriptors(self, map_id: int, dim: int, only: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """(ids int64 [n], descriptors float32 [n, D]) of a map's places (all, or those in `only`), in id order."""
+        if only is None:
+            rows = self._conn().execute("SELECT id, descriptor FROM places WHERE map_id = ? ORDER BY id", (map_id,))
+        else:
+            rows = self._conn().execute(
+                "SELECT id, descriptor FROM places WHERE map_id = ? AND id IN (SELECT value FROM json_each(?))"
+                " ORDER BY id",
+                (map_id, json.dumps(only.tolist())),
+            )
+        ids, blobs = [], []
+        for place_id, blob in rows:
+            ids.append(place_id)
+            blobs.append(blob)
+        vectors = np.frombuffer(b"".join(blobs), dtype="<f4").reshape(len(ids), dim)
+        return np.asarray(ids, dtype=np.int64), vectors.astype(np.float32)
+
+    def ids_within(self, map_id: int, northing: float, easting: float, radius: float) -> np.ndarray:
+        """Ids of the places within `radius` metres of (northing, easting): a box query, then the exact circle."""
+        rows = self._conn().execute(
+            "SELECT id, northing, easting FROM places WHERE map_id = ? AND northing BETWEEN ? AND ?"
+            " AND easting BETWEEN ? AND ?",
+            (map_id, northing - radius, northing + radius, easting - radius, easting + radius),
+        ).fetchall()
+        if not rows:
+            return np.zeros(0, dtype=np.int64)
+        table = np.array([tuple(row) for row in rows], dtype=np.float64)
+        near = np.hypot(table[:, 1] - northing, table[:, 2] - easting) <= radius
+        return table[near, 0].astype(np.int64)
+
+    # --- jobs -------------------------------------------------------------------------------------------------
+
+    def create_job(self, job_id: str, map_id: int, archive: str, total: int) -> JobRecord:
+        with self._write() as conn:
+            conn.execute(
+                "INSERT INTO jobs (id, map_id, archive, status, total, created_at) VALUES (?, ?, ?, 'queued', ?, ?)",
+                (job_id, map_id, archive, total, time.time()),
+            )
+        return self.get_job(job_id)
+
+    def update_job(self, job_id: str, **values: Any) -> None:
+        if "errors" in values:
+            values["errors"] = json.dumps(values["errors"])
+        assignments = ", ".join(f"{key} = ?" for key in values)
+        with self._write() as conn:
+            conn.execute(f"UPDATE jobs SET {assignments} WHERE id = ?", (*values.values(), job_id))
+
+    def get_job(self, job_id: str) -> JobRecord:
+        row = self._conn().execute("SELECT * FROM jobs WHERE id = ?", (job_id,)).fetchone()
+        if row is None:
+            raise NotFound(f"job {job_id!r} does not exist")
+        return _job(row)
+
+    def unfinished_jobs(self) -> list[JobRecord]:
+        rows = self._conn().execute("SELECT * FROM jobs WHERE status IN ('queued', 'running') ORDER BY created_at")
+        return [_job(row) for row in rows]
+
+
+_PLACE_COLUMNS = "id, map_id, content_hash, northing, easting, height, yaw, timestamp, tags, created_at"
+
+
+def _place(row: sqlite3.Row) -> PlaceRecord:
+    return PlaceRecord(
+        id=row["id"],
+        map_id=row["map_id"],
+        content_hash=row["content_hash"],
+        pose=Pose(row["northing"], row["easting"], row["height"], row["yaw"], row["timestamp"]),
+        tags=json.loads(row["tags"]),
+        created_at=row["created_at"],
+    )
+
+
+def _job(row: sqlite3.Row) -> JobRecord:
+    values = dict(row)
+    values["errors"] = json.loads(values["errors"])
+    return JobRecord(**values)

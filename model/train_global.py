@@ -15,13 +15,11 @@ import torch
 from model.augment import joint_mirror, random_rigid
 from model.cloud_network import CloudNetwork, CloudNetworkConfig
 from model.data.format import PlaceDataset
-from model.data.geometry import train_test_split
 from model.losses import global_loss
-from model.place_data import ImageCache, cloud_tensor
+from model.place_data import cloud_tensor
 from model.run_config import GlobalTrainConfig
-from model.train_image import load_image_network
 from model.train_local import STAGE as LOCAL_STAGE
-from model.train_local import cloud_checkpoint, load_cloud_network
+from model.train_local import cloud_checkpoint, load_cloud_network, teacher_and_images
 from model.training import StageRun, adam_with_step_decay, fit, shuffled_batches
 
 STAGE = "global"
@@ -33,9 +31,7 @@ def train_global(
     run = StageRun(run_dir, STAGE, ["lr"])
     if run.finished:
         return run.model_path
-    teacher, image_cfg = load_image_network(run_dir)
-    train_idx, _ = train_test_split(dataset)
-    images = ImageCache(dataset, train_idx, image_cfg.image_width, image_cfg.image_height, progress)
+    teacher, images, train_idx = teacher_and_images(run_dir, dataset, progress)
     calibration = dataset.header.calibration
     torch.manual_seed(seed)
     if cfg.init == "local":

@@ -20,6 +20,7 @@ from model.data.geometry import train_test_split
 from model.losses import local_loss
 from model.place_data import ImageCache, cloud_tensor
 from model.run_config import LocalTrainConfig
+from model.image_network import ImageNetwork
 from model.train_image import load_image_network
 from model.training import StageRun, adam_with_step_decay, fit, load_weights, shuffled_batches
 
@@ -39,15 +40,21 @@ def load_cloud_network(path: Path) -> CloudNetwork:
     return net.eval()
 
 
+def teacher_and_images(run_dir: Path, dataset: PlaceDataset, progress: bool) -> tuple[ImageNetwork, ImageCache, np.ndarray]:
+    """What stages 2 and 3 share: the frozen stage-1 network, the training split and its images at that
+    network's resolution."""
+    teacher, image_cfg = load_image_network(run_dir)
+    train_idx, _ = train_test_split(dataset)
+    return teacher, ImageCache(dataset, train_idx, image_cfg.image_width, image_cfg.image_height, progress), train_idx
+
+
 def train_local(
     run_dir: Path, dataset: PlaceDataset, cloud_cfg: CloudNetworkConfig, cfg: LocalTrainConfig, seed: int, progress: bool = True
 ) -> Path:
     run = StageRun(run_dir, STAGE, ["voxels", "lr"])
     if run.finished:
         return run.model_path
-    teacher, image_cfg = load_image_network(run_dir)
-    train_idx, _ = train_test_split(dataset)
-    images = ImageCache(dataset, train_idx, image_cfg.image_width, image_cfg.image_height, progress)
+    teacher, images, train_idx = teacher_and_images(run_dir, dataset, progress)
     calibration = dataset.header.calibration
     torch.manual_seed(seed)
     net = CloudNetwork(calibration, cloud_cfg)

@@ -1,9 +1,12 @@
-# CPU preset: all three stages on the `small` synthetic town on 2 cores. What it changes from `paper`, and why:
-# - image network: ImageNet MobileNetV2 cut at stride 8 (32 channels) at 160 x 128 instead of DINO ViT-S/8 at 224
-#   (no DINO weights offline; the paper's backbone ablation also swapped backbones). See benchmarks/synthetic.md
-#   for the measured comparison with a from-scratch small ViT (preset cpu-vit).
-# - voxel network: the paper's grid and layer stack with narrower channels (its output follows the image's D).
-# - epochs and learning rates sized for a few thousand steps on a 1,200-sample town.
+# CPU preset: all three stages on the `small` synthetic town (1,200 samples) on 2 cores. What it changes from
+# `paper`, and why (measured on this machine, see benchmarks/synthetic.md):
+# - image network: ImageNet MobileNetV2 cut at stride 8 (32 channels, a 20 x 16 local map) at 160 x 128
+#   instead of DINO ViT-S/8 at 224 (no DINO weights offline; ViT-S/8 costs ~0.66 s per image here; the paper's
+#   backbone ablation also swapped backbones). The study also trains a from-scratch small ViT for comparison.
+# - voxel grid: 0.8 x 0.8 x 0.4 m voxels (a 55^3 grid, output 14^3) instead of 0.4 x 0.4 x 0.2 (110^3, output
+#   28^3), and narrow channels (output D = 32, the image network's): a batch of 8 town scans trains in ~1 s
+#   instead of ~2.2 s at the paper's voxel size with the same channels, or ~20 s with the paper's channels.
+# - epochs: 10 / 4 / 4 instead of 100 / 30 / 30, with learning rates raised 10x to fit the shorter schedules.
 seed: 0
 image:
   backbone: mobilenet
@@ -13,20 +16,22 @@ image:
   pretrained: ../shared/data/mobilenetv2_imagenet/mobilenetv2_features.pt
   descriptor_dim: 256
 cloud:
+  voxel:
+    voxel_size: [0.8, 0.8, 0.4]
   network:
-    vfe_channels: [16, 32, 64]
+    vfe_channels: [16, 32]
     conv_input: 16
     encoder1: [16]
-    encoder2: [32, 32, 32]
-    encoder3: [64, 64, 64]
+    encoder2: [32, 32]
+    encoder3: [32, 32]
   projection: perspective
 train_image:
-  epochs: 20
+  epochs: 10
   lr: 1.0e-4
   batch: {start: 16, rate: 1.4, threshold: 0.7, maximum: 64}
 train_local:
-  epochs: 8
+  epochs: 4
   lr: 1.0e-3
 train_global:
-  epochs: 8
+  epochs: 4
   lr: 1.0e-3

@@ -16,7 +16,7 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "show": ("model.data.cli", "validate a place dataset and print its summary"),
     "train": ("model.train", "train a VXP stage (image, local, global) or all three on a place dataset"),
     "eval": ("model.evaluate", "evaluate a trained run: 2D-3D, 3D-2D, 2D-2D, 3D-3D Recall@N and Recall@1%%"),
-    "serve": ("service.cli", "run the retrieval service over an artifact folder and a map store"),
+    "serve": ("model.demo", "run the retrieval service over an artifact folder and a map store (--demo: a ready demo)"),
     "bench": ("model.bench", "run a benchmark (synthetic, service) and write its report under benchmarks/"),
     "convert": ("model.convert.cli", "convert a downloaded dataset (kitti, oxford, vivid) into a place dataset"),
 }

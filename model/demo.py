@@ -1,0 +1,92 @@
+"""`vxp serve [--demo]`: the retrieval service (service/cli.py), plus a demo that needs nothing but this repository.
+
+--demo serves the small artifact folder committed in demo/artifacts (trained by this project on its synthetic
+town; demo/README.md has the commands that made it) and, on the first start, a map built from one synthetic run:
+the day run's LiDAR scans of the `small` town (seed 0, the town the artifacts were trained on), generated into
+.demo/ and bulk-loaded through the service's own seed-archive path. It then prints a curl command that queries
+that map with a camera image from the night run (2D-3D across conditions).
+
+This wrapper lives on the training side because it generates the town; the service itself never imports `model`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import io
+import tarfile
+from pathlib import Path
+
+from model.data.format import Sample
+from model.errors import VxpError
+
+REPOSITORY = Path(__file__).resolve().parents[1]
+DEMO_ARTIFACTS = REPOSITORY / "demo" / "artifacts"
+DEMO_CACHE = REPOSITORY / ".demo"
+MAP_RUN, QUERY_RUN = "run00", "run01"  # the small town's first two runs: day and night
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    from service.cli import add_arguments as service_arguments
+
+    service_arguments(parser)
+    parser.add_argument("--demo", action="store_true",
+                        help="serve demo/artifacts with a map of a synthetic run (generated on first start into .demo/)")
+
+
+def _seed_archive(town: Path, archive: Path) -> None:
+    """The map run's scans as a bulk archive (places.csv + .bin files), written atomically."""
+    from model.data.format import read_dataset
+
+    ds = read_dataset(town)
+    rows = io.StringIO()
+    writer = csv.writer(rows, lineterminator="\n")
+    writer.writerow(["file", "northing", "easting", "height", "yaw", "timestamp", "tags"])
+    tmp = archive.with_suffix(".tmp")
+    with tarfile.open(tmp, "w") as tar:
+        for i in ds.run_indices(MAP_RUN):
+            s = ds.samples[i]
+            name = f"clouds/{s.cloud.name}"
+            tar.add(s.cloud, arcname=name)
+            writer.writerow([name, s.northing, s.easting, s.height, s.yaw, s.timestamp_us * 1e-6, f'{{"run": "{s.run}", "condition": "{s.condition}"}}'])
+        data = rows.getvalue().encode()
+        info = tarfile.TarInfo("places.csv")
+        info.size = len(data)
+        tar.addfile(info, io.BytesIO(data))
+    tmp.replace(archive)
+
+
+def prepare_demo(args: argparse.Namespace) -> Sample:
+    """Fill in the service arguments of the demo; returns a night sample whose image to query with."""
+    from model.data.format import HEADER_NAME, read_dataset
+    from model.synth.town import generate, preset
+
+    if not (DEMO_ARTIFACTS / "manifest.json").is_file():
+        raise VxpError(f"{DEMO_ARTIFACTS}: the demo artifact folder is missing (demo/README.md says how to make it)")
+    town = DEMO_CACHE / "town"
+    if not (town / HEADER_NAME).is_file():
+        print(f"vxp serve --demo: generating the demo's synthetic runs into {town} (first start only)")
+        generate(preset("small", 0, runs=2), town, progress=True)
+    archive = DEMO_CACHE / "map.tar"
+    if not archive.is_file():
+        _seed_archive(town, archive)
+    args.artifacts = args.artifacts or DEMO_ARTIFACTS
+    args.store = args.store or DEMO_CACHE / "store"
+    args.seed_archive, args.seed_map, args.seed_modality = archive, "demo", "cloud"
+    ds = read_dataset(town)
+    return ds.samples[int(ds.run_indices(QUERY_RUN)[40])]
+
+
+def run(args: argparse.Namespace) -> int:
+    from service.cli import run as serve
+
+    if args.demo:
+        query = prepare_demo(args)
+        url = f"http://{args.host}:{args.port}"
+        print(
+            "vxp serve --demo: the map 'demo' fills with the day run's LiDAR scans in the background "
+            f"(progress: curl {url}/v1/maps/demo). Then ask where a night camera image was taken:\n"
+            f"  curl -s -F file=@{query.image} -F k=3 {url}/v1/maps/demo/query\n"
+            f"It was taken at northing {query.northing:.1f}, easting {query.easting:.1f}."
+        )
+    return serve(args)

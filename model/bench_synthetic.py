@@ -48,6 +48,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--runs", type=Path, default=Path("runs/bench-synthetic"), help="folder for the run folders")
     parser.add_argument("--out", type=Path, default=Path("benchmarks/synthetic.md"), help="report to write")
     parser.add_argument("--seed", type=int, default=0, help="town and training seed")
+    parser.add_argument("--variants", nargs="+", choices=list(VARIANTS), default=list(VARIANTS),
+                        help="variants to train now (several processes can share the work); the report covers every "
+                        "variant whose training has finished")
     parser.add_argument("--quiet", action="store_true", help="no progress bars")
 
 
@@ -89,7 +92,9 @@ def _machine() -> str:
     return f"{cpu}, {os.cpu_count()} cores visible, torch {torch.__version__}, {torch.get_num_threads()} threads"
 
 
-def write_report(path: Path, results: dict[str, dict[str, Evaluation]], runs: Path, command: str, synth_s: float | None) -> None:
+def write_report(
+    path: Path, results: dict[str, dict[str, Evaluation]], runs: Path, command: str, synth_s: float | None, missing: list[str]
+) -> None:
     lines = [
         "# Synthetic-town benchmark (CPU preset)",
         "",
@@ -126,6 +131,8 @@ def write_report(path: Path, results: dict[str, dict[str, Evaluation]], runs: Pa
         lines.append(f"| {variant} | " + " | ".join("-" if t is None else f"{t:.0f}" for t in times) + " |")
     if synth_s is not None:
         lines += ["", f"Generating the town took {synth_s:.0f} s."]
+    if missing:
+        lines += ["", f"Not trained yet (the study resumes where it stopped): {', '.join(missing)}."]
     lines += ["", "Per-run details: `RUN/eval/results.md`, recall curves `RUN/eval/recall_at_k.png`, loss curves `RUN/<stage>/loss_curve.png`."]
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text("\n".join(lines) + "\n", encoding="utf-8")
@@ -141,13 +148,18 @@ def run(args: argparse.Namespace) -> int:
         generate(preset("small", args.seed), args.data, progress)
         synth_s = time.time() - start
     dataset = read_dataset(args.data)
+    for variant in args.variants:
+        overrides, stages, image_from = VARIANTS[variant]
+        source = None if image_from is None else args.runs / image_from
+        _train(args.runs / variant, dataset, overrides, stages, source, args.data, args.seed, progress)
     results: dict[str, dict[str, Evaluation]] = {}
-    for variant, (overrides, stages, image_from) in VARIANTS.items():
+    for variant, (_, stages, _) in VARIANTS.items():
         run_dir = args.runs / variant
-        _train(run_dir, dataset, overrides, stages, None if image_from is None else args.runs / image_from, args.data, args.seed, progress)
-        modes = ["2D-2D"] if stages == ("image",) else list(MODES)
-        results[variant] = evaluate_run(run_dir, dataset, modes, progress=progress)
+        if all((run_dir / stage / "model.pt").is_file() for stage in stages):
+            modes = ["2D-2D"] if stages == ("image",) else list(MODES)
+            results[variant] = evaluate_run(run_dir, dataset, modes, progress=progress)
     command = "vxp bench synthetic " + " ".join(f"--{k} {v}" for k, v in (("data", args.data), ("runs", args.runs), ("out", args.out), ("seed", args.seed)))
-    write_report(args.out, results, args.runs, command, synth_s)
+    missing = [v for v in VARIANTS if v not in results]
+    write_report(args.out, results, args.runs, command, synth_s, missing)
     print(f"wrote {args.out}")
     return 0

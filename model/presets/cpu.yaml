@@ -6,7 +6,8 @@
 # - voxel grid: 0.8 x 0.8 x 0.4 m voxels (a 55^3 grid, output 14^3) instead of 0.4 x 0.4 x 0.2 (110^3, output
 #   28^3), and narrow channels (output D = 32, the image network's): a batch of 8 town scans trains in ~1 s
 #   instead of ~2.2 s at the paper's voxel size with the same channels, or ~20 s with the paper's channels.
-# - epochs: 10 / 4 / 4 instead of 100 / 30 / 30, with learning rates raised 10x to fit the shorter schedules.
+# - epochs: 10 / 2 / 2 instead of 100 / 30 / 30 (a stage-2 epoch over the town takes ~9 minutes here), with
+#   learning rates raised 10x to fit the shorter schedules.
 seed: 0
 image:
   backbone: mobilenet
@@ -30,8 +31,8 @@ train_image:
   lr: 1.0e-4
   batch: {start: 16, rate: 1.4, threshold: 0.7, maximum: 64}
 train_local:
-  epochs: 4
+  epochs: 2
   lr: 1.0e-3
 train_global:
-  epochs: 4
+  epochs: 2
   lr: 1.0e-3

@@ -11,6 +11,7 @@ import importlib
 
 BENCHMARKS: dict[str, tuple[str, str]] = {
     "synthetic": ("model.bench_synthetic", "train and evaluate VXP and its ablations on the small synthetic town"),
+    "encoders": ("export.bench", "CPU speed of the exported encoders: eager vs ONNX Runtime / TorchScript, int8, threads"),
     "service": ("service.bench", "FAISS search and HTTP query latency of the retrieval service"),
 }
 

@@ -1,0 +1,278 @@
+"""`vxp export`: a trained VXP run -> the self-contained artifact folder the service loads (docs/artifacts.md).
+
+    image_encoder.onnx   stage-1 image network behind a uint8 NHWC input (ImageEncoder), ONNX opset 17
+    cloud_encoder.pt     stage-3 cloud network behind one N x 3 | N x 4 cloud (CloudEncoder), torch.jit.script
+    manifest.json        sizes, range, baked camera, source hashes and the parity figures measured here
+
+Parity is measured on real samples of the run's dataset, with the exported files as the service will load them:
+every checked sample must reach cosine >= MIN_COSINE between exported and eager descriptors, and the top-k
+nearest-neighbour rankings of a small retrieval (all four modes among the checked samples) must be identical.
+The folder is built in a temporary sibling and renamed into place only once parity holds, so a failed export
+never leaves a folder the service could load.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import os
+import shutil
+import tempfile
+import warnings
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import Tensor, nn
+from tqdm import tqdm
+
+from model.cloud_network import CloudNetwork
+from model.config import from_dict
+from model.data.format import Calibration, PlaceDataset, read_dataset
+from model.errors import VxpError
+from model.image_network import ImageNetwork, ImageNetworkConfig
+from model.place_data import ImageCache, cloud_tensor
+from model.run_config import CONFIG_NAME, RunConfig, read_run_config
+from model.train_global import STAGE as GLOBAL_STAGE
+from model.train_image import STAGE as IMAGE_STAGE
+from model.train_image import load_image_network
+from model.train_local import load_cloud_network
+from model.training import load_weights
+
+FORMAT = "vxp-artifacts/1"
+IMAGE_FILE, CLOUD_FILE, MANIFEST_FILE = "image_encoder.onnx", "cloud_encoder.pt", "manifest.json"
+IMAGE_INPUT, IMAGE_OUTPUT = "image", "descriptor"
+OPSET = 17
+MIN_COSINE = 0.999
+RANK_DEPTH = 5  # top-k compared in the parity retrieval
+
+
+class ImageEncoder(nn.Module):
+    """uint8 RGB N x H x W x 3 -> descriptor N x D: what image_encoder.onnx computes (normalisation inside)."""
+
+    def __init__(self, network: ImageNetwork):
+        super().__init__()
+        self.network = network
+
+    def forward(self, image: Tensor) -> Tensor:
+        rgb = image.permute(0, 3, 1, 2).to(torch.float32) / 255.0  # the [0, 1] input ImageNetwork normalises
+        return self.network(rgb)[1]
+
+
+class CloudEncoder(nn.Module):
+    """One LiDAR cloud float N x 3 | N x 4 -> descriptor [D]: what cloud_encoder.pt computes.
+
+    Bad shapes and non-float dtypes raise ValueError (a builtin, so a process that never imported `model` gets
+    it as a plain torch.jit.Error with this message); non-finite and out-of-range points are dropped by the
+    voxeliser, and a cloud with no voxel left inside the image gets the head's bias (CloudNetwork's rule).
+    """
+
+    def __init__(self, network: CloudNetwork):
+        super().__init__()
+        self.network = network
+
+    def forward(self, points: Tensor) -> Tensor:
+        if points.dim() != 2 or (points.size(1) != 3 and points.size(1) != 4):
+            raise ValueError("cloud encoder: points must be N x 3 or N x 4 (x, y, z[, intensity]), got shape " + str(points.shape))
+        if not points.is_floating_point():
+            raise ValueError("cloud encoder: points must be float32, got " + str(points.dtype))
+        return self.network(points.to(torch.float32))[0]
+
+
+def export_image_encoder(network: ImageNetwork, height: int, width: int, path: Path) -> None:
+    """ONNX export with a dynamic batch axis at the fixed training resolution."""
+    # The legacy exporter (onnxscript, which dynamo needs, is not installed) puts children back in training mode
+    # unless the wrapper itself is in eval mode, which would export BatchNorm with batch statistics.
+    encoder = ImageEncoder(network).eval()
+    with torch.no_grad(), warnings.catch_warnings():
+        # The traced shape checks are constant at the fixed resolution, which is what the export means.
+        warnings.simplefilter("ignore", torch.jit.TracerWarning)
+        torch.onnx.export(
+            encoder,
+            (torch.zeros(2, height, width, 3, dtype=torch.uint8),),
+            str(path),
+            input_names=[IMAGE_INPUT],
+            output_names=[IMAGE_OUTPUT],
+            dynamic_axes={IMAGE_INPUT: {0: "batch"}, IMAGE_OUTPUT: {0: "batch"}},
+            opset_version=OPSET,
+            dynamo=False,
+        )
+
+
+def export_cloud_encoder(network: CloudNetwork, path: Path) -> None:
+    torch.jit.script(CloudEncoder(network).eval()).save(str(path))
+
+
+def onnx_session(path: Path, threads: int = 0, optimization: str = "all"):
+    """An onnxruntime CPU session (threads 0 = onnxruntime's default)."""
+    import onnxruntime
+
+    levels = {
+        "disabled": onnxruntime.GraphOptimizationLevel.ORT_DISABLE_ALL,
+        "basic": onnxruntime.GraphOptimizationLevel.ORT_ENABLE_BASIC,
+        "all": onnxruntime.GraphOptimizationLevel.ORT_ENABLE_ALL,
+    }
+    options = onnxruntime.SessionOptions()
+    options.graph_optimization_level = levels[optimization]
+    options.intra_op_num_threads = threads
+    options.inter_op_num_threads = 1
+    return onnxruntime.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
+
+
+def cosine(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Row-wise cosine similarity of two N x D arrays (1 for two all-zero rows, which agree)."""
+    a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
+    num, den = (a * b).sum(1), np.linalg.norm(a, axis=1) * np.linalg.norm(b, axis=1)
+    return np.where(den > 0, num / np.where(den > 0, den, 1.0), np.where(num == 0, 1.0, 0.0))
+
+
+def rankings(queries: np.ndarray, database: np.ndarray, depth: int) -> np.ndarray:
+    """Per query, the indices of its `depth` nearest database rows by Euclidean distance (stable on ties)."""
+    distances = ((queries[:, None, :].astype(np.float64) - database[None, :, :]) ** 2).sum(-1)
+    return np.argsort(distances, axis=1, kind="stable")[:, :depth]
+
+
+@dataclass(frozen=True)
+class Parity:
+    image_cosine: np.ndarray  # per checked sample
+    cloud_cosine: np.ndarray
+    sample_ids: list[str]
+    ranking_mismatches: list[str]  # "mode: query sample" where the exported top-k differs from eager
+
+    def failures(self) -> list[str]:
+        out = [
+            f"{name} encoder cosine {c:.6f} < {MIN_COSINE} on sample {sid}"
+            for name, values in (("image", self.image_cosine), ("cloud", self.cloud_cosine))
+            for sid, c in zip(self.sample_ids, values)
+            if not c >= MIN_COSINE  # NaN fails too
+        ]
+        return out + [f"nearest-neighbour ranking differs from eager for {m}" for m in self.ranking_mismatches]
+
+    def figures(self) -> dict[str, object]:
+        return {
+            "image_min_cosine": float(self.image_cosine.min()),
+            "cloud_min_cosine": float(self.cloud_cosine.min()),
+            "samples": len(self.sample_ids),
+            "rankings": f"top-{min(RANK_DEPTH, len(self.sample_ids))} identical in 2D-3D, 3D-2D, 2D-2D, 3D-3D",
+        }
+
+
+def parity_samples(dataset: PlaceDataset, count: int) -> np.ndarray:
+    """`count` samples spread evenly over the whole dataset (every run, so the retrieval has revisits)."""
+    if count < 2:
+        raise VxpError(f"export: parity needs at least 2 samples, got {count}")
+    return np.unique(np.linspace(0, len(dataset.samples) - 1, min(count, len(dataset.samples))).round().astype(np.int64))
+
+
+def check_parity(
+    image_net: ImageNetwork, image_cfg: ImageNetworkConfig, cloud_net: CloudNetwork, folder: Path,
+    dataset: PlaceDataset, indices: np.ndarray, progress: bool = True,
+) -> Parity:
+    """Exported (the files in `folder`, loaded as the service loads them) vs eager descriptors on `indices`."""
+    images = ImageCache(dataset, indices, image_cfg.image_width, image_cfg.image_height, progress=False)
+    session = onnx_session(folder / IMAGE_FILE)
+    scripted = torch.jit.load(str(folder / CLOUD_FILE)).eval()
+    eager_img, onnx_img, eager_cloud, script_cloud = [], [], [], []
+    with torch.no_grad():
+        for k, i in enumerate(tqdm(indices, desc="parity", unit="sample", disable=not progress, leave=False)):
+            eager_img.append(image_net(images.batch([i]))[1][0].numpy())
+            onnx_img.append(session.run([IMAGE_OUTPUT], {IMAGE_INPUT: images.images[k : k + 1]})[0][0])
+            cloud = cloud_tensor(dataset, i)
+            eager_cloud.append(cloud_net(cloud)[0].numpy())
+            script_cloud.append(scripted(cloud).numpy())
+    exported = {"2D": np.stack(onnx_img), "3D": np.stack(script_cloud)}
+    eager = {"2D": np.stack(eager_img), "3D": np.stack(eager_cloud)}
+    ids = [dataset.samples[int(i)].id for i in indices]
+    depth = min(RANK_DEPTH, len(indices))
+    mismatches = []
+    for q, d in (("2D", "3D"), ("3D", "2D"), ("2D", "2D"), ("3D", "3D")):
+        same = (rankings(exported[q], exported[d], depth) == rankings(eager[q], eager[d], depth)).all(axis=1)
+        mismatches += [f"{q}-{d} query {ids[j]}" for j in np.flatnonzero(~same)]
+    return Parity(cosine(exported["2D"], eager["2D"]), cosine(exported["3D"], eager["3D"]), ids, mismatches)
+
+
+def sha256_of(*paths: Path) -> str:
+    digest = hashlib.sha256()
+    for path in paths:
+        with open(path, "rb") as fh:
+            for block in iter(lambda: fh.read(1 << 20), b""):
+                digest.update(block)
+    return digest.hexdigest()
+
+
+def build_manifest(
+    run_dir: Path, cfg: RunConfig, image_cfg: ImageNetworkConfig, calibration: Calibration, folder: Path, parity: Parity
+) -> dict[str, object]:
+    voxel = cfg.cloud.voxel
+    return {
+        "format": FORMAT,
+        "descriptor_dim": image_cfg.descriptor_dim,
+        "metric": "l2",
+        "image_encoder": {"file": IMAGE_FILE, "input": IMAGE_INPUT, "output": IMAGE_OUTPUT,
+                          "width": image_cfg.image_width, "height": image_cfg.image_height},
+        "cloud_encoder": {"file": CLOUD_FILE, "point_cloud_range": [*voxel.range_min, *voxel.range_max],
+                          "voxel_size": list(voxel.voxel_size), "max_points_per_voxel": voxel.max_points,
+                          "max_voxels": voxel.max_voxels, "projection": cfg.cloud.projection},
+        "camera": {k: (list(map(list, v)) if k == "lidar_to_camera" else v) for k, v in dataclasses.asdict(calibration).items()},
+        "model_hash": sha256_of(folder / IMAGE_FILE, folder / CLOUD_FILE),
+        "source": {
+            "run": Path(run_dir).resolve().name,
+            "path": str(Path(run_dir).resolve()),
+            "config_sha256": sha256_of(Path(run_dir) / CONFIG_NAME),
+            # the two checkpoints the encoders come from, image then cloud, hashed in that order
+            "checkpoint_sha256": sha256_of(*checkpoints(run_dir)),
+        },
+        "parity": parity.figures(),
+    }
+
+
+def checkpoints(run_dir: Path) -> tuple[Path, Path]:
+    return Path(run_dir) / IMAGE_STAGE / "model.pt", Path(run_dir) / GLOBAL_STAGE / "model.pt"
+
+
+def export_run(run_dir: Path, out: Path, samples: int = 16, overwrite: bool = False, progress: bool = True) -> dict[str, object]:
+    """Write the artifact folder of a trained run to `out` once parity holds; returns the manifest."""
+    run_dir, out = Path(run_dir), Path(out)
+    if out.exists() and not overwrite:
+        raise VxpError(f"export: {out} already exists; remove it or pass --force to replace it")
+    cfg = read_run_config(run_dir)
+    for path in checkpoints(run_dir):
+        if not path.is_file():
+            raise VxpError(f"export: {path} is missing; train every stage of the run first (`vxp train all`)")
+    dataset = read_dataset(cfg.dataset)
+    indices = parity_samples(dataset, samples)
+    image_net, image_cfg = load_image_network(run_dir)
+    cloud_path = checkpoints(run_dir)[1]
+    cloud_net = load_cloud_network(cloud_path)
+    calibration = from_dict(Calibration, load_weights(cloud_path)["calibration"])
+
+    out.parent.mkdir(parents=True, exist_ok=True)
+    staging = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
+    os.chmod(staging, 0o755)  # mkdtemp makes it private; the service may run as another user
+    try:
+        export_image_encoder(image_net, image_cfg.image_height, image_cfg.image_width, staging / IMAGE_FILE)
+        export_cloud_encoder(cloud_net, staging / CLOUD_FILE)
+        parity = check_parity(image_net, image_cfg, cloud_net, staging, dataset, indices, progress)
+        failures = parity.failures()
+        if failures:
+            shown = "; ".join(failures[:5]) + (f"; and {len(failures) - 5} more" if len(failures) > 5 else "")
+            raise VxpError(f"export: parity failed, nothing written to {out}: {shown}")
+        manifest = build_manifest(run_dir, cfg, image_cfg, calibration, staging, parity)
+        (staging / MANIFEST_FILE).write_text(json.dumps(manifest, indent=2) + "\n", encoding="utf-8")
+        _move_into_place(staging, out)
+    finally:
+        shutil.rmtree(staging, ignore_errors=True)
+    return manifest
+
+
+def _move_into_place(staging: Path, out: Path) -> None:
+    """Rename the finished folder to `out` (a directory cannot be renamed over a non-empty one: move it aside)."""
+    old = None
+    if out.exists():
+        old = out.with_name(f".{out.name}.old-{os.getpid()}")
+        os.replace(out, old)
+    os.replace(staging, out)
+    if old is not None:
+        shutil.rmtree(old, ignore_errors=True)

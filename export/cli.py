@@ -1,0 +1,29 @@
+"""`vxp export RUN_DIR --out ARTIFACT_DIR`: write the artifact folder the service loads (export/artifacts.py)."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from export.artifacts import MIN_COSINE
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("run", type=Path, help="a trained run folder (all three stages finished)")
+    parser.add_argument("--out", type=Path, required=True, help="artifact folder to write")
+    parser.add_argument("--samples", type=int, default=16, help="dataset samples checked for parity (default 16)")
+    parser.add_argument("--force", action="store_true", help="replace an existing artifact folder")
+    parser.add_argument("--quiet", action="store_true", help="no progress bars")
+
+
+def run(args: argparse.Namespace) -> int:
+    from export.artifacts import export_run
+
+    manifest = export_run(args.run, args.out, args.samples, overwrite=args.force, progress=not args.quiet)
+    parity = manifest["parity"]
+    print(
+        f"wrote {args.out}: parity on {parity['samples']} samples, image min cosine {parity['image_min_cosine']:.6f},"
+        f" cloud min cosine {parity['cloud_min_cosine']:.6f} (>= {MIN_COSINE}), {parity['rankings']};"
+        f" model_hash {manifest['model_hash'][:16]}"
+    )
+    return 0

@@ -1,0 +1,42 @@
+"""`vxp bench encoders` pieces on the tiny exported run: the variants it times agree with eager, and the report."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+
+from export import bench
+from export.artifacts import IMAGE_FILE, ImageEncoder
+from model.data.format import read_dataset
+from model.run_config import read_run_config
+from model.train_image import load_image_network
+
+
+def test_latency_reports_median_and_p95() -> None:
+    calls = []
+    median, p95 = bench.latency(lambda: calls.append(1), warmup=2, repeats=5)
+    assert len(calls) == 7 and 0 <= median <= p95
+
+
+def test_every_image_variant_is_timed_and_the_fp32_ones_agree(artifacts: Path, trained: Path, tmp_path: Path) -> None:
+    net, cfg = load_image_network(trained)
+    variants = bench.image_variants(ImageEncoder(net).eval(), artifacts / IMAGE_FILE, tmp_path, threads=1, with_bf16=False)
+    images = bench.sample_images(read_dataset(read_run_config(trained).dataset), 3, cfg.image_width, cfg.image_height)
+    rows = bench.time_images(variants, images, warmup=1, repeats=2, progress=False)
+    assert [r.name for r in rows][0] == "eager PyTorch fp32" and len(rows) == 6
+    assert all(r.agreement >= 0.999 for r in rows if "fp32" in r.name)
+    assert all(-1.0 <= r.agreement <= 1.0 + 1e-9 and r.median_ms > 0 for r in rows)
+    out = tmp_path / "encoders.md"
+    manifest = {"source": {"run": "tiny"}, "model_hash": "ab" * 32, "image_encoder": {"width": 64, "height": 48}}
+    bench.write_report(out, {"image, CPU preset": rows}, {}, 40.0, 1.0, "vxp bench encoders X", manifest, 3.0, 0.5)
+    text = out.read_text()
+    assert "fp32: 40.0 GFLOP/s; bf16: 1.0 GFLOP/s" in text and "needs at least 1125 ms" in text
+    assert text.count("| ORT ") == 5 and "Not measured in this run" in text
+
+
+def test_verdict_compares_the_fastest_variant_with_the_targets() -> None:
+    rows = [bench.Timing("eager PyTorch fp32", 300.0, 310.0, 1.0), bench.Timing("a", 150.0, 160.0, 0.9999),
+            bench.Timing("b", 100.0, 120.0, 0.9995)]
+    verdict = bench._verdict(rows, fp32=450.0)
+    assert verdict.startswith("Fastest: b, p50 100 ms, 3.00x") and "not met" not in verdict and "take 100 ms" in verdict
+    assert "not met" in bench._verdict(rows[:2], fp32=450.0)  # 150 ms > 120 ms

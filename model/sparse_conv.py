@@ -39,15 +39,6 @@ class Rulebook(NamedTuple):
     out_shape: List[int]
 
 
-def _neighbour_table(in_rows: List[Tensor], out_rows: List[Tensor], num_out: int, num_in: int) -> Tensor:
-    """Per-offset (input row, output row) pairs -> the K_out x k^3 table (each output reads at most one input
-    per offset, so no entry is written twice)."""
-    table = torch.full((num_out, len(in_rows)), num_in, dtype=torch.long, device=in_rows[0].device)
-    for k in range(len(in_rows)):
-        table[out_rows[k], k] = in_rows[k]
-    return table
-
-
 def with_features(x: SparseTensor, features: Tensor) -> SparseTensor:
     """The same sites with new features (e.g. after BatchNorm or ReLU)."""
     return SparseTensor(features, x.indices, x.spatial_shape, x.batch_size)
@@ -70,23 +61,26 @@ def kernel_offsets(kernel_size: int, device: torch.device) -> Tensor:
 
 
 def submanifold_rulebook(indices: Tensor, spatial_shape: List[int], kernel_size: int) -> Rulebook:
-    """Pairs (input row, output row) per offset, output sites = input sites (submanifold convolution)."""
+    """Neighbour table of a submanifold convolution (output sites = input sites), all offsets at once."""
+    n = indices.size(0)
     keys = site_keys(indices, spatial_shape)
     sorted_keys, order = torch.sort(keys)
     bounds = torch.tensor(spatial_shape, device=indices.device)
-    rows = torch.arange(indices.size(0), device=indices.device)
-    in_rows: List[Tensor] = []
-    out_rows: List[Tensor] = []
-    for offset in kernel_offsets(kernel_size, indices.device) - kernel_size // 2:
-        neighbour = indices.clone()
-        neighbour[:, 1:] += offset
-        valid = ((neighbour[:, 1:] >= 0) & (neighbour[:, 1:] < bounds)).all(dim=1)
-        query = site_keys(neighbour, spatial_shape)
-        position = torch.searchsorted(sorted_keys, query).clamp(max=keys.numel() - 1)
-        hit = valid & (sorted_keys[position] == query)  # out-of-grid neighbours may alias a real key: masked
-        in_rows.append(order[position[hit]])
-        out_rows.append(rows[hit])
-    return Rulebook(_neighbour_table(in_rows, out_rows, indices.size(0), indices.size(0)), indices, spatial_shape)
+    offsets = kernel_offsets(kernel_size, indices.device) - kernel_size // 2  # k^3 x 3
+    neighbour = indices[:, 1:].unsqueeze(1) + offsets.unsqueeze(0)  # N x k^3 x 3
+    valid = ((neighbour >= 0) & (neighbour < bounds)).all(dim=2)
+    if n == 0:
+        return Rulebook(torch.zeros((0, offsets.size(0)), dtype=torch.long, device=indices.device), indices, spatial_shape)
+    query = _keys(indices[:, 0].unsqueeze(1), neighbour, spatial_shape)
+    position = torch.searchsorted(sorted_keys, query.reshape(-1)).clamp(max=n - 1).reshape(query.shape)
+    hit = valid & (sorted_keys[position] == query)  # out-of-grid neighbours may alias a real key: masked
+    table = torch.where(hit, order[position], torch.full_like(position, n))
+    return Rulebook(table, indices, spatial_shape)
+
+
+def _keys(batch: Tensor, zyx: Tensor, spatial_shape: List[int]) -> Tensor:
+    """site_keys for a batch column (... x 1) and sites (... x 3) of any leading shape."""
+    return ((batch * spatial_shape[0] + zyx[..., 0]) * spatial_shape[1] + zyx[..., 1]) * spatial_shape[2] + zyx[..., 2]
 
 
 def sparse_conv_output_shape(spatial_shape: List[int], kernel_size: int, stride: int, padding: int) -> List[int]:
@@ -102,20 +96,17 @@ def sparse_conv_rulebook(indices: Tensor, spatial_shape: List[int], kernel_size:
     if min(out_shape) < 1:
         raise VxpError(f"sparse conv: grid {spatial_shape} is too small for kernel {kernel_size}, padding {padding}")
     bounds = torch.tensor(out_shape, device=indices.device)
-    rows = torch.arange(indices.size(0), device=indices.device)
-    candidate_rows: List[Tensor] = []
-    candidate_keys: List[Tensor] = []
-    for offset in kernel_offsets(kernel_size, indices.device):
-        numerator = indices[:, 1:] + padding - offset
-        out = torch.div(numerator, stride, rounding_mode="floor")
-        valid = ((numerator % stride == 0) & (out >= 0) & (out < bounds)).all(dim=1)
-        site = torch.cat([indices[:, :1], out], dim=1)[valid]
-        candidate_rows.append(rows[valid])
-        candidate_keys.append(site_keys(site, out_shape))
-    counts = [k.numel() for k in candidate_keys]
-    out_keys, inverse = torch.unique(torch.cat(candidate_keys), sorted=True, return_inverse=True)
-    out_rows = list(torch.split(inverse, counts))
-    table = _neighbour_table(candidate_rows, out_rows, out_keys.numel(), indices.size(0))
+    offsets = kernel_offsets(kernel_size, indices.device)  # k^3 x 3
+    numerator = indices[:, 1:].unsqueeze(1) + padding - offsets.unsqueeze(0)  # N x k^3 x 3
+    out = torch.div(numerator, stride, rounding_mode="floor")
+    valid = ((numerator % stride == 0) & (out >= 0) & (out < bounds)).all(dim=2)
+    rows = torch.arange(indices.size(0), device=indices.device).unsqueeze(1).expand_as(valid)[valid]
+    kernel = torch.arange(offsets.size(0), device=indices.device).unsqueeze(0).expand_as(valid)[valid]
+    keys = _keys(indices[:, 0].unsqueeze(1).expand_as(valid)[valid], out[valid], out_shape)
+    out_keys, inverse = torch.unique(keys, sorted=True, return_inverse=True)
+    # Each output reads at most one input per offset, so no entry is written twice.
+    table = torch.full((out_keys.numel(), offsets.size(0)), indices.size(0), dtype=torch.long, device=indices.device)
+    table[inverse, kernel] = rows
     return Rulebook(table, sites_from_keys(out_keys, out_shape), out_shape)
 
 

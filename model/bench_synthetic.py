@@ -24,10 +24,7 @@ from model.data.format import HEADER_NAME, read_dataset
 from model.evaluate import MODES, evaluate_run
 from model.metrics import Evaluation
 from model.run_config import CONFIG_NAME, new_run_config, read_run_config, save_run_config
-from model.train import reuse_image_network
-from model.train_global import train_global
-from model.train_image import train_image
-from model.train_local import train_local
+from model.train import reuse_image_network, train_stage
 
 # variant -> (overrides of the cpu preset, stages trained, run whose image network it reuses)
 VARIANTS: dict[str, tuple[list[str], tuple[str, ...], str | None]] = {
@@ -63,12 +60,7 @@ def _train(run_dir: Path, dataset, overrides: list[str], stages: tuple[str, ...]
     if image_from is not None:
         reuse_image_network(run_dir, image_from, cfg)
     for stage in stages:
-        if stage == "image":
-            train_image(run_dir, dataset, cfg.image, cfg.train_image, cfg.seed, progress)
-        elif stage == "local":
-            train_local(run_dir, dataset, cfg.cloud, cfg.train_local, cfg.seed, progress)
-        else:
-            train_global(run_dir, dataset, cfg.cloud, cfg.train_global, cfg.seed, progress)
+        train_stage(run_dir, dataset, cfg, stage, progress)
 
 
 def _stage_time(run_dir: Path, stage: str) -> float | None:

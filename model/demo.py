@@ -14,6 +14,7 @@ from __future__ import annotations
 import argparse
 import csv
 import io
+import json
 import tarfile
 from pathlib import Path
 
@@ -48,7 +49,7 @@ def _seed_archive(town: Path, archive: Path) -> None:
             s = ds.samples[i]
             name = f"clouds/{s.cloud.name}"
             tar.add(s.cloud, arcname=name)
-            writer.writerow([name, s.northing, s.easting, s.height, s.yaw, s.timestamp_us * 1e-6, f'{{"run": "{s.run}", "condition": "{s.condition}"}}'])
+            writer.writerow([name, s.northing, s.easting, s.height, s.yaw, s.timestamp_us * 1e-6, json.dumps({"run": s.run, "condition": s.condition})])
         data = rows.getvalue().encode()
         info = tarfile.TarInfo("places.csv")
         info.size = len(data)

@@ -12,7 +12,7 @@ import argparse
 import shutil
 from pathlib import Path
 
-from model.data.format import read_dataset
+from model.data.format import PlaceDataset, read_dataset
 from model.errors import VxpError
 from model.run_config import CONFIG_NAME, RunConfig, new_run_config, read_run_config, save_run_config
 from model.train_global import train_global
@@ -59,19 +59,20 @@ def reuse_image_network(run_dir: Path, source: Path, cfg: RunConfig) -> None:
         shutil.copytree(src, dst, dirs_exist_ok=True)
 
 
+def train_stage(run_dir: Path, dataset: PlaceDataset, cfg: RunConfig, stage: str, progress: bool = True) -> Path:
+    """Train (or resume, or skip when finished) one stage of a run; returns its model.pt."""
+    if stage == "image":
+        return train_image(run_dir, dataset, cfg.image, cfg.train_image, cfg.seed, progress)
+    if stage == "local":
+        return train_local(run_dir, dataset, cfg.cloud, cfg.train_local, cfg.seed, progress)
+    return train_global(run_dir, dataset, cfg.cloud, cfg.train_global, cfg.seed, progress)
+
+
 def run(args: argparse.Namespace) -> int:
     cfg = prepare_run(args.run, args.dataset, args.preset, args.overrides)
     if args.image_from is not None:
         reuse_image_network(args.run, args.image_from, cfg)
     dataset = read_dataset(cfg.dataset)
-    progress = not args.quiet
-    stages = STAGES if args.stage == "all" else (args.stage,)
-    for stage in stages:
-        if stage == "image":
-            path = train_image(args.run, dataset, cfg.image, cfg.train_image, cfg.seed, progress)
-        elif stage == "local":
-            path = train_local(args.run, dataset, cfg.cloud, cfg.train_local, cfg.seed, progress)
-        else:
-            path = train_global(args.run, dataset, cfg.cloud, cfg.train_global, cfg.seed, progress)
-        print(f"stage {stage}: {path}")
+    for stage in STAGES if args.stage == "all" else (args.stage,):
+        print(f"stage {stage}: {train_stage(args.run, dataset, cfg, stage, not args.quiet)}")
     return 0

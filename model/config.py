@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
+import re
 import types
 import typing
 from pathlib import Path
@@ -24,6 +25,9 @@ T = TypeVar("T")
 
 def preset_names() -> list[str]:
     return sorted(p.stem for p in PRESETS_DIR.glob("*.yaml"))
+
+
+_FLOAT = re.compile(r"[-+]?(\d+\.?\d*|\.\d+)([eE][-+]?\d+)?")
 
 
 def _coerce(value: Any, hint: Any, where: str) -> Any:
@@ -63,6 +67,8 @@ def _coerce(value: Any, hint: Any, where: str) -> Any:
     if hint is Any:
         return value
     if hint is float:
+        if isinstance(value, str) and _FLOAT.fullmatch(value.strip()):
+            return float(value)  # YAML 1.1 reads exponents without a dot ("1e-5") as strings
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise VxpError(f"{where}: expected a number, got {value!r}")
         return float(value)

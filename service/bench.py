@@ -1,7 +1,8 @@
 """`vxp bench service`: retrieval-service speed, written to benchmarks/service.md.
 
 Two parts. (1) FAISS search time per query (one query at a time, as the service searches) for maps of synthetic
-descriptors, exact vs HNSW vs IVF with the service's own index parameters, and their recall@1 against exact.
+descriptors, exact vs HNSW vs IVF as the service builds them, and their recall@1 against exact, for the service's
+search breadth (efSearch, nprobe) and a sweep around it from the same index, which is how those defaults are chosen.
 (2) With --artifacts: end-to-end HTTP query latency (p50/p95) for image and cloud queries and the throughput of
 concurrent clients, against a server started on loopback over a temporary store.
 
@@ -28,9 +29,11 @@ import faiss
 import numpy as np
 from tqdm import tqdm
 
-from service.index import INDEX_KINDS, build_index
+from service.index import HNSW_EF_SEARCH, INDEX_KINDS, IVF_NPROBE, build_index, set_search_parameters
 
 PLACES_PER_CLUSTER = 20
+EF_SEARCH_SWEEP = (64, 128, 256, 512)
+NPROBE_SWEEP = (16, 32, 64, 128, 256)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -53,6 +56,17 @@ def synthetic(n: int, dim: int, queries: int, seed: int = 0) -> tuple[np.ndarray
     return base, query
 
 
+def _settings(kind: str) -> list[tuple[str, dict[str, int]]]:
+    """(label, set_search_parameters arguments) per search breadth measured for an index kind."""
+    if kind == "hnsw":
+        return [(f"efSearch {ef}" + (" (service)" if ef == HNSW_EF_SEARCH else ""), {"ef_search": ef})
+                for ef in sorted({*EF_SEARCH_SWEEP, HNSW_EF_SEARCH})]
+    if kind == "ivf":
+        return [(f"nprobe {n}" + (" (service)" if n == IVF_NPROBE else ""), {"nprobe": n})
+                for n in sorted({*NPROBE_SWEEP, IVF_NPROBE})]
+    return [("", {})]
+
+
 def faiss_rows(sizes: list[int], dim: int, queries: int) -> list[dict[str, object]]:
     rows = []
     for n in sizes:
@@ -63,19 +77,24 @@ def faiss_rows(sizes: list[int], dim: int, queries: int) -> list[dict[str, objec
             start = time.perf_counter()
             index = build_index(kind, dim, ids, base)
             build = time.perf_counter() - start
-            found = np.empty(queries, dtype=np.int64)
-            times = np.empty(queries)
-            for i in tqdm(range(queries), desc=f"{kind} n={n}", leave=False):
-                start = time.perf_counter()
-                found[i] = index.search(query[i : i + 1], 1)[1][0, 0]
-                times[i] = time.perf_counter() - start
-            if kind == "exact":
-                truth = found.copy()
-            recall = float((found == truth).mean())
-            rows.append({"places": n, "kind": kind, "build_s": build, "p50_ms": 1e3 * np.percentile(times, 50),
-                         "p95_ms": 1e3 * np.percentile(times, 95), "recall": recall,
-                         "index": type(faiss.downcast_index(index.index)).__name__})
-            tqdm.write(f"{kind} n={n}: build {build:.1f} s, p50 {rows[-1]['p50_ms']:.3f} ms, recall@1 {recall:.3f}")
+            name = type(faiss.downcast_index(index.index)).__name__
+            settings = _settings(kind) if name != "IndexFlatL2" else [("", {})]  # small IVF maps are exact
+            for label, parameters in settings:
+                set_search_parameters(index, **parameters)
+                found = np.empty(queries, dtype=np.int64)
+                times = np.empty(queries)
+                for i in tqdm(range(queries), desc=f"{kind} {label} n={n}", leave=False):
+                    start = time.perf_counter()
+                    found[i] = index.search(query[i : i + 1], 1)[1][0, 0]
+                    times[i] = time.perf_counter() - start
+                if kind == "exact":
+                    truth = found.copy()
+                recall = float((found == truth).mean())
+                rows.append({"places": n, "kind": kind, "setting": label, "build_s": build, "index": name,
+                             "p50_ms": 1e3 * np.percentile(times, 50), "p95_ms": 1e3 * np.percentile(times, 95),
+                             "recall": recall})
+                tqdm.write(f"{kind} {label} n={n}: build {build:.1f} s, p50 {rows[-1]['p50_ms']:.3f} ms, recall@1 {recall:.3f}")
+            set_search_parameters(index)
             del index
     return rows
 
@@ -181,10 +200,11 @@ def report(faiss_table: list[dict[str, object]], http_table: list[dict[str, obje
              f"Written by `{command}` on {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}, CPU only.", "",
              "## FAISS search per query (one query at a time, synthetic clustered descriptors)", "",
              "Target: a 1M-place map answers in <= 5 ms per query (search alone) with recall@1 >= 0.99 vs exact.", "",
-             "| places | kind | FAISS index | build s | p50 ms | p95 ms | recall@1 vs exact |",
-             "|---:|---|---|---:|---:|---:|---:|"]
+             "Each index is built once; the search breadth is then varied on it (\"(service)\": the service's setting).", "",
+             "| places | kind | FAISS index | search breadth | build s | p50 ms | p95 ms | recall@1 vs exact |",
+             "|---:|---|---|---|---:|---:|---:|---:|"]
     for row in faiss_table:
-        lines.append(f"| {row['places']:,} | {row['kind']} | {row['index']} | {row['build_s']:.1f} |"
+        lines.append(f"| {row['places']:,} | {row['kind']} | {row['index']} | {row['setting']} | {row['build_s']:.1f} |"
                      f" {row['p50_ms']:.3f} | {row['p95_ms']:.3f} | {row['recall']:.3f} |")
     lines += ["", "## End-to-end HTTP query over loopback (encode + search + JSON), 200-place cloud map", ""]
     if args.artifacts:

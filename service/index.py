@@ -28,7 +28,8 @@ HNSW_M = 32  # neighbours per node
 HNSW_EF_CONSTRUCTION = 80
 HNSW_EF_SEARCH = 128  # search breadth: recall@1 vs exact 0.997 at 100k places, 0.980 at 1M (benchmarks/service.md)
 IVF_MIN_PLACES = 10_000  # below this an IVF map is searched exactly (exact is already sub-millisecond there)
-IVF_NPROBE_FRACTION = 1 / 16  # lists probed out of nlist
+IVF_NPROBE = 64  # lists probed, whatever nlist (4 sqrt(n)); the search cost grows as sqrt(n)
+IVF_TRAIN_POINTS_PER_LIST = 64  # k-means sample; FAISS's default 256 makes a 1M-place build take ~10 minutes
 SAVE_DUTY_FACTOR = 20  # periodic saves take at most ~1/20 of the time
 
 log = logging.getLogger("vxp.service")
@@ -74,19 +75,29 @@ def build_index(kind: str, dim: int, ids: np.ndarray, vectors: np.ndarray) -> fa
     if kind == "hnsw":
         inner = faiss.IndexHNSWFlat(dim, HNSW_M)
         inner.hnsw.efConstruction = HNSW_EF_CONSTRUCTION
-        inner.hnsw.efSearch = HNSW_EF_SEARCH
     elif kind == "ivf" and len(ids) >= IVF_MIN_PLACES:
         # The usual 4 sqrt(n) lists, but at least 39 training points per list (FAISS's k-means minimum).
         nlist = int(min(4 * math.sqrt(len(ids)), len(ids) / 39))
         inner = faiss.IndexIVFFlat(faiss.IndexFlatL2(dim), dim, nlist)
+        inner.cp.max_points_per_centroid = IVF_TRAIN_POINTS_PER_LIST
         inner.train(vectors)
-        inner.nprobe = max(1, int(nlist * IVF_NPROBE_FRACTION))
     else:
         inner = faiss.IndexFlatL2(dim)
     index = faiss.IndexIDMap2(inner)
+    set_search_parameters(index)
     if len(ids):
         index.add_with_ids(vectors, ids)
     return index
+
+
+def set_search_parameters(index: faiss.IndexIDMap2, ef_search: int = HNSW_EF_SEARCH, nprobe: int = IVF_NPROBE) -> None:
+    """The search breadth of an HNSW or IVF index (kept in the saved file, so also re-applied on load: a saved
+    index then follows these constants when they change)."""
+    inner = faiss.downcast_index(index.index)
+    if isinstance(inner, faiss.IndexHNSWFlat):
+        inner.hnsw.efSearch = ef_search
+    elif isinstance(inner, faiss.IndexIVFFlat):
+        inner.nprobe = min(nprobe, inner.nlist)
 
 
 def index_ids(index: faiss.IndexIDMap2) -> np.ndarray:
@@ -151,7 +162,10 @@ class MapIndex:
         inner = faiss.downcast_index(index.index)
         wanted = {"exact": (faiss.IndexFlatL2,), "hnsw": (faiss.IndexHNSWFlat,),
                   "ivf": (faiss.IndexFlatL2, faiss.IndexIVFFlat)}[self.kind]
-        return index if isinstance(inner, wanted) else None
+        if not isinstance(inner, wanted):
+            return None
+        set_search_parameters(index)
+        return index
 
     def rebuild(self) -> None:
         with self._writer:

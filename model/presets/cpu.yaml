@@ -6,8 +6,10 @@
 # - voxel grid: 0.8 x 0.8 x 0.4 m voxels (a 55^3 grid, output 14^3) instead of 0.4 x 0.4 x 0.2 (110^3, output
 #   28^3), and narrow channels (output D = 32, the image network's): a batch of 8 town scans trains in ~1 s
 #   instead of ~2.2 s at the paper's voxel size with the same channels, or ~20 s with the paper's channels.
-# - epochs: 10 / 2 / 2 instead of 100 / 30 / 30 (a stage-2 epoch over the town takes ~9 minutes here), with
-#   learning rates raised 10x to fit the shorter schedules.
+# - epochs: 40 / 8 / 8 instead of 100 / 30 / 30 (a stage-2 or stage-3 epoch over the town's ~1,000 training
+#   samples takes ~2 minutes on one core here), with learning rates raised 10x to fit the shorter schedules.
+#   The previous study's 10 / 2 / 2 left stage 1 at 2D-2D R@1 43.7 (30 epochs: 76.9) and the cloud descriptors
+#   collapsed to a spread of 0.14 of the image descriptors' after ~250 stage-2/3 steps.
 seed: 0
 image:
   backbone: mobilenet
@@ -27,12 +29,12 @@ cloud:
     encoder3: [32, 32]
   projection: perspective
 train_image:
-  epochs: 10
+  epochs: 40
   lr: 1.0e-4
   batch: {start: 16, rate: 1.4, threshold: 0.7, maximum: 64}
 train_local:
-  epochs: 2
+  epochs: 8
   lr: 1.0e-3
 train_global:
-  epochs: 2
+  epochs: 8
   lr: 1.0e-3

@@ -36,6 +36,8 @@ def write(tmp_path: Path, text: str) -> Path:
 def test_yaml_and_overrides_build_typed_objects(tmp_path: Path) -> None:
     cfg = load_config(Outer, write(tmp_path, "name: y\ninner: {epochs: 5}\n"), ["inner.lr=0.5", "inner.size=[8, 6]"])
     assert cfg == Outer(name="y", inner=Inner(epochs=5, lr=0.5, size=(8, 6)))
+    # YAML 1.1 reads "1e-5" (no dot) as a string; a float field still takes it as the number.
+    assert load_config(Outer, write(tmp_path, "name: y\n"), ["inner.lr=1e-5"]).inner.lr == 1e-5
     saved = tmp_path / "resolved.yaml"
     digest = save_config(cfg, saved)
     assert config_from_file(Outer, saved) == cfg and len(digest) == 64
@@ -46,6 +48,7 @@ def test_yaml_and_overrides_build_typed_objects(tmp_path: Path) -> None:
     [
         ("inner: {epoch: 5}\n", [], r"inner: unknown key\(s\) epoch"),
         ("inner: {epochs: five}\n", [], r"inner\.epochs: expected an integer, got 'five'"),
+        ("inner: {lr: 1e-5x}\n", [], r"inner\.lr: expected a number, got '1e-5x'"),
         ("inner: {kind: c}\n", [], r"inner\.kind: expected one of \['a', 'b'\]"),
         ("inner: {size: [1, 2, 3]}\n", [], r"inner\.size: expected 2 values, got 3"),
         ("name: y\n", ["inner.lr"], r"expected key=value"),

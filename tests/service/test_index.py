@@ -7,7 +7,7 @@ import threading
 import faiss
 import numpy as np
 
-from service.index import IVF_MIN_PLACES, MapIndex, build_index, index_ids
+from service.index import HNSW_EF_SEARCH, IVF_MIN_PLACES, MapIndex, build_index, index_ids
 from service.store import Pose, Store
 
 
@@ -85,6 +85,21 @@ def test_hnsw_and_ivf_find_the_exact_neighbours_of_stored_points(tmp_path) -> No
         assert isinstance(faiss.downcast_index(index.index), inner)
         _, found = index.search(vectors[:50], 1)
         assert (found[:, 0] == ids[:50]).mean() >= 0.98
+
+
+def test_a_saved_index_takes_the_current_search_breadth(tmp_path) -> None:
+    """efSearch is stored in the index file; loading re-applies the service's value, so a change of the
+    constant reaches indexes saved before it."""
+    store, _, _ = filled_store(tmp_path, n=50, kind="hnsw")
+    index = map_index(store, tmp_path)
+    index.load()
+    faiss.downcast_index(index._index.index).hnsw.efSearch = 7  # as if saved by an older version
+    assert index.save_if_changed(force=True)
+    saved = faiss.deserialize_index(np.fromfile(index.path, dtype=np.uint8))
+    assert faiss.downcast_index(saved.index).hnsw.efSearch == 7
+    again = map_index(store, tmp_path)
+    assert again.load() == "loaded"
+    assert faiss.downcast_index(again._index.index).hnsw.efSearch == HNSW_EF_SEARCH
 
 
 def test_deleting_from_hnsw_rebuilds(tmp_path) -> None:

@@ -25,6 +25,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seed-modality", default="cloud", choices=["image", "cloud"],
                         help="what the seed map holds (default cloud: query it with camera images, 2D-3D)")
     parser.add_argument("--log-level", default="info", choices=["critical", "error", "warning", "info", "debug"])
+    parser.add_argument("--openapi", type=Path, metavar="FILE",
+                        help="write the OpenAPI spec (JSON) to FILE and exit, for client generators; needs no artifacts")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -33,6 +35,9 @@ def run(args: argparse.Namespace) -> int:
     from service.encoders import check_artifacts
     from service.main import create_app
     from service.settings import Settings
+
+    if args.openapi is not None:
+        return write_openapi(args.openapi)
 
     for name in ("artifacts", "store", "seed_archive", "seed_map", "seed_modality"):
         if getattr(args, name) is not None:
@@ -48,6 +53,26 @@ def run(args: argparse.Namespace) -> int:
     if not settings.admin_token:
         print("vxp serve: no admin token (VXP_ADMIN_TOKEN): the service is read-only", file=sys.stderr)
     uvicorn.run(create_app(settings), host=args.host, port=args.port, log_level=args.log_level)
+    return 0
+
+
+def openapi_spec() -> dict:
+    """The app's OpenAPI document; the routes do not depend on the settings, so none are needed."""
+    from service.main import create_app
+    from service.settings import Settings
+
+    return create_app(Settings(artifacts=Path("."), store=Path("."))).openapi()
+
+
+def write_openapi(path: Path) -> int:
+    import json
+
+    try:
+        path.write_text(json.dumps(openapi_spec(), indent=2, sort_keys=True) + "\n", encoding="utf-8")
+    except OSError as err:
+        print(f"vxp serve: error: cannot write {path}: {err.strerror}", file=sys.stderr)
+        return 2
+    print(f"wrote {path}")
     return 0
 
 

@@ -183,7 +183,9 @@ def install_error_handlers(app: FastAPI) -> None:
 def create_app(settings: Settings | None = None) -> FastAPI:
     """The app; settings default to the VXP_* environment variables."""
     settings = settings or Settings.from_env()
-    app = FastAPI(title="VXP place recognition service", version="1", description=DESCRIPTION, lifespan=lifespan)
+    # operationId = the route's function name (create_map, query_file, ...): generated clients get those names.
+    app = FastAPI(title="VXP place recognition service", version="1", description=DESCRIPTION, lifespan=lifespan,
+                  generate_unique_id_function=lambda route: route.name)
     app.state.settings = settings
     for module in (system, maps, places, query, jobs):
         app.include_router(module.router)

@@ -40,3 +40,15 @@ def test_settings_come_from_the_environment() -> None:
         Settings.from_env({"VXP_ARTIFACTS": "a", "VXP_STORE": "s", "VXP_MAX_POINTS": "many"})
     with pytest.raises(ConfigError, match="VXP_STORE"):
         Settings.from_env({"VXP_ARTIFACTS": "a"})
+
+
+def test_openapi_spec_is_written_without_artifacts(tmp_path: Path) -> None:
+    import json
+
+    from service.cli import openapi_spec
+
+    result = serve("--openapi", str(tmp_path / "spec.json"))
+    assert result.returncode == 0, result.stderr
+    assert json.loads((tmp_path / "spec.json").read_text()) == openapi_spec()
+    unwritable = serve("--openapi", str(tmp_path / "no" / "such" / "spec.json"))
+    assert unwritable.returncode == 2 and "cannot write" in unwritable.stderr and "Traceback" not in unwritable.stderr

@@ -35,9 +35,8 @@ VARIANTS: dict[str, tuple[list[str], tuple[str, ...], str | None]] = {
         ["image.backbone=vit", "image.pretrained=null", "image.vit_patch_size=16", "image.vit_embed_dim=192",
          "image.vit_depth=6", "image.vit_num_heads=3",
          # the reference's ViT learning rate: the preset's 10x-raised 1e-4 collapsed the from-scratch ViT
-         # (every descriptor equal, loss stuck at the margin) in an earlier study. 14 epochs take about the
-         # wall time of the MobileNet's 40 here (~2.7 vs ~1 minute per epoch): the comparison is at equal time.
-         "train_image.lr=1e-5", "train_image.epochs=14"],
+         # (every descriptor equal, loss stuck at the margin) in an earlier study
+         "train_image.lr=1e-5"],
         ("image",),
         None,
     ),

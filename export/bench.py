@@ -14,6 +14,7 @@ The floor: this CPU's measured fp32 and bf16 matmul throughput, and what it impl
 from __future__ import annotations
 
 import argparse
+import copy
 import dataclasses
 import json
 import os
@@ -98,6 +99,13 @@ def image_variants(encoder: ImageEncoder, onnx_path: Path, work: Path, threads: 
         with torch.inference_mode(), torch.autocast("cpu", dtype=torch.bfloat16):
             return encoder(torch.from_numpy(x)).float().numpy()
 
+    # Weights stored in bf16 once, so autocast has no fp32 weight to cast on every call.
+    encoder_bf16 = copy.deepcopy(encoder).to(torch.bfloat16) if with_bf16 else None
+
+    def eager_bf16_weights(x: np.ndarray) -> np.ndarray:
+        with torch.inference_mode(), torch.autocast("cpu", dtype=torch.bfloat16):
+            return encoder_bf16(torch.from_numpy(x)).float().numpy()
+
     def ort(path: Path, n_threads: int, level: str = "all") -> Callable[[np.ndarray], np.ndarray]:
         session = onnx_session(path, n_threads, level)
         return lambda x: session.run([IMAGE_OUTPUT], {IMAGE_INPUT: x})[0]
@@ -105,6 +113,7 @@ def image_variants(encoder: ImageEncoder, onnx_path: Path, work: Path, threads: 
     variants: list[ImageVariant] = [("eager PyTorch fp32", eager)]
     if with_bf16:
         variants.append(("eager PyTorch bf16 autocast", eager_bf16))
+        variants.append(("eager PyTorch bf16 autocast, bf16 weights", eager_bf16_weights))
     other = 2 if threads == 1 else 1
     variants += [
         (f"ORT fp32, basic graph opts, {threads} thread(s)", ort(onnx_path, threads, "basic")),

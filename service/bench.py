@@ -122,6 +122,8 @@ def http_rows(artifacts: Path, http_queries: int, clients: int) -> list[dict[str
         return buffer.getvalue()
 
     def cloud(i: int) -> bytes:
+        # Uniform points are the sparse convolutions' worst case (a real scan lies on surfaces and fills far fewer
+        # voxels; benchmarks/encoders.md times real scans): an upper bound on the cloud query latency.
         points = np.random.default_rng(i).uniform(low, high, size=(20_000, 3)).astype(np.float32)
         return np.hstack([points, np.zeros((len(points), 1), np.float32)]).tobytes()  # KITTI .bin
 
@@ -144,7 +146,7 @@ def http_rows(artifacts: Path, http_queries: int, clients: int) -> list[dict[str
                                 data={"northing": float(rng.uniform(0, 1000)), "easting": 0.0},
                                 headers=headers).raise_for_status()
                 rows = []
-                for modality, make in (("image (JPEG)", image), ("cloud (KITTI .bin, 20k points)", cloud)):
+                for modality, make in (("image (JPEG)", image), ("cloud (.bin, 20k points uniform in the range box: the worst case, ~every point its own voxel)", cloud)):
                     files = [make(10_000 + i) for i in range(http_queries)]
                     times = [_timed_query(client, data) for data in tqdm(files, desc=modality, leave=False)]
                     rows.append({"query": modality, "p50_ms": 1e3 * np.percentile(times, 50),

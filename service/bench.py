@@ -94,7 +94,6 @@ def faiss_rows(sizes: list[int], dim: int, queries: int) -> list[dict[str, objec
                              "p50_ms": 1e3 * np.percentile(times, 50), "p95_ms": 1e3 * np.percentile(times, 95),
                              "recall": recall})
                 tqdm.write(f"{kind} {label} n={n}: build {build:.1f} s, p50 {rows[-1]['p50_ms']:.3f} ms, recall@1 {recall:.3f}")
-            set_search_parameters(index)
             del index
     return rows
 

@@ -35,6 +35,7 @@ def run(args: argparse.Namespace) -> int:
     from service.encoders import check_artifacts
     from service.main import create_app
     from service.settings import Settings
+    from service.store import StoreLock
 
     if args.openapi is not None:
         return write_openapi(args.openapi)
@@ -47,8 +48,12 @@ def run(args: argparse.Namespace) -> int:
         check_artifacts(settings.artifacts)  # the common mistakes as one line here, not a trace from the lifespan
         if settings.seed_archive is not None and not settings.seed_archive.is_file():
             raise ConfigError(f"the seed archive {settings.seed_archive} does not exist")
+        StoreLock(settings.store).release()  # a store in use as one line here; the service takes it for good
     except ConfigError as err:
         print(f"vxp serve: error: {err}", file=sys.stderr)
+        return 2
+    except OSError as err:
+        print(f"vxp serve: error: cannot use the store {settings.store}: {err.strerror}", file=sys.stderr)
         return 2
     if not settings.admin_token:
         print("vxp serve: no admin token (VXP_ADMIN_TOKEN): the service is read-only", file=sys.stderr)

@@ -21,6 +21,7 @@ from service import metrics
 from service.encoders import Encoders
 from service.errors import BadInput, Conflict, NotFound, NotReady
 from service.formats import Decoded, Limits, decode
+from service.fsio import remove_temporaries
 from service.index import INDEX_KINDS, MapIndex, exact_search
 from service.settings import Settings
 from service.store import MapRecord, PlaceRecord, Pose, Store, check_map_name
@@ -71,6 +72,7 @@ class Retrieval:
         self.store = Store(settings.store)
         self.index_folder = settings.store / "indexes"
         self.index_folder.mkdir(exist_ok=True)
+        remove_temporaries(self.index_folder)  # the store lock is held: no other writer can own them
         self._indexes: dict[int, MapIndex] = {}
         self._indexes_lock = threading.Lock()
         self.ready = threading.Event()

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import shutil
 import subprocess
 import sys
@@ -11,6 +12,7 @@ import pytest
 
 from service.errors import ConfigError
 from service.settings import Settings
+from service.store import Store
 
 
 def serve(*args: str) -> subprocess.CompletedProcess:
@@ -52,3 +54,13 @@ def test_openapi_spec_is_written_without_artifacts(tmp_path: Path) -> None:
     assert json.loads((tmp_path / "spec.json").read_text()) == openapi_spec()
     unwritable = serve("--openapi", str(tmp_path / "no" / "such" / "spec.json"))
     assert unwritable.returncode == 2 and "cannot write" in unwritable.stderr and "Traceback" not in unwritable.stderr
+
+
+def test_a_store_in_use_is_one_line(artifacts: Path, tmp_path: Path) -> None:
+    store = Store(tmp_path / "store")  # this process holds the store's lock, as a running service would
+    try:
+        result = serve("--artifacts", str(artifacts), "--store", str(tmp_path / "store"))
+    finally:
+        store.close()
+    assert result.returncode == 2
+    assert result.stderr.strip().count("\n") == 0 and f"in use by another VXP service (pid {os.getpid()})" in result.stderr

@@ -23,7 +23,8 @@ from tests.service.test_jobs import tar_archive
 
 HEADERS = {"Authorization": f"Bearer {ADMIN}"}
 BULK_ROWS = 150  # enough rows that the kill right after the upload lands mid-job
-BULK_NORTHING = 100_000.0  # bulk rows are told apart from single uploads by their northing
+BULK_NORTHING = 100_000.0
+UPLOADS_BEFORE_KILL = 6  # per single-upload cycle, so that the record checked after the kills is not trivially small  # bulk rows are told apart from single uploads by their northing
 
 
 def free_port() -> int:
@@ -153,8 +154,16 @@ def test_sigkill_during_uploads_loses_nothing(artifacts: Path, tmp_path: Path) -
                 assert response.status_code == 202, response.text
                 bulk_jobs.append(response.json()["id"])
             uploader = Uploader(server.url, next_upload, acknowledged)
+            before = len(acknowledged)
             uploader.start()
-            time.sleep(rng.uniform(0.05, 0.2) if cycle == 1 else rng.uniform(0.2, 1.2))
+            if cycle == 1:
+                time.sleep(rng.uniform(0.05, 0.2))
+            else:  # a random moment after a few uploads: a slow machine's first encodes must not decide the timing
+                deadline = time.monotonic() + 60
+                while len(acknowledged) < before + UPLOADS_BEFORE_KILL:
+                    assert uploader.is_alive() and time.monotonic() < deadline, "uploads did not get through"
+                    time.sleep(0.01)
+                time.sleep(rng.uniform(0.0, 0.5))
             server.kill()
             uploader.join(timeout=30)
             next_upload = uploader.next

@@ -2,11 +2,15 @@
 
 from __future__ import annotations
 
+import os
 import threading
 
 import faiss
 import numpy as np
+import pytest
 
+from service.errors import ConfigError
+from service.fsio import remove_temporaries, write_atomic
 from service.index import HNSW_EF_SEARCH, IVF_MIN_PLACES, MapIndex, build_index, index_ids
 from service.store import Pose, Store
 
@@ -109,3 +113,48 @@ def test_deleting_from_hnsw_rebuilds(tmp_path) -> None:
     store.delete_place(map_id, 3)
     index.remove(3)
     assert index.size == 19 and 3 not in index.search(vectors[2], 19)[1]
+
+
+def test_a_second_store_on_one_folder_is_refused_until_the_first_closes(tmp_path) -> None:
+    first = Store(tmp_path / "store")
+    with pytest.raises(ConfigError, match=rf"in use by another VXP service \(pid {os.getpid()}\)"):
+        Store(tmp_path / "store")
+    first.close()
+    Store(tmp_path / "store").close()
+
+
+def test_concurrent_writers_of_one_file_leave_it_whole(tmp_path) -> None:
+    path = tmp_path / "map_1.faiss"
+    contents = [bytes([i]) * 200_000 for i in range(4)]
+    errors: list[BaseException] = []
+
+    def writer(data: bytes) -> None:
+        try:
+            for _ in range(25):
+                write_atomic(path, data)
+        except BaseException as err:  # noqa: BLE001 - collected and asserted below
+            errors.append(err)
+
+    threads = [threading.Thread(target=writer, args=(data,)) for data in contents]
+    for thread in threads:
+        thread.start()
+    for thread in threads:
+        thread.join()
+    assert errors == []
+    assert path.read_bytes() in contents
+    assert [p.name for p in tmp_path.iterdir()] == ["map_1.faiss"], "a temporary file was left behind"
+
+
+def test_a_failed_write_keeps_the_old_file_and_no_temporary(tmp_path) -> None:
+    path = tmp_path / "map_1.faiss"
+    write_atomic(path, b"old")
+    with pytest.raises(TypeError):
+        write_atomic(path, "not bytes")  # type: ignore[arg-type]
+    assert path.read_bytes() == b"old" and [p.name for p in tmp_path.iterdir()] == ["map_1.faiss"]
+
+
+def test_temporaries_of_a_killed_writer_are_removed_at_start(tmp_path) -> None:
+    (tmp_path / "map_1.faiss.k3j2.tmp").write_bytes(b"partial")
+    (tmp_path / "map_1.faiss").write_bytes(b"whole")
+    remove_temporaries(tmp_path)
+    assert [p.name for p in tmp_path.iterdir()] == ["map_1.faiss"]

@@ -60,27 +60,41 @@ def kernel_offsets(kernel_size: int, device: torch.device) -> Tensor:
     return torch.stack(torch.meshgrid([r, r, r], indexing="ij"), dim=-1).reshape(-1, 3)
 
 
-def submanifold_rulebook(indices: Tensor, spatial_shape: List[int], kernel_size: int) -> Rulebook:
-    """Neighbour table of a submanifold convolution (output sites = input sites), all offsets at once."""
+def submanifold_rulebook(indices: Tensor, spatial_shape: List[int], kernel_size: int, lookup_cells: int = 1 << 24) -> Rulebook:
+    """Neighbour table of a submanifold convolution (output sites = input sites), all offsets at once.
+
+    Rows are looked up in a dense grid of the batch (site -> row, -1 where inactive): one random read per
+    neighbour instead of a binary search (searchsorted was ~100 ns a query, 5x the whole lookup here). The grid
+    is padded by k // 2 on every side, so a site's neighbour at offset d is at cell(site) + cell(d) and one
+    outside the grid lands in the padding. Batches whose grid would exceed `lookup_cells` (int32: 64 MB) go in
+    chunks of whole batch elements.
+    """
     n = indices.size(0)
-    keys = site_keys(indices, spatial_shape)
-    sorted_keys, order = torch.sort(keys)
-    bounds = torch.tensor(spatial_shape, device=indices.device)
-    offsets = kernel_offsets(kernel_size, indices.device) - kernel_size // 2  # k^3 x 3
-    neighbour = indices[:, 1:].unsqueeze(1) + offsets.unsqueeze(0)  # N x k^3 x 3
-    valid = ((neighbour >= 0) & (neighbour < bounds)).all(dim=2)
+    r = kernel_size // 2
+    padded = [s + 2 * r for s in spatial_shape]
+    volume = padded[0] * padded[1] * padded[2]
+    table = torch.full((n, kernel_size * kernel_size * kernel_size), n, dtype=torch.long, device=indices.device)
     if n == 0:
-        return Rulebook(torch.zeros((0, offsets.size(0)), dtype=torch.long, device=indices.device), indices, spatial_shape)
-    query = _keys(indices[:, 0].unsqueeze(1), neighbour, spatial_shape)
-    position = torch.searchsorted(sorted_keys, query.reshape(-1)).clamp(max=n - 1).reshape(query.shape)
-    hit = valid & (sorted_keys[position] == query)  # out-of-grid neighbours may alias a real key: masked
-    table = torch.where(hit, order[position], torch.full_like(position, n))
+        return Rulebook(table, indices, spatial_shape)
+    cells = _keys(indices[:, 0], indices[:, 1:] + r, padded)
+    offsets = kernel_offsets(kernel_size, indices.device) - r  # k^3 x 3
+    delta = (offsets[:, 0] * padded[1] + offsets[:, 1]) * padded[2] + offsets[:, 2]  # cell step of each offset
+    per_chunk = max(1, lookup_cells // volume)
+    batches = int(indices[:, 0].max()) + 1
+    for first in range(0, batches, per_chunk):
+        count = min(per_chunk, batches - first)
+        rows = ((indices[:, 0] >= first) & (indices[:, 0] < first + count)).nonzero().squeeze(1)
+        local = cells[rows] - first * volume
+        grid = torch.full((count * volume,), -1, dtype=torch.int32, device=indices.device)
+        grid[local] = rows.to(torch.int32)
+        found = grid[local.unsqueeze(1) + delta.unsqueeze(0)].long()
+        table[rows] = torch.where(found >= 0, found, torch.full_like(found, n))
     return Rulebook(table, indices, spatial_shape)
 
 
 def _keys(batch: Tensor, zyx: Tensor, spatial_shape: List[int]) -> Tensor:
-    """site_keys for a batch column (... x 1) and sites (... x 3) of any leading shape."""
-    return ((batch * spatial_shape[0] + zyx[..., 0]) * spatial_shape[1] + zyx[..., 1]) * spatial_shape[2] + zyx[..., 2]
+    """site_keys of a batch vector (N) and sites (N x 3)."""
+    return ((batch * spatial_shape[0] + zyx[:, 0]) * spatial_shape[1] + zyx[:, 1]) * spatial_shape[2] + zyx[:, 2]
 
 
 def sparse_conv_output_shape(spatial_shape: List[int], kernel_size: int, stride: int, padding: int) -> List[int]:
@@ -88,24 +102,30 @@ def sparse_conv_output_shape(spatial_shape: List[int], kernel_size: int, stride:
 
 
 def sparse_conv_rulebook(indices: Tensor, spatial_shape: List[int], kernel_size: int, stride: int, padding: int) -> Rulebook:
-    """Pairs per offset for a regular sparse convolution; output sites sorted by (batch, z, y, x).
+    """Neighbour table of a regular sparse convolution; output sites sorted by (batch, z, y, x).
 
-    Input i and output o are connected by offset k when o * stride - padding + k = i on every axis.
+    Input i and output o are connected by offset k when o * stride - padding + k = i on every axis. The axes are
+    independent, so each is solved for its k offsets (N x k) and the k^3 combinations are formed by broadcasting.
     """
     out_shape = sparse_conv_output_shape(spatial_shape, kernel_size, stride, padding)
     if min(out_shape) < 1:
         raise VxpError(f"sparse conv: grid {spatial_shape} is too small for kernel {kernel_size}, padding {padding}")
-    bounds = torch.tensor(out_shape, device=indices.device)
-    offsets = kernel_offsets(kernel_size, indices.device)  # k^3 x 3
-    numerator = indices[:, 1:].unsqueeze(1) + padding - offsets.unsqueeze(0)  # N x k^3 x 3
-    out = torch.div(numerator, stride, rounding_mode="floor")
-    valid = ((numerator % stride == 0) & (out >= 0) & (out < bounds)).all(dim=2)
-    rows = torch.arange(indices.size(0), device=indices.device).unsqueeze(1).expand_as(valid)[valid]
-    kernel = torch.arange(offsets.size(0), device=indices.device).unsqueeze(0).expand_as(valid)[valid]
-    keys = _keys(indices[:, 0].unsqueeze(1).expand_as(valid)[valid], out[valid], out_shape)
-    out_keys, inverse = torch.unique(keys, sorted=True, return_inverse=True)
+    n, k = indices.size(0), kernel_size
+    r = torch.arange(k, device=indices.device)
+    outs: List[Tensor] = []
+    valids: List[Tensor] = []
+    for axis in range(3):
+        numerator = indices[:, axis + 1].unsqueeze(1) + padding - r.unsqueeze(0)  # N x k
+        out = torch.div(numerator, stride, rounding_mode="floor")
+        outs.append(out)
+        valids.append((numerator % stride == 0) & (out >= 0) & (out < out_shape[axis]))
+    valid = (valids[0].view(n, k, 1, 1) & valids[1].view(n, 1, k, 1) & valids[2].view(n, 1, 1, k)).reshape(n, k * k * k)
+    keys = ((((indices[:, 0].view(n, 1, 1, 1) * out_shape[0] + outs[0].view(n, k, 1, 1)) * out_shape[1]
+              + outs[1].view(n, 1, k, 1)) * out_shape[2]) + outs[2].view(n, 1, 1, k)).reshape(n, k * k * k)
+    rows, kernel = valid.nonzero().unbind(1)
+    out_keys, inverse = torch.unique(keys[rows, kernel], sorted=True, return_inverse=True)
     # Each output reads at most one input per offset, so no entry is written twice.
-    table = torch.full((out_keys.numel(), offsets.size(0)), indices.size(0), dtype=torch.long, device=indices.device)
+    table = torch.full((out_keys.numel(), k * k * k), n, dtype=torch.long, device=indices.device)
     table[inverse, kernel] = rows
     return Rulebook(table, sites_from_keys(out_keys, out_shape), out_shape)
 

@@ -13,6 +13,7 @@ from model.sparse_conv import (
     densify,
     site_keys,
     sparse_conv_output_shape,
+    submanifold_rulebook,
 )
 from model.voxelize import VoxelConfig, Voxelizer
 
@@ -83,6 +84,23 @@ def test_samples_of_a_batch_do_not_interact():
     alone = layer(SparseTensor(x.features[first], x.indices[first], x.spatial_shape, 1))
     keep = both.indices[:, 0] == 0
     torch.testing.assert_close(both.features[keep], alone.features)
+
+
+def test_a_batch_looked_up_in_chunks_gets_the_same_table():
+    """A batch whose lookup grid exceeds the cell budget is done a few batch elements at a time (the paper grid
+    at large batches); the table must not depend on it, and sites on the grid's faces must not wrap around."""
+    x = random_sparse([4, 5, 6], batch=5, density=0.5, channels=1, seed=11)
+    keep = x.indices[:, 0] != 3  # a batch element with no sites
+    indices = x.indices[keep]
+    whole = submanifold_rulebook(indices, x.spatial_shape, 3)
+    volume = 6 * 7 * 8  # the grid padded by one cell on every side
+    for cells in (volume, 2 * volume + 1, 1):
+        assert torch.equal(submanifold_rulebook(indices, x.spatial_shape, 3, lookup_cells=cells).table, whole.table)
+    # each site's active neighbours (itself included), counted by a dense convolution of ones
+    neighbours = F.conv3d(densify(SparseTensor(torch.ones(len(indices), 1), indices, x.spatial_shape, 5)),
+                          torch.ones(1, 1, 3, 3, 3), padding=1)[:, 0]
+    counted = (whole.table < len(indices)).sum(1)
+    assert torch.equal(counted, at_sites(neighbours.unsqueeze(1), indices)[:, 0].long())
 
 
 def test_grid_sizes_of_the_paper_stack():

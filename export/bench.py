@@ -31,7 +31,7 @@ from tqdm import tqdm
 from export.artifacts import (
     CLOUD_FILE, IMAGE_FILE, IMAGE_INPUT, IMAGE_OUTPUT, CloudEncoder, ImageEncoder, cosine, export_image_encoder, onnx_session,
 )
-from model.bench_synthetic import _machine
+from model.bench import machine
 from model.cloud_network import CloudNetwork
 from model.data.format import Calibration, PlaceDataset, load_cloud, read_dataset
 from model.errors import VxpError
@@ -273,7 +273,7 @@ def write_report(
         "# Encoder speed on this CPU",
         "",
         f"Command: `{command}` ({seconds:.0f} s).",
-        f"Machine: {_machine()}; 1-minute load average {load:.1f} when the run started (the cores are shared).",
+        f"Machine: {machine()}; 1-minute load average {load:.1f} when the run started (the cores are shared).",
         f"Artifact: run `{manifest['source']['run']}`, model_hash `{manifest['model_hash'][:16]}`,"
         f" image {manifest['image_encoder']['width']} x {manifest['image_encoder']['height']}.",
         "Latency of one-sample calls (batch 1) after warm-up; agreement = minimum cosine vs eager fp32 on real images"

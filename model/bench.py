@@ -1,4 +1,4 @@
-"""`vxp bench synthetic|encoders|service`: the benchmarks, each a script that writes a report under benchmarks/.
+"""`vxp bench synthetic|training|encoders|service`: the benchmarks, each a script that writes a report under benchmarks/.
 
 Each benchmark lives with the package it measures; its module is imported only when chosen, so
 `vxp bench service` never loads the training code.
@@ -8,9 +8,12 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import os
+import platform
 
 BENCHMARKS: dict[str, tuple[str, str]] = {
     "synthetic": ("model.bench_synthetic", "train and evaluate VXP and its ablations on the small synthetic town"),
+    "training": ("model.bench_training", "one stage-2/3 step of the cloud network: fp32 vs bf16 autocast, 1 vs 2 threads"),
     "encoders": ("export.bench", "CPU speed of the exported encoders: eager vs ONNX Runtime / TorchScript, int8, threads"),
     "service": ("service.bench", "FAISS search and HTTP query latency of the retrieval service"),
 }
@@ -28,3 +31,16 @@ def run(args: argparse.Namespace) -> int:
     parser = argparse.ArgumentParser(prog=f"vxp bench {args.benchmark}", description=help_text)
     module.add_arguments(parser)
     return module.run(parser.parse_args(args.options))
+
+
+def machine() -> str:
+    """The CPU, cores and torch threads, for a report's header."""
+    cpu = platform.processor() or platform.machine()
+    try:
+        model = next(line.split(":", 1)[1].strip() for line in open("/proc/cpuinfo") if line.startswith("model name"))
+        cpu = model
+    except (OSError, StopIteration):
+        pass
+    import torch  # imported here: `vxp bench` itself loads no framework
+
+    return f"{cpu}, {os.cpu_count()} cores visible, torch {torch.__version__}, {torch.get_num_threads()} threads"

@@ -13,13 +13,12 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import platform
 import time
 from pathlib import Path
 
 import numpy as np
 
+from model.bench import machine
 from model.data.format import HEADER_NAME, read_dataset
 from model.evaluate import MODES, evaluate_run
 from model.metrics import Evaluation
@@ -75,18 +74,6 @@ def _pct(x: float) -> str:
     return "n/a" if np.isnan(x) else f"{x:.1f}"
 
 
-def _machine() -> str:
-    cpu = platform.processor() or platform.machine()
-    try:
-        model = next(line.split(":", 1)[1].strip() for line in open("/proc/cpuinfo") if line.startswith("model name"))
-        cpu = model
-    except (OSError, StopIteration):
-        pass
-    import torch
-
-    return f"{cpu}, {os.cpu_count()} cores visible, torch {torch.__version__}, {torch.get_num_threads()} threads"
-
-
 def write_report(
     path: Path, results: dict[str, dict[str, Evaluation]], runs: Path, command: str, synth_s: float | None, missing: list[str]
 ) -> None:
@@ -94,7 +81,7 @@ def write_report(
         "# Synthetic-town benchmark (CPU preset)",
         "",
         f"Command: `{command}`",
-        f"Machine: {_machine()}.",
+        f"Machine: {machine()}.",
         "Protocol: queries are the query run's samples inside the 4 test regions, the database is the whole other run;"
         " every ordered pair of different runs, averaged (model/metrics.py). Positives within 20 m and 0.5 rad.",
         "",

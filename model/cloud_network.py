@@ -20,7 +20,7 @@ from model.data.format import Calibration
 from model.errors import VxpError
 from model.gem import GeM
 from model.projection import OrthoProjection, PixelFeatures, VoxelPixelProjection
-from model.sparse_conv import SparseTensor
+from model.sparse_conv import SparseTensor, with_features
 from model.voxel_network import VoxelNetwork, VoxelNetworkConfig
 from model.voxelize import VoxelConfig, Voxelizer
 
@@ -88,7 +88,9 @@ class CloudNetwork(nn.Module):
 
     def _encode(self, batch: List[Tensor]) -> SparseTensor:
         voxels, num_points, coords = self.voxelizer.batch(batch)
-        return self.voxel_network(voxels, num_points, coords, len(batch))
+        x = self.voxel_network(voxels, num_points, coords, len(batch))
+        # Under a training stage's bf16 autocast the features come out bf16; what follows is fp32 (a no-op in fp32).
+        return with_features(x, x.features.float())
 
     def _project(self, batch: List[Tensor], lidar_to_camera: Optional[Tensor], intrinsics: Optional[Tensor]) -> PixelFeatures:
         return self.projection(self._encode(batch), self.map_height, self.map_width, lidar_to_camera, intrinsics)

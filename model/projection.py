@@ -103,11 +103,13 @@ class VoxelPixelProjection(_VoxelGridMetrics):
             raise VxpError("projection: per-sample intrinsics must be B x 4 (fx, fy, cx, cy), got " + str(intrinsics.shape))
         batch = indices[:, 0]
         points = self.voxel_centres(indices)
+        # R p + t as products and sums, not a matmul: autocast (bf16 training) leaves them in fp32, and bf16
+        # would move a voxel 50 m away by ~0.2 m.
         if lidar_to_camera is None:
-            camera = points @ self.lidar_to_camera[:3, :3].t() + self.lidar_to_camera[:3, 3]
+            camera = (points.unsqueeze(1) * self.lidar_to_camera[:3, :3].unsqueeze(0)).sum(2) + self.lidar_to_camera[:3, 3]
         else:
             extrinsic = lidar_to_camera.to(points.dtype).index_select(0, batch)
-            camera = torch.bmm(extrinsic[:, :3, :3], points.unsqueeze(2)).squeeze(2) + extrinsic[:, :3, 3]
+            camera = (extrinsic[:, :3, :3] * points.unsqueeze(1)).sum(2) + extrinsic[:, :3, 3]
         k = self.intrinsics.unsqueeze(0) if intrinsics is None else intrinsics.to(points.dtype).index_select(0, batch)
         depth = camera[:, 2]
         safe = torch.where(depth > self.min_depth, depth, torch.ones_like(depth))  # no inf/nan for dropped voxels

@@ -19,6 +19,7 @@ from model.config import config_from_file, load_config, save_config
 from model.errors import VxpError
 from model.image_network import ImageNetworkConfig
 from model.train_image import ImageTrainConfig
+from model.training import check_precision
 
 CONFIG_NAME = "config.yaml"
 
@@ -33,6 +34,10 @@ class LocalTrainConfig:
     lr_decay: float = 0.95
     lr_decay_every: int = 2
     batch_size: int = 8
+    precision: str = "fp32"  # "bf16": the cloud network's forward under bfloat16 autocast (model/training.py)
+
+    def __post_init__(self) -> None:
+        check_precision(self.precision, "train_local")
 
 
 @dataclass(frozen=True)
@@ -48,6 +53,10 @@ class GlobalTrainConfig:
     batch_size: int = 8
     init: Literal["local", "scratch"] = "local"
     augment: CloudAugmentConfig = field(default_factory=CloudAugmentConfig)
+    precision: str = "fp32"  # as in LocalTrainConfig
+
+    def __post_init__(self) -> None:
+        check_precision(self.precision, "train_global")
 
 
 @dataclass(frozen=True)

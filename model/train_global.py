@@ -20,7 +20,7 @@ from model.place_data import cloud_tensor
 from model.run_config import GlobalTrainConfig
 from model.train_local import STAGE as LOCAL_STAGE
 from model.train_local import cloud_checkpoint, load_cloud_network, teacher_and_images
-from model.training import StageRun, adam_with_step_decay, fit, shuffled_batches
+from model.training import StageRun, adam_with_step_decay, autocast, fit, shuffled_batches
 
 STAGE = "global"
 
@@ -49,7 +49,9 @@ def train_global(
             pairs.append((image, cloud))
         with torch.no_grad():
             _, target = teacher(torch.stack([image for image, _ in pairs]))
-        loss = global_loss(net([cloud for _, cloud in pairs]), target)
+        with autocast(cfg.precision):
+            descriptor = net([cloud for _, cloud in pairs])
+        loss = global_loss(descriptor.float(), target)
         return loss, {"loss": float(loss.detach())}
 
     steps = fit(

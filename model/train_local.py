@@ -22,7 +22,7 @@ from model.place_data import ImageCache, cloud_tensor
 from model.run_config import LocalTrainConfig
 from model.image_network import ImageNetwork
 from model.train_image import load_image_network
-from model.training import StageRun, adam_with_step_decay, fit, load_weights, shuffled_batches
+from model.training import StageRun, adam_with_step_decay, autocast, fit, load_weights, shuffled_batches
 
 STAGE = "local"
 
@@ -63,7 +63,8 @@ def train_local(
     def step(batch: np.ndarray, rng: torch.Generator):
         with torch.no_grad():
             image_map, _ = teacher(images.batch(batch))
-        projected = net.local_features([cloud_tensor(dataset, i) for i in batch])
+        with autocast(cfg.precision):
+            projected = net.local_features([cloud_tensor(dataset, i) for i in batch])
         loss = local_loss(projected.features, image_map, projected.batch, projected.v, projected.u, projected.depth)
         return loss, {"loss": float(loss.detach()), "voxels": int(projected.features.shape[0])}
 

@@ -27,6 +27,37 @@ from tqdm import tqdm
 from model.errors import VxpError
 
 
+PRECISIONS = ("fp32", "bf16")
+
+
+def check_precision(precision: str, section: str) -> None:
+    if precision not in PRECISIONS:
+        raise VxpError(f"{section}.precision must be one of {', '.join(PRECISIONS)}, got {precision!r}")
+
+
+def autocast(precision: str) -> torch.autocast:
+    """The context a stage runs its cloud network's forward pass in; the backward runs outside it, as AMP does.
+
+    "bf16": bfloat16 autocast, so the VFE and sparse-convolution GEMMs run in bf16 (AMX / AVX512-BF16 on CPUs
+    that have them) while BatchNorm statistics, the projection geometry and the losses stay fp32. Measured on
+    8 town scans (CPU preset, one thread, AMX Xeon): 1.47x faster forward + backward, outputs within 0.2 %
+    and every parameter gradient at cosine >= 0.998 of fp32 (`vxp bench training`, benchmarks/training.md).
+    """
+    if precision == "bf16" and not torch.cpu._is_avx512_bf16_supported():
+        warn_once("bf16 autocast on a CPU without native bf16 (AVX512-BF16/AMX) is emulated and slower than fp32;"
+                  " set train_local.precision=fp32 and train_global.precision=fp32")
+    return torch.autocast("cpu", dtype=torch.bfloat16, enabled=precision == "bf16")
+
+
+_WARNED: set[str] = set()
+
+
+def warn_once(message: str) -> None:
+    if message not in _WARNED:
+        _WARNED.add(message)
+        tqdm.write(f"warning: {message}")
+
+
 def seed_everything(seed: int) -> torch.Generator:
     random.seed(seed)
     np.random.seed(seed)

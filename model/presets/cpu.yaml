@@ -10,6 +10,8 @@
 #   samples takes ~2 minutes on one core here), with learning rates raised 10x to fit the shorter schedules.
 #   The previous study's 10 / 2 / 2 left stage 1 at 2D-2D R@1 43.7 (30 epochs: 76.9) and the cloud descriptors
 #   collapsed to a spread of 0.14 of the image descriptors' after ~250 stage-2/3 steps.
+# - precision: stages 2 and 3 run the cloud network's forward in bf16 autocast (the paper trains in fp32 on a
+#   GPU): 1.47x faster steps on this AMX CPU (benchmarks/training.md). On a CPU without native bf16 set fp32.
 seed: 0
 image:
   backbone: mobilenet
@@ -35,6 +37,8 @@ train_image:
 train_local:
   epochs: 8
   lr: 1.0e-3
+  precision: bf16
 train_global:
   epochs: 8
   lr: 1.0e-3
+  precision: bf16

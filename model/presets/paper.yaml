@@ -43,6 +43,7 @@ train_local:
   lr_decay: 0.95
   lr_decay_every: 2
   batch_size: 8
+  precision: fp32
 train_global:
   epochs: 30
   lr: 1.0e-4
@@ -51,4 +52,5 @@ train_global:
   lr_decay_every: 2
   batch_size: 8
   init: local
+  precision: fp32
   augment: {translation_m: 1.5, yaw_deg: 10.0, pitch_roll_deg: 2.0, mirror_p: 0.5}

@@ -6,6 +6,8 @@ import torch
 from model.cloud_network import CloudNetwork, CloudNetworkConfig
 from model.data.format import Calibration, load_cloud
 from model.errors import VxpError
+from model.run_config import GlobalTrainConfig, LocalTrainConfig
+from model.training import autocast
 from model.voxel_network import VoxelNetworkConfig
 from model.voxelize import VoxelConfig
 
@@ -120,3 +122,26 @@ def test_paper_student_parameter_count():
     count = parameter_count(CloudNetwork(CAMERA))
     print(f"\nVXP point-cloud network (stage 3 student): {count:,} parameters")
     assert count == 5_792_896 + 1 + 384 * 256 + 256 == 5_891_457
+
+
+def test_bf16_autocast_keeps_the_projection_exact_and_hands_on_fp32_features():
+    """Stages 2 and 3 may run the forward in bf16 autocast: the GEMMs go bf16, the camera geometry must not."""
+    net = small()
+    clouds = [cloud(600, 3), cloud(600, 4)]
+    with torch.no_grad():
+        full = net.local_features(clouds)
+        with autocast("bf16"):
+            mixed = net.local_features(clouds)
+            descriptor = net(clouds)
+    assert mixed.features.dtype == torch.float32 and descriptor.shape == (2, 16)
+    for exact, under_autocast in ((full.batch, mixed.batch), (full.v, mixed.v), (full.u, mixed.u), (full.depth, mixed.depth)):
+        assert torch.equal(exact, under_autocast)
+    assert not torch.equal(mixed.features, full.features)  # the GEMMs did run in bf16
+    torch.testing.assert_close(mixed.features, full.features, rtol=0.05, atol=0.05)
+
+
+def test_stage_precision_is_checked():
+    with pytest.raises(VxpError, match="train_local.precision must be one of fp32, bf16"):
+        LocalTrainConfig(precision="fp16")
+    with pytest.raises(VxpError, match="train_global.precision"):
+        GlobalTrainConfig(precision="half")

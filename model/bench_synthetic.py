@@ -107,7 +107,10 @@ def write_report(
                 r = results["vxp"][m].by_condition.get(key)
                 cells.append("-" if r is None else f"{_pct(r.recall_at[0])} / {_pct(r.recall_at_1_percent)}")
             lines.append(f"| {key[0]} -> {key[1]} | " + " | ".join(cells) + " |")
-    lines += ["", "## Training time per stage (wall clock, seconds)", "", "| run | image | local | global |", "|---|---|---|---|"]
+    lines += ["", "## Training time per stage (wall clock, seconds)", "",
+              "Each stage's time as it ran: runs trained side by side (`--variants` in several processes) shared the"
+              " cores, and a stage reused from another run (global-only's and Ortho-VXP's image stage is VXP's) shows"
+              " that run's time.", "", "| run | image | local | global |", "|---|---|---|---|"]
     for variant in VARIANTS:
         times = [_stage_time(runs / variant, s) for s in ("image", "local", "global")]
         lines.append(f"| {variant} | " + " | ".join("-" if t is None else f"{t:.0f}" for t in times) + " |")

@@ -38,8 +38,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def step(net: CloudNetwork, clouds: list[torch.Tensor], precision: str) -> float:
     start = time.perf_counter()
-    with autocast(precision):
-        projected = net.local_features(clouds)
+    with autocast(precision):  # as stages 2 and 3 do: the encoder under autocast, the projection after it
+        encoded = net.encode(clouds)
+    projected = net.project(encoded)
     projected.features.square().mean().backward()
     return time.perf_counter() - start
 
@@ -50,7 +51,8 @@ def bf16_error(net: CloudNetwork, clouds: list[torch.Tensor]) -> tuple[float, fl
     for precision in ("fp32", "bf16"):
         net.zero_grad(set_to_none=True)
         with autocast(precision):
-            projected = net.local_features(clouds)
+            encoded = net.encode(clouds)
+        projected = net.project(encoded)
         projected.features.square().mean().backward()
         results.append((projected.features.detach(), [p.grad.flatten() for p in net.parameters() if p.grad is not None]))
     (full, full_grads), (mixed, mixed_grads) = results

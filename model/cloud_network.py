@@ -61,8 +61,19 @@ class CloudNetwork(nn.Module):
         self.head = nn.Linear(config.network.out_channels, config.descriptor_dim)
 
     def encode(self, clouds: Union[Tensor, List[Tensor]]) -> SparseTensor:
-        """V_out (paper eq. 2) for one cloud or a list of clouds (N_i x 3 | N_i x 4, LiDAR frame, metres)."""
+        """V_out (paper eq. 2) for one cloud or a list of clouds (N_i x 3 | N_i x 4, LiDAR frame, metres), fp32
+        features. The training stages may run this part alone in bf16 autocast (model/training.py)."""
         return self._encode(_as_list(clouds))
+
+    @torch.jit.export
+    def project(self, encoded: SparseTensor, lidar_to_camera: Optional[Tensor] = None, intrinsics: Optional[Tensor] = None) -> PixelFeatures:
+        """V_out -> M_V, the projected voxel features on the feature_map grid (see local_features)."""
+        return self.projection(encoded, self.map_height, self.map_width, lidar_to_camera, intrinsics)
+
+    @torch.jit.export
+    def describe(self, projected: PixelFeatures, batch_size: int) -> Tensor:
+        """M_V -> batch_size x descriptor_dim global descriptors (GeM over each sample's projected voxels, FC)."""
+        return self.head(self.gem.pool_segments(projected.features, projected.batch, batch_size))
 
     @torch.jit.export
     def local_features(
@@ -73,7 +84,7 @@ class CloudNetwork(nn.Module):
     ) -> PixelFeatures:
         """Stage 2: the projected voxel feature map M_V on the feature_map grid (optional per-sample cameras:
         lidar_to_camera B x 4 x 4, intrinsics B x 4 normalised fx, fy, cx, cy)."""
-        return self._project(_as_list(clouds), lidar_to_camera, intrinsics)
+        return self.project(self.encode(clouds), lidar_to_camera, intrinsics)
 
     def forward(
         self,
@@ -83,17 +94,14 @@ class CloudNetwork(nn.Module):
     ) -> Tensor:
         """Stage 3: B x descriptor_dim global descriptors (B = 1 for a single cloud)."""
         batch = _as_list(clouds)
-        projected = self._project(batch, lidar_to_camera, intrinsics)
-        return self.head(self.gem.pool_segments(projected.features, projected.batch, len(batch)))
+        return self.describe(self.project(self._encode(batch), lidar_to_camera, intrinsics), len(batch))
 
     def _encode(self, batch: List[Tensor]) -> SparseTensor:
         voxels, num_points, coords = self.voxelizer.batch(batch)
         x = self.voxel_network(voxels, num_points, coords, len(batch))
-        # Under a training stage's bf16 autocast the features come out bf16; what follows is fp32 (a no-op in fp32).
+        # Under a training stage's bf16 autocast the features come out bf16; what follows them is fp32 (a no-op
+        # in fp32).
         return with_features(x, x.features.float())
-
-    def _project(self, batch: List[Tensor], lidar_to_camera: Optional[Tensor], intrinsics: Optional[Tensor]) -> PixelFeatures:
-        return self.projection(self._encode(batch), self.map_height, self.map_width, lidar_to_camera, intrinsics)
 
 
 def _as_list(clouds: Union[Tensor, List[Tensor]]) -> List[Tensor]:

@@ -50,8 +50,8 @@ def train_global(
         with torch.no_grad():
             _, target = teacher(torch.stack([image for image, _ in pairs]))
         with autocast(cfg.precision):
-            descriptor = net([cloud for _, cloud in pairs])
-        loss = global_loss(descriptor.float(), target)
+            encoded = net.encode([cloud for _, cloud in pairs])
+        loss = global_loss(net.describe(net.project(encoded), len(pairs)), target)
         return loss, {"loss": float(loss.detach())}
 
     steps = fit(

@@ -64,7 +64,8 @@ def train_local(
         with torch.no_grad():
             image_map, _ = teacher(images.batch(batch))
         with autocast(cfg.precision):
-            projected = net.local_features([cloud_tensor(dataset, i) for i in batch])
+            encoded = net.encode([cloud_tensor(dataset, i) for i in batch])
+        projected = net.project(encoded)
         loss = local_loss(projected.features, image_map, projected.batch, projected.v, projected.u, projected.depth)
         return loss, {"loss": float(loss.detach()), "voxels": int(projected.features.shape[0])}
 

@@ -36,10 +36,11 @@ def check_precision(precision: str, section: str) -> None:
 
 
 def autocast(precision: str) -> torch.autocast:
-    """The context a stage runs its cloud network's forward pass in; the backward runs outside it, as AMP does.
+    """The context stages 2 and 3 run the cloud network's encoder (VFE and sparse convolutions) in; the projection,
+    GeM, head and losses run after it in fp32, and the backward outside it, as AMP does.
 
-    "bf16": bfloat16 autocast, so the VFE and sparse-convolution GEMMs run in bf16 (AMX / AVX512-BF16 on CPUs
-    that have them) while BatchNorm statistics, the projection geometry and the losses stay fp32. Measured on
+    "bf16": bfloat16 autocast, so the encoder's GEMMs run in bf16 (AMX / AVX512-BF16 on CPUs that have them); the
+    stage-3 head stays fp32 because its target, the image descriptor, is matched to a Smooth L1 of ~0.003. Measured on
     8 town scans (CPU preset, one thread, AMX Xeon): 1.47x faster forward + backward, outputs within 0.2 %
     and every parameter gradient at cosine >= 0.998 of fp32 (`vxp bench training`, benchmarks/training.md).
     """

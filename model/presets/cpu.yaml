@@ -7,7 +7,8 @@
 #   28^3), and narrow channels (output D = 32, the image network's): a batch of 8 town scans trains in ~1 s
 #   instead of ~2.2 s at the paper's voxel size with the same channels, or ~20 s with the paper's channels.
 # - epochs: 40 / 8 / 8 instead of 100 / 30 / 30 (a stage-2 or stage-3 epoch over the town's ~1,000 training
-#   samples takes ~2 minutes on one core here), with learning rates raised 10x to fit the shorter schedules.
+#   samples took ~2 minutes on one core in fp32; ~80 s on 2 threads in bf16), with learning rates raised 10x to
+#   fit the shorter schedules.
 #   The previous study's 10 / 2 / 2 left stage 1 at 2D-2D R@1 43.7 (30 epochs: 76.9) and the cloud descriptors
 #   collapsed to a spread of 0.14 of the image descriptors' after ~250 stage-2/3 steps.
 # - precision: stages 2 and 3 run the cloud network's forward in bf16 autocast (the paper trains in fp32 on a

@@ -132,8 +132,10 @@ def test_bf16_autocast_keeps_the_projection_exact_and_hands_on_fp32_features():
         full = net.local_features(clouds)
         with autocast("bf16"):
             mixed = net.local_features(clouds)
-            descriptor = net(clouds)
-    assert mixed.features.dtype == torch.float32 and descriptor.shape == (2, 16)
+            encoded = net.encode(clouds)
+        descriptor = net.describe(net.project(encoded), 2)  # stage 3: the head after the autocast, in fp32
+    assert mixed.features.dtype == encoded.features.dtype == descriptor.dtype == torch.float32
+    torch.testing.assert_close(descriptor, net(clouds), rtol=0.05, atol=0.05)
     for exact, under_autocast in ((full.batch, mixed.batch), (full.v, mixed.v), (full.u, mixed.u), (full.depth, mixed.depth)):
         assert torch.equal(exact, under_autocast)
     assert not torch.equal(mixed.features, full.features)  # the GEMMs did run in bf16

@@ -40,13 +40,12 @@ def autocast(precision: str) -> torch.autocast:
     GeM, head and losses run after it in fp32, and the backward outside it, as AMP does.
 
     "bf16": bfloat16 autocast, so the encoder's GEMMs run in bf16 (AMX / AVX512-BF16 on CPUs that have them); the
-    stage-3 head stays fp32 because its target, the image descriptor, is matched to a Smooth L1 of ~0.003. Measured on
-    8 town scans (CPU preset, one thread, AMX Xeon): 1.47x faster forward + backward, outputs within 0.2 %
-    and every parameter gradient at cosine >= 0.998 of fp32 (`vxp bench training`, benchmarks/training.md).
+    head is cheap and stays fp32. Its speed and its distance from fp32 are measured by `vxp bench training`
+    (benchmarks/training.md); the presets keep fp32 (model/presets/cpu.yaml says why).
     """
     if precision == "bf16" and not torch.cpu._is_avx512_bf16_supported():
         warn_once("bf16 autocast on a CPU without native bf16 (AVX512-BF16/AMX) is emulated and slower than fp32;"
-                  " set train_local.precision=fp32 and train_global.precision=fp32")
+                  " use precision fp32")
     return torch.autocast("cpu", dtype=torch.bfloat16, enabled=precision == "bf16")
 
 

@@ -11,8 +11,10 @@
 #   fit the shorter schedules.
 #   The previous study's 10 / 2 / 2 left stage 1 at 2D-2D R@1 43.7 (30 epochs: 76.9) and the cloud descriptors
 #   collapsed to a spread of 0.14 of the image descriptors' after ~250 stage-2/3 steps.
-# - precision: stages 2 and 3 run the cloud network's forward in bf16 autocast (the paper trains in fp32 on a
-#   GPU): 1.47x faster steps on this AMX CPU (benchmarks/training.md). On a CPU without native bf16 set fp32.
+# - precision: fp32, as the paper. `bf16` (autocast of the cloud encoder in stages 2 and 3) makes the encoder's
+#   step 1.6x faster on an AMX CPU (benchmarks/training.md), but its one study run retrieved worse across
+#   modalities (2D-3D R@1 7.8-9.6 for three stage-3 variants on its stage 2, against 14.9 and 23.1 for two fp32
+#   runs that differ only in float rounding); one run per setting cannot settle it, so fp32 stays the default.
 seed: 0
 image:
   backbone: mobilenet
@@ -38,8 +40,8 @@ train_image:
 train_local:
   epochs: 8
   lr: 1.0e-3
-  precision: bf16
+  precision: fp32
 train_global:
   epochs: 8
   lr: 1.0e-3
-  precision: bf16
+  precision: fp32

@@ -81,3 +81,27 @@ def test_cli_refuses_to_change_a_fixed_run_and_needs_a_dataset(trained: Path, tm
     assert "dataset.yaml: missing" in capsys.readouterr().err
     with pytest.raises(VxpError, match="unknown key"):
         new_run_config(tmp_path, "cpu", ["train_image.epoch=3"])
+
+
+def test_stages_two_and_three_train_in_bf16(trained: Path, town: Path, tmp_path: Path) -> None:
+    """precision bf16: the encoder under autocast, everything saved in fp32, losses close to the fp32 run's."""
+    from model.train_global import train_global
+    from model.train_local import train_local
+
+    ds = read_dataset(town)
+    cfg = new_run_config(town, "cpu", [*TINY, "train_local.precision=bf16", "train_global.precision=bf16"])
+    run = tmp_path / "bf16"
+    (run / "image").mkdir(parents=True)
+    for name in ("model.pt", "summary.json"):
+        (run / "image" / name).write_bytes((trained / "image" / name).read_bytes())
+    train_local(run, ds, cfg.cloud, cfg.train_local, cfg.seed, progress=False)
+    train_global(run, ds, cfg.cloud, cfg.train_global, cfg.seed, progress=False)
+    for stage in ("local", "global"):
+        state = load_cloud_network(run / stage / "model.pt").state_dict()
+        assert all(v.dtype in (torch.float32, torch.int64) for v in state.values())
+        losses = [float(row.split(",")[2]) for row in (run / stage / "losses.csv").read_text().splitlines()[1:]]
+        assert losses and all(np.isfinite(losses))
+    # stage 2's first step has the fp32 run's weights and batch: the losses differ by bf16 rounding only
+    first = float((run / "local" / "losses.csv").read_text().splitlines()[1].split(",")[2])
+    first_fp32 = float((trained / "local" / "losses.csv").read_text().splitlines()[1].split(",")[2])
+    assert first != first_fp32 and abs(first - first_fp32) <= 0.05 * first_fp32

@@ -57,6 +57,17 @@ def _seed_archive(town: Path, archive: Path) -> None:
     tmp.replace(archive)
 
 
+def demo_store(artifacts: Path) -> Path:
+    """The demo's store folder for a model: one per model, since a map filled by an earlier demo model would
+    answer the queries of a new one with 409 (descriptors of different models are not comparable)."""
+    manifest = artifacts / "manifest.json"  # a missing or bad one is reported by `serve`
+    try:
+        model = str(json.loads(manifest.read_text())["model_hash"])[:12]
+    except (OSError, ValueError, KeyError, TypeError):
+        model = "unknown"
+    return DEMO_CACHE / f"store-{model}"
+
+
 def prepare_demo(args: argparse.Namespace) -> Sample:
     """Fill in the service arguments of the demo; returns a night sample whose image to query with."""
     from model.data.format import HEADER_NAME, read_dataset
@@ -72,7 +83,7 @@ def prepare_demo(args: argparse.Namespace) -> Sample:
     if not archive.is_file():
         _seed_archive(town, archive)
     args.artifacts = args.artifacts or DEMO_ARTIFACTS
-    args.store = args.store or DEMO_CACHE / "store"
+    args.store = args.store or demo_store(Path(args.artifacts))
     args.seed_archive, args.seed_map, args.seed_modality = archive, "demo", "cloud"
     ds = read_dataset(town)
     return ds.samples[int(ds.run_indices(QUERY_RUN)[40])]

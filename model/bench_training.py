@@ -36,13 +36,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", type=Path, default=Path("benchmarks/training.md"), help="report to write")
 
 
-def step(net: CloudNetwork, clouds: list[torch.Tensor], precision: str) -> float:
-    start = time.perf_counter()
-    with autocast(precision):  # as stages 2 and 3 do: the encoder under autocast, the projection after it
+def forward_backward(net: CloudNetwork, clouds: list[torch.Tensor], precision: str) -> torch.Tensor:
+    """One step's cloud-network work, as stages 2 and 3 do it (the encoder under autocast, the projection after
+    it); returns the projected features."""
+    with autocast(precision):
         encoded = net.encode(clouds)
     projected = net.project(encoded)
     projected.features.square().mean().backward()
-    return time.perf_counter() - start
+    return projected.features.detach()
 
 
 def bf16_error(net: CloudNetwork, clouds: list[torch.Tensor]) -> tuple[float, float]:
@@ -50,11 +51,8 @@ def bf16_error(net: CloudNetwork, clouds: list[torch.Tensor]) -> tuple[float, fl
     results = []
     for precision in ("fp32", "bf16"):
         net.zero_grad(set_to_none=True)
-        with autocast(precision):
-            encoded = net.encode(clouds)
-        projected = net.project(encoded)
-        projected.features.square().mean().backward()
-        results.append((projected.features.detach(), [p.grad.flatten() for p in net.parameters() if p.grad is not None]))
+        features = forward_backward(net, clouds, precision)
+        results.append((features, [p.grad.flatten() for p in net.parameters() if p.grad is not None]))
     (full, full_grads), (mixed, mixed_grads) = results
     cosine = min(float(torch.nn.functional.cosine_similarity(a, b, dim=0)) for a, b in zip(full_grads, mixed_grads))
     return float((mixed - full).norm() / full.norm()), cosine
@@ -76,9 +74,10 @@ def run(args: argparse.Namespace) -> int:
         for precision, threads in VARIANTS:
             torch.set_num_threads(threads)
             for clouds in batches:
-                seconds = step(net, clouds, precision)
+                start = time.perf_counter()
+                forward_backward(net, clouds, precision)
                 if round_:
-                    times[(precision, threads)].append(seconds)
+                    times[(precision, threads)].append(time.perf_counter() - start)
             net.zero_grad(set_to_none=True)
     torch.set_num_threads(1)
     error, cosine = bf16_error(net, batches[0])

@@ -10,8 +10,9 @@ measured 6.6x faster forward and 3.6x faster backward than 27 index_add_ calls (
 - SubMConv3d (submanifold): the output sites are the input sites; an output sees only active inputs.
 - SparseConv3d (regular, with stride and padding): the output sites are every output whose receptive field
   holds an active input.
-Neighbours are found by hashing sites to linear keys ((b * D + z) * H + y) * W + x, sorting them once and
-looking keys up with searchsorted. Weights use torch.nn.Conv3d's layout (C_out, C_in, k, k, k) over (z, y, x);
+Sites have linear keys ((b * D + z) * H + y) * W + x: a submanifold layer looks its neighbours up in a dense
+site -> row grid of the batch, a regular one solves each axis for its offsets and finds its output sites with
+torch.unique over their keys. Weights use torch.nn.Conv3d's layout (C_out, C_in, k, k, k) over (z, y, x);
 spconv 2.x stores (C_out, k, k, k, C_in), i.e. ours is spconv's weight.permute(0, 4, 1, 2, 3).
 """
 

@@ -103,8 +103,8 @@ class VoxelPixelProjection(_VoxelGridMetrics):
             raise VxpError("projection: per-sample intrinsics must be B x 4 (fx, fy, cx, cy), got " + str(intrinsics.shape))
         batch = indices[:, 0]
         points = self.voxel_centres(indices)
-        # R p + t as products and sums, not a matmul: autocast (bf16 training) leaves them in fp32, and bf16
-        # would move a voxel 50 m away by ~0.2 m.
+        # R p + t as products and sums, not a matmul: a caller's autocast cannot put them in bf16, which would
+        # move a voxel 50 m away by ~0.2 m.
         if lidar_to_camera is None:
             camera = (points.unsqueeze(1) * self.lidar_to_camera[:3, :3].unsqueeze(0)).sum(2) + self.lidar_to_camera[:3, 3]
         else:

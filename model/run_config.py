@@ -34,7 +34,7 @@ class LocalTrainConfig:
     lr_decay: float = 0.95
     lr_decay_every: int = 2
     batch_size: int = 8
-    precision: str = "fp32"  # "bf16": the cloud network's forward under bfloat16 autocast (model/training.py)
+    precision: str = "fp32"  # "bf16": the cloud encoder under bfloat16 autocast (model/training.py)
 
     def __post_init__(self) -> None:
         check_precision(self.precision, "train_local")

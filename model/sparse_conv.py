@@ -47,7 +47,7 @@ def with_features(x: SparseTensor, features: Tensor) -> SparseTensor:
 
 def site_keys(indices: Tensor, spatial_shape: List[int]) -> Tensor:
     """Linear int64 key of each (batch, z, y, x) site."""
-    return ((indices[:, 0] * spatial_shape[0] + indices[:, 1]) * spatial_shape[1] + indices[:, 2]) * spatial_shape[2] + indices[:, 3]
+    return _keys(indices[:, 0], indices[:, 1:], spatial_shape)
 
 
 def sites_from_keys(keys: Tensor, spatial_shape: List[int]) -> Tensor:

@@ -19,8 +19,9 @@ from pathlib import Path
 import numpy as np
 
 from model.bench import machine
-from model.data.format import HEADER_NAME, read_dataset
-from model.evaluate import MODES, evaluate_run
+from model.data.format import HEADER_NAME, PlaceDataset, read_dataset
+from model.data.geometry import train_test_split
+from model.evaluate import MODES, evaluate_run, run_descriptors
 from model.metrics import Evaluation
 from model.run_config import CONFIG_NAME, new_run_config, read_run_config, save_run_config
 from model.train import reuse_image_network, train_stage
@@ -65,6 +66,27 @@ def _train(run_dir: Path, dataset, overrides: list[str], stages: tuple[str, ...]
         train_stage(run_dir, dataset, cfg, stage, progress)
 
 
+def descriptor_fit(image: np.ndarray, cloud: np.ndarray) -> tuple[float, float]:
+    """How well cloud descriptors copy the image descriptors of the same samples (rows): R^2 = 1 - SSE / SST
+    (1: a perfect copy, 0: no better than the image descriptors' mean) and the spread ratio, the cloud
+    descriptors' mean per-dimension standard deviation over the image descriptors' (below 1: shrunk toward
+    the mean, as a regression that explains little of its target is)."""
+    sse = float(((cloud - image) ** 2).sum())
+    sst = float(((image - image.mean(0)) ** 2).sum())
+    return 1.0 - sse / sst, float(cloud.std(0).mean() / image.std(0).mean())
+
+
+def _fit_by_split(run_dir: Path, dataset: PlaceDataset) -> dict[str, tuple[float, float]]:
+    image = run_descriptors(run_dir, dataset, "image", progress=False)
+    cloud = run_descriptors(run_dir, dataset, "cloud", progress=False)
+    position = {int(i): (run, k) for run in dataset.runs for k, i in enumerate(dataset.run_indices(run))}
+    out = {}
+    for split, indices in zip(("training samples", "test regions"), train_test_split(dataset)):
+        rows = [position[int(i)] for i in indices]
+        out[split] = descriptor_fit(np.stack([image[r][k] for r, k in rows]), np.stack([cloud[r][k] for r, k in rows]))
+    return out
+
+
 def _stage_time(run_dir: Path, stage: str) -> float | None:
     path = run_dir / stage / "summary.json"
     return json.loads(path.read_text())["wall_time_s"] if path.is_file() else None
@@ -75,7 +97,13 @@ def _pct(x: float) -> str:
 
 
 def write_report(
-    path: Path, results: dict[str, dict[str, Evaluation]], runs: Path, command: str, synth_s: float | None, missing: list[str]
+    path: Path,
+    results: dict[str, dict[str, Evaluation]],
+    fits: dict[str, dict[str, tuple[float, float]]],
+    runs: Path,
+    command: str,
+    synth_s: float | None,
+    missing: list[str],
 ) -> None:
     lines = [
         "# Synthetic-town benchmark (CPU preset)",
@@ -107,6 +135,14 @@ def write_report(
                 r = results["vxp"][m].by_condition.get(key)
                 cells.append("-" if r is None else f"{_pct(r.recall_at[0])} / {_pct(r.recall_at_1_percent)}")
             lines.append(f"| {key[0]} -> {key[1]} | " + " | ".join(cells) + " |")
+    if fits:
+        lines += ["", "## How well the cloud descriptor copies the image descriptor", "",
+                  "R^2 of each sample's cloud descriptor against its image descriptor (1: a copy, 0: no better than the"
+                  " image descriptors' mean) and the spread ratio (cloud over image per-dimension standard deviation).",
+                  "", "| variant | R^2 training samples | R^2 test regions | spread training | spread test |", "|---|---|---|---|---|"]
+        for variant, fit in fits.items():
+            (r2_train, spread_train), (r2_test, spread_test) = fit["training samples"], fit["test regions"]
+            lines.append(f"| {variant} | {r2_train:.3f} | {r2_test:.3f} | {spread_train:.2f} | {spread_test:.2f} |")
     lines += ["", "## Training time per stage (wall clock, seconds)", "",
               "Each stage's time as it ran: runs trained side by side (`--variants` in several processes) shared the"
               " cores, and a stage reused from another run (global-only's and Ortho-VXP's image stage is VXP's) shows"
@@ -138,13 +174,16 @@ def run(args: argparse.Namespace) -> int:
         source = None if image_from is None else args.runs / image_from
         _train(args.runs / variant, dataset, overrides, stages, source, args.data, args.seed, progress)
     results: dict[str, dict[str, Evaluation]] = {}
+    fits: dict[str, dict[str, tuple[float, float]]] = {}
     for variant, (_, stages, _) in VARIANTS.items():
         run_dir = args.runs / variant
         if all((run_dir / stage / "model.pt").is_file() for stage in stages):
             modes = ["2D-2D"] if stages == ("image",) else list(MODES)
             results[variant] = evaluate_run(run_dir, dataset, modes, progress=progress)
+            if stages != ("image",):
+                fits[variant] = _fit_by_split(run_dir, dataset)
     command = "vxp bench synthetic " + " ".join(f"--{k} {v}" for k, v in (("data", args.data), ("runs", args.runs), ("out", args.out), ("seed", args.seed)))
     missing = [v for v in VARIANTS if v not in results]
-    write_report(args.out, results, args.runs, command, synth_s, missing)
+    write_report(args.out, results, fits, args.runs, command, synth_s, missing)
     print(f"wrote {args.out}")
     return 0

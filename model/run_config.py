@@ -43,7 +43,10 @@ class LocalTrainConfig:
 @dataclass(frozen=True)
 class GlobalTrainConfig:
     """Stage 3. The reference gives no optimiser values for this stage; stage 2's are used.
-    init: "local" starts from the stage-2 weights (VXP); "scratch" is the paper's global-only ablation."""
+    init: "local" starts from the stage-2 weights (VXP); "scratch" is the paper's global-only ablation.
+    head: how the Linear head (new in stage 3) starts: "random" (PyTorch's default; the reference says
+    nothing) or "least_squares", fitted in closed form to the teacher's descriptors on the encoder's pooled
+    features before fine-tuning (model/train_global.py says why)."""
 
     epochs: int = 30
     lr: float = 1e-4
@@ -52,6 +55,7 @@ class GlobalTrainConfig:
     lr_decay_every: int = 2
     batch_size: int = 8
     init: Literal["local", "scratch"] = "local"
+    head: Literal["random", "least_squares"] = "random"
     augment: CloudAugmentConfig = field(default_factory=CloudAugmentConfig)
     precision: str = "fp32"  # as in LocalTrainConfig
 

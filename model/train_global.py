@@ -3,6 +3,12 @@
 The whole cloud network (initialised from stage 2, or from scratch for the global-only ablation) learns to give
 the frozen image network's descriptor of the same place: GeM over the projected voxels -> Linear -> Smooth L1.
 Augmentation: a random rigid transform of the cloud, and image and cloud mirrored together with p = 0.5.
+
+The head is new in this stage. With a random head the first steps' gradients are large and mostly noise, and
+fine-tuning through them undoes what stage 2 taught the encoder (on the CPU preset's town a random head left the
+descriptors no better than the teachers' mean after 480 steps, while a linear fit on the stage-2 features
+explained 40% of their variance on held-out training samples). `head: least_squares` therefore starts the head at
+the ridge-regression solution on the encoder's pooled features, the "linear probe, then fine-tune" recipe.
 """
 
 from __future__ import annotations
@@ -11,12 +17,14 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from tqdm import tqdm
 
 from model.augment import joint_mirror, random_rigid
 from model.cloud_network import CloudNetwork, CloudNetworkConfig
 from model.data.format import PlaceDataset
+from model.image_network import ImageNetwork
 from model.losses import global_loss
-from model.place_data import cloud_tensor
+from model.place_data import ImageCache, cloud_tensor
 from model.run_config import GlobalTrainConfig
 from model.train_local import STAGE as LOCAL_STAGE
 from model.train_local import cloud_checkpoint, load_cloud_network, teacher_and_images
@@ -38,6 +46,9 @@ def train_global(
         net = load_cloud_network(Path(run_dir) / LOCAL_STAGE / "model.pt").train()
     else:
         net = CloudNetwork(calibration, cloud_cfg)
+    if cfg.head == "least_squares" and not run.resumable:
+        # epoch 0's batches: the batch statistics the first steps will see
+        least_squares_head(net, dataset, teacher, images, shuffled_batches(train_idx, cfg.batch_size, seed, 0), progress)
     optimizer, scheduler = adam_with_step_decay(net.parameters(), cfg.lr, cfg.weight_decay, cfg.lr_decay, cfg.lr_decay_every)
 
     def step(batch: np.ndarray, rng: torch.Generator):
@@ -64,3 +75,43 @@ def train_global(
         {"epochs": cfg.epochs, "steps": steps, "train_samples": len(train_idx), "init": cfg.init},
     )
     return run.model_path
+
+
+def least_squares_head(
+    net: CloudNetwork,
+    dataset: PlaceDataset,
+    teacher: ImageNetwork,
+    images: ImageCache,
+    batches: list[np.ndarray],
+    progress: bool = True,
+    ridge: float = 1e-3,
+) -> None:
+    """Set net.head to the ridge regression of the teacher's descriptors on the encoder's GeM-pooled projected
+    voxel features of the samples in `batches` (no augmentation). The ridge is relative to the features' mean energy, so it
+    does not depend on their scale; the bias is not penalised.
+
+    The features are computed as the training steps will compute them, in train mode (BatchNorm on batch
+    statistics): a network from scratch has running statistics that describe nothing yet, and a head fitted to
+    eval-mode features would start the global-only ablation with a loss ~1e5 times its mean-prediction loss. The
+    running statistics those passes update are put back."""
+    buffers = {name: buffer.clone() for name, buffer in net.named_buffers()}
+    was_training = net.training
+    net.train()
+    pooled, targets = [], []
+    with torch.no_grad():
+        for batch in tqdm(batches, desc="stage 3 least-squares head", disable=not progress, leave=False):
+            projected = net.local_features([cloud_tensor(dataset, i) for i in batch])
+            pooled.append(net.gem.pool_segments(projected.features, projected.batch, len(batch)).double())
+            targets.append(teacher(images.batch(batch))[1].double())
+        for name, buffer in net.named_buffers():
+            buffer.copy_(buffers[name])
+    x, y = torch.cat(pooled), torch.cat(targets)
+    x_mean, y_mean = x.mean(0), y.mean(0)
+    xc = x - x_mean
+    gram = xc.T @ xc
+    penalty = ridge * float(gram.diagonal().mean()) + 1e-12
+    weight = torch.linalg.solve(gram + penalty * torch.eye(gram.shape[0], dtype=gram.dtype), xc.T @ (y - y_mean)).T
+    with torch.no_grad():
+        net.head.weight.copy_(weight.float())
+        net.head.bias.copy_((y_mean - weight @ x_mean).float())
+    net.train(was_training)

@@ -116,6 +116,11 @@ class StageRun:
     def finished(self) -> bool:
         return self.model_path.is_file()
 
+    @property
+    def resumable(self) -> bool:
+        """A checkpoint exists, so `fit` will restore the model from it."""
+        return self.last_path.is_file()
+
     def resume(self) -> dict[str, Any] | None:
         """The last checkpoint's state, or None for a fresh start; the loss CSV is cut back to that checkpoint."""
         if not self.last_path.is_file():

@@ -7,10 +7,13 @@
 #   28^3), and narrow channels (output D = 32, the image network's): a batch of 8 town scans trains in ~1 s
 #   instead of ~2.2 s at the paper's voxel size with the same channels, or ~20 s with the paper's channels.
 # - epochs: 40 / 8 / 8 instead of 100 / 30 / 30 (a stage-2 or stage-3 epoch over the town's ~1,000 training
-#   samples took ~2 minutes on one core in fp32; ~80 s on 2 threads in bf16), with learning rates raised 10x to
-#   fit the shorter schedules.
-#   The previous study's 10 / 2 / 2 left stage 1 at 2D-2D R@1 43.7 (30 epochs: 76.9) and the cloud descriptors
-#   collapsed to a spread of 0.14 of the image descriptors' after ~250 stage-2/3 steps.
+#   samples takes ~70 s on 2 threads), with the learning rates of stages 1 and 2 raised 10x to fit the shorter
+#   schedules. The previous study's 10 / 2 / 2 left stage 1 at 2D-2D R@1 43.7 (30 epochs: 76.9).
+# - stage 3: the head starts at the least-squares fit to the teacher's descriptors on the stage-2 features
+#   (`head: least_squares`; the reference does not say how the new head starts) and the encoder is fine-tuned
+#   at the paper's 1e-4. On held-out training samples of the town (model/train_global.py), a random head at 1e-3
+#   left the descriptors no better than the teachers' mean (R^2 -0.04 after 480 steps), the least-squares head
+#   at 1e-3 went 0.40 -> 0.34, at 1e-4 0.40 -> 0.43 in 160 steps.
 # - precision: fp32, as the paper. `bf16` (autocast of the cloud encoder in stages 2 and 3) makes the encoder's
 #   step 1.6x faster on an AMX CPU (benchmarks/training.md), but its one study run retrieved worse across
 #   modalities (2D-3D R@1 7.8-9.6 for three stage-3 variants on its stage 2, against 14.9 and 23.1 for two fp32
@@ -43,5 +46,6 @@ train_local:
   precision: fp32
 train_global:
   epochs: 8
-  lr: 1.0e-3
+  lr: 1.0e-4
+  head: least_squares
   precision: fp32

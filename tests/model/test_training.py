@@ -105,3 +105,43 @@ def test_stages_two_and_three_train_in_bf16(trained: Path, town: Path, tmp_path:
     first = float((run / "local" / "losses.csv").read_text().splitlines()[1].split(",")[2])
     first_fp32 = float((trained / "local" / "losses.csv").read_text().splitlines()[1].split(",")[2])
     assert first != first_fp32 and abs(first - first_fp32) <= 0.05 * first_fp32
+
+
+def test_least_squares_head_minimises_the_squared_error(trained: Path, town: Path) -> None:
+    """The stage-3 head init: fitted to train-mode features (what the first steps see), with BatchNorm's running
+    statistics left as they were; no small change of the fitted head lowers its squared error on the samples
+    it was fitted to, and it beats predicting the teachers' mean."""
+    from model.place_data import ImageCache, cloud_tensor
+    from model.train_global import least_squares_head
+    from model.train_image import load_image_network
+
+    ds = read_dataset(town)
+    teacher, image_cfg = load_image_network(trained)
+    indices = np.arange(0, len(ds), 3)
+    batches = [indices[i : i + 8] for i in range(0, len(indices), 8)]
+    images = ImageCache(ds, indices, image_cfg.image_width, image_cfg.image_height, progress=False)
+    net = load_cloud_network(trained / "local" / "model.pt")
+    buffers = {name: b.clone() for name, b in net.named_buffers()}
+    least_squares_head(net, ds, teacher, images, batches, progress=False)
+    assert not net.training
+    assert all(torch.equal(b, buffers[name]) for name, b in net.named_buffers())
+    net.train()
+    with torch.no_grad():
+        target = teacher(images.batch(indices))[1]
+        pooled = []
+        for batch in batches:
+            projected = net.local_features([cloud_tensor(ds, i) for i in batch])
+            pooled.append(net.gem.pool_segments(projected.features, projected.batch, len(batch)))
+        pooled = torch.cat(pooled)
+
+    def error(weight: torch.Tensor, bias: torch.Tensor) -> float:
+        return float(((pooled @ weight.T + bias - target) ** 2).sum())
+
+    weight, bias = net.head.weight.detach(), net.head.bias.detach()
+    fitted = error(weight, bias)
+    assert fitted < error(torch.zeros_like(weight), target.mean(0))
+    generator = torch.Generator().manual_seed(0)
+    for _ in range(5):
+        dw = 1e-2 * torch.randn(weight.shape, generator=generator)
+        db = 1e-2 * torch.randn(bias.shape, generator=generator)
+        assert fitted <= error(weight + dw, bias + db) * (1 + 1e-4)

@@ -5,8 +5,10 @@ a from-scratch small ViT, the backbone comparison), then with the preset's image
 - VXP: stage 2 (local) then stage 3 (global, initialised from stage 2),
 - global-only: stage 3 from scratch (the paper's first ablation),
 - Ortho-VXP: stages 2 and 3 with the orthographic projection (the paper's second ablation),
-and evaluate every variant in all four modes on the test regions. Finished stages are reused, so an
-interrupted study resumes. Nothing is tuned on the test regions: every value comes from the `cpu` preset.
+and evaluate every variant in all four modes on the test regions. `--cloud-seeds` repeats the cloud stages of
+the cross-modal variants with other training seeds (on the same image network), since a single run of them
+moves by several points with float rounding alone. Finished stages are reused, so an interrupted study resumes.
+Nothing is tuned on the test regions: every value comes from the `cpu` preset.
 """
 
 from __future__ import annotations
@@ -48,6 +50,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--runs", type=Path, default=Path("runs/bench-synthetic"), help="folder for the run folders")
     parser.add_argument("--out", type=Path, default=Path("benchmarks/synthetic.md"), help="report to write")
     parser.add_argument("--seed", type=int, default=0, help="town and training seed")
+    parser.add_argument("--cloud-seeds", nargs="+", type=int, default=[], metavar="SEED",
+                        help="more training seeds for stages 2 and 3 of the cross-modal variants (runs VARIANT-seedN, "
+                        "reusing the image network of the --seed run); the report adds each seed's row and the mean")
     parser.add_argument("--variants", nargs="+", choices=list(VARIANTS), default=list(VARIANTS),
                         help="variants to train now (several processes can share the work); the report covers every "
                         "variant whose training has finished")
@@ -87,6 +92,14 @@ def _fit_by_split(run_dir: Path, dataset: PlaceDataset) -> dict[str, tuple[float
     return out
 
 
+def _runs_of(variant: str, seed: int, cloud_seeds: list[int]) -> list[tuple[str, int]]:
+    """(run folder name, training seed) of a variant: the study seed's run, then one per extra cloud-stage seed."""
+    names = [(variant, seed)]
+    if VARIANTS[variant][1] != ("image",):
+        names += [(f"{variant}-seed{s}", s) for s in cloud_seeds if s != seed]
+    return names
+
+
 def _stage_time(run_dir: Path, stage: str) -> float | None:
     path = run_dir / stage / "summary.json"
     return json.loads(path.read_text())["wall_time_s"] if path.is_file() else None
@@ -96,10 +109,24 @@ def _pct(x: float) -> str:
     return "n/a" if np.isnan(x) else f"{x:.1f}"
 
 
+def _cells(*evaluations: dict[str, Evaluation]) -> list[str]:
+    """R@1 / R@1% per mode, averaged over the given evaluations (several seeds of one variant)."""
+    cells = []
+    for m in MODES:
+        if not all(m in e for e in evaluations):
+            cells.append("-")
+            continue
+        r1 = float(np.mean([e[m].mean.recall_at[0] for e in evaluations]))
+        r1p = float(np.mean([e[m].mean.recall_at_1_percent for e in evaluations]))
+        cells.append(f"{_pct(r1)} / {_pct(r1p)}")
+    return cells
+
+
 def write_report(
     path: Path,
     results: dict[str, dict[str, Evaluation]],
     fits: dict[str, dict[str, tuple[float, float]]],
+    seeds: dict[str, list[tuple[str, int]]],
     runs: Path,
     command: str,
     synth_s: float | None,
@@ -118,12 +145,18 @@ def write_report(
         "| variant | " + " | ".join(MODES) + " |",
         "|---|" + "---|" * len(MODES),
     ]
-    for variant, by_mode in results.items():
-        cells = [
-            f"{_pct(by_mode[m].mean.recall_at[0])} / {_pct(by_mode[m].mean.recall_at_1_percent)}" if m in by_mode else "-"
-            for m in MODES
-        ]
-        lines.append(f"| {variant} | " + " | ".join(cells) + " |")
+    for variant in VARIANTS:
+        if variant in results:
+            lines.append(f"| {variant} | " + " | ".join(_cells(results[variant])) + " |")
+    repeated = {v: [(n, s) for n, s in runs_ if n in results] for v, runs_ in seeds.items()}
+    repeated = {v: r for v, r in repeated.items() if len(r) > 1}
+    if repeated:
+        lines += ["", "## Cloud-stage seeds (same image network; R@1 / R@1%)", "",
+                  "| variant | seed | " + " | ".join(MODES) + " |", "|---|---|" + "---|" * len(MODES)]
+        for variant, runs_ in repeated.items():
+            for name, seed in runs_:
+                lines.append(f"| {variant} | {seed} | " + " | ".join(_cells(results[name])) + " |")
+            lines.append(f"| {variant} | mean of {len(runs_)} | " + " | ".join(_cells(*[results[n] for n, _ in runs_])) + " |")
     if "vxp" in results:
         lines += ["", "## VXP per condition pair (query condition -> database condition; R@1 / R@1%)", ""]
         modes = list(results["vxp"])
@@ -140,16 +173,16 @@ def write_report(
                   "R^2 of each sample's cloud descriptor against its image descriptor (1: a copy, 0: no better than the"
                   " image descriptors' mean) and the spread ratio (cloud over image per-dimension standard deviation).",
                   "", "| variant | R^2 training samples | R^2 test regions | spread training | spread test |", "|---|---|---|---|---|"]
-        for variant, fit in fits.items():
+        for name, fit in fits.items():
             (r2_train, spread_train), (r2_test, spread_test) = fit["training samples"], fit["test regions"]
-            lines.append(f"| {variant} | {r2_train:.3f} | {r2_test:.3f} | {spread_train:.2f} | {spread_test:.2f} |")
+            lines.append(f"| {name} | {r2_train:.3f} | {r2_test:.3f} | {spread_train:.2f} | {spread_test:.2f} |")
     lines += ["", "## Training time per stage (wall clock, seconds)", "",
               "Each stage's time as it ran: runs trained side by side (`--variants` in several processes) shared the"
               " cores, and a stage reused from another run (global-only's and Ortho-VXP's image stage is VXP's) shows"
               " that run's time.", "", "| run | image | local | global |", "|---|---|---|---|"]
-    for variant in VARIANTS:
-        times = [_stage_time(runs / variant, s) for s in ("image", "local", "global")]
-        lines.append(f"| {variant} | " + " | ".join("-" if t is None else f"{t:.0f}" for t in times) + " |")
+    for name in [n for runs_ in seeds.values() for n, _ in runs_]:
+        times = [_stage_time(runs / name, s) for s in ("image", "local", "global")]
+        lines.append(f"| {name} | " + " | ".join("-" if t is None else f"{t:.0f}" for t in times) + " |")
     if synth_s is not None:
         lines += ["", f"Generating the town took {synth_s:.0f} s."]
     if missing:
@@ -169,21 +202,31 @@ def run(args: argparse.Namespace) -> int:
         generate(preset("small", args.seed), args.data, progress)
         synth_s = time.time() - start
     dataset = read_dataset(args.data)
+    seeds = {variant: _runs_of(variant, args.seed, args.cloud_seeds) for variant in VARIANTS}
     for variant in args.variants:
         overrides, stages, image_from = VARIANTS[variant]
-        source = None if image_from is None else args.runs / image_from
-        _train(args.runs / variant, dataset, overrides, stages, source, args.data, args.seed, progress)
+        for name, seed in seeds[variant]:
+            if name == variant:
+                source = None if image_from is None else args.runs / image_from
+                _train(args.runs / name, dataset, overrides, stages, source, args.data, seed, progress)
+            else:  # another seed of the cloud stages, on the study's image network
+                cloud_stages = tuple(stage for stage in stages if stage != "image")
+                _train(args.runs / name, dataset, overrides, cloud_stages, args.runs / "vxp", args.data, seed, progress)
     results: dict[str, dict[str, Evaluation]] = {}
     fits: dict[str, dict[str, tuple[float, float]]] = {}
     for variant, (_, stages, _) in VARIANTS.items():
-        run_dir = args.runs / variant
-        if all((run_dir / stage / "model.pt").is_file() for stage in stages):
-            modes = ["2D-2D"] if stages == ("image",) else list(MODES)
-            results[variant] = evaluate_run(run_dir, dataset, modes, progress=progress)
-            if stages != ("image",):
-                fits[variant] = _fit_by_split(run_dir, dataset)
-    command = "vxp bench synthetic " + " ".join(f"--{k} {v}" for k, v in (("data", args.data), ("runs", args.runs), ("out", args.out), ("seed", args.seed)))
-    missing = [v for v in VARIANTS if v not in results]
-    write_report(args.out, results, fits, args.runs, command, synth_s, missing)
+        for name, _ in seeds[variant]:
+            run_dir = args.runs / name
+            if all((run_dir / stage / "model.pt").is_file() for stage in stages):
+                modes = ["2D-2D"] if stages == ("image",) else list(MODES)
+                results[name] = evaluate_run(run_dir, dataset, modes, progress=progress)
+                if stages != ("image",):
+                    fits[name] = _fit_by_split(run_dir, dataset)
+    options = [("data", args.data), ("runs", args.runs), ("out", args.out), ("seed", args.seed)]
+    if args.cloud_seeds:
+        options.append(("cloud-seeds", " ".join(map(str, args.cloud_seeds))))
+    command = "vxp bench synthetic " + " ".join(f"--{k} {v}" for k, v in options)
+    missing = [n for runs_ in seeds.values() for n, _ in runs_ if n not in results]
+    write_report(args.out, results, fits, seeds, args.runs, command, synth_s, missing)
     print(f"wrote {args.out}")
     return 0

@@ -20,3 +20,29 @@ def test_descriptor_fit_of_a_copy_the_mean_and_a_shrunk_copy() -> None:
     assert descriptor_fit(image, shrunk) == pytest.approx((0.75, 0.5))
     # a copy of another sample's descriptor is worse than the mean
     assert descriptor_fit(image, image[::-1])[0] < 0
+
+
+def _evaluation(r1: float, r1p: float):
+    from model.metrics import Evaluation, MeanRecall
+
+    return Evaluation(MeanRecall(np.array([r1, min(100.0, r1 + 10)]), r1p, 12, 537, 0), {})
+
+
+def test_report_lists_each_cloud_seed_and_their_mean(tmp_path) -> None:
+    from model.bench_synthetic import MODES, _runs_of, write_report
+
+    assert _runs_of("vit-image", 0, [1, 2]) == [("vit-image", 0)]  # an image-only variant has no cloud stages
+    seeds = {v: _runs_of(v, 0, [1]) for v in ("vxp", "global-only", "ortho-vxp", "vit-image")}
+    assert seeds["vxp"] == [("vxp", 0), ("vxp-seed1", 1)]
+    results = {
+        "vxp": {m: _evaluation(20.0, 40.0) for m in MODES},
+        "vxp-seed1": {m: _evaluation(30.0, 50.0) for m in MODES},
+        "global-only": {m: _evaluation(10.0, 20.0) for m in MODES},
+    }
+    out = tmp_path / "report.md"
+    write_report(out, results, {}, seeds, tmp_path, "vxp bench synthetic", None, ["global-only-seed1"])
+    text = out.read_text()
+    assert "| vxp | 20.0 / 40.0 |" in text  # the study seed's row in the main table
+    assert "| vxp | 1 | 30.0 / 50.0 |" in text and "| vxp | mean of 2 | 25.0 / 45.0 |" in text
+    assert "| global-only | mean" not in text  # one finished seed: no mean row
+    assert "Not trained yet (the study resumes where it stopped): global-only-seed1." in text

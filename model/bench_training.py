@@ -1,4 +1,9 @@
-"""`vxp bench training`: the cost of one stage-2/3 step of the cloud network, fp32 vs bf16 autocast, 1 vs 2 threads.
+"""`vxp bench training`: the cost of one training step, 1 vs 2 threads: stage 1's image network in the default
+(NCHW) and channels-last memory formats, and stages 2/3's cloud network in fp32 and bf16 autocast.
+
+An image step is stage 1's work for one batch at the preset's resolution: forward and backward of the image
+network (the loss, a stand-in with the same backward, is the descriptors' mean square; augmentation and the
+triplet mining are left out, ~5% of a step).
 
 A step is what stages 2 and 3 spend on the cloud network for one batch of scans: voxelise, forward (VFE, sparse
 convolutions, projection) and backward. The loss is the mean square of the projected features, a stand-in with
@@ -15,23 +20,28 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import torch
 from tqdm import tqdm
 
 from model.bench import machine
 from model.cloud_network import CloudNetwork
 from model.data.format import HEADER_NAME, read_dataset
-from model.place_data import cloud_tensor
+from model.image_network import ImageNetwork, build_image_network
+from model.place_data import ImageCache, cloud_tensor
 from model.run_config import new_run_config
 from model.training import autocast
 
 VARIANTS = [("fp32", 1), ("bf16", 1), ("fp32", 2), ("bf16", 2)]
+IMAGE_VARIANTS = [("contiguous", 1), ("channels_last", 1), ("contiguous", 2), ("channels_last", 2)]
+MEMORY_FORMATS = {"contiguous": torch.contiguous_format, "channels_last": torch.channels_last}
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--data", type=Path, default=Path("data/town-small"), help="place dataset (e.g. the synthetic town)")
     parser.add_argument("--preset", default="cpu", help="preset whose cloud network is measured (default: cpu)")
     parser.add_argument("--batch", type=int, default=8, help="scans per step (the presets' stage-2/3 batch)")
+    parser.add_argument("--image-batch", type=int, default=64, help="images per stage-1 step (the cpu preset's largest batch)")
     parser.add_argument("--rounds", type=int, default=6, help="rounds of every variant (the first is warm-up)")
     parser.add_argument("--out", type=Path, default=Path("benchmarks/training.md"), help="report to write")
 
@@ -44,6 +54,38 @@ def forward_backward(net: CloudNetwork, clouds: list[torch.Tensor], precision: s
     projected = net.project(encoded)
     projected.features.square().mean().backward()
     return projected.features.detach()
+
+
+def image_forward_backward(net: ImageNetwork, images: torch.Tensor, memory_format: str) -> torch.Tensor:
+    """One stage-1 step's network work in the given memory format; returns the descriptors."""
+    fmt = MEMORY_FORMATS[memory_format]
+    net.to(memory_format=fmt)
+    _, descriptors = net(images.contiguous(memory_format=fmt))
+    descriptors.square().mean().backward()
+    return descriptors.detach()
+
+
+def image_steps(cfg, dataset, batch: int, rounds: int) -> tuple[dict[tuple[str, int], list[float]], float]:
+    """Step times per image variant, alternating round by round, and the largest relative difference between
+    the two formats' descriptors of one batch."""
+    torch.manual_seed(0)
+    net = build_image_network(cfg.image).train()
+    indices = np.linspace(0, len(dataset) - 1, batch).astype(int)
+    images = ImageCache(dataset, indices, cfg.image.image_width, cfg.image.image_height, progress=False).batch(indices)
+    times: dict[tuple[str, int], list[float]] = {variant: [] for variant in IMAGE_VARIANTS}
+    for round_ in tqdm(range(rounds), desc="image rounds"):
+        for memory_format, threads in IMAGE_VARIANTS:
+            torch.set_num_threads(threads)
+            start = time.perf_counter()
+            image_forward_backward(net, images, memory_format)
+            if round_:
+                times[(memory_format, threads)].append(time.perf_counter() - start)
+            net.zero_grad(set_to_none=True)
+    torch.set_num_threads(1)
+    net.eval()  # batch statistics would be the same; eval makes the comparison independent of the running stats
+    with torch.no_grad():
+        a, b = (net.to(memory_format=MEMORY_FORMATS[f])(images.contiguous(memory_format=MEMORY_FORMATS[f]))[1] for f in MEMORY_FORMATS)
+    return times, float((a - b).abs().max() / a.abs().max())
 
 
 def bf16_error(net: CloudNetwork, clouds: list[torch.Tensor]) -> tuple[float, float]:
@@ -68,7 +110,8 @@ def run(args: argparse.Namespace) -> int:
     net = CloudNetwork(dataset.header.calibration, cfg.cloud).train()
     count = min(len(dataset), 4 * args.batch)
     batches = [[cloud_tensor(dataset, i)[:, :3] for i in range(first, count, 4)] for first in range(4)]
-    header = machine()  # before the loop changes the thread count
+    header = machine()  # before the loops change the thread count
+    image_times, format_difference = image_steps(cfg, dataset, args.image_batch, args.rounds)
     times: dict[tuple[str, int], list[float]] = {variant: [] for variant in VARIANTS}
     for round_ in tqdm(range(args.rounds), desc="rounds"):
         for precision, threads in VARIANTS:
@@ -83,14 +126,34 @@ def run(args: argparse.Namespace) -> int:
     error, cosine = bf16_error(net, batches[0])
     base = statistics.median(times[VARIANTS[0]])
     sites = int(net.encode(batches[0]).features.shape[0])
+    image_base = statistics.median(image_times[IMAGE_VARIANTS[0]])
     lines = [
-        "# Training step of the cloud network: fp32 vs bf16 autocast",
+        "# Training steps: the image network's memory format, the cloud network's precision",
         "",
         f"Machine: {header}; native bf16 (AVX512-BF16/AMX): {torch.cpu._is_avx512_bf16_supported()}.",
-        f"Preset `{args.preset}`, {args.batch} scans per step from `{args.data}` ({sites} output voxels in the first batch); "
-        f"{args.rounds - 1} timed rounds x {len(batches)} batches per variant, alternating.",
         "",
         f"Reproduce: `vxp bench training --data {args.data} --preset {args.preset} --out {args.out}`",
+        "",
+        "## Stage 1: image network, forward + backward",
+        "",
+        f"Preset `{args.preset}` ({cfg.image.backbone}, {cfg.image.image_width} x {cfg.image.image_height}), "
+        f"{args.image_batch} images per step; {args.rounds - 1} timed rounds per variant, alternating.",
+        "",
+        "| memory format | threads | step median (ms) | speed-up vs contiguous, 1 thread |",
+        "|---|---|---|---|",
+    ]
+    for memory_format, threads in IMAGE_VARIANTS:
+        median = statistics.median(image_times[(memory_format, threads)])
+        lines.append(f"| {memory_format} | {threads} | {1000 * median:.0f} | {image_base / median:.2f}x |")
+    lines += [
+        "",
+        f"Channels-last vs contiguous descriptors of one batch: largest difference {format_difference:.1e} of the largest"
+        " value (the same arithmetic in another order).",
+        "",
+        "## Stages 2 and 3: cloud network, fp32 vs bf16 autocast",
+        "",
+        f"Preset `{args.preset}`, {args.batch} scans per step from `{args.data}` ({sites} output voxels in the first batch); "
+        f"{args.rounds - 1} timed rounds x {len(batches)} batches per variant, alternating.",
         "",
         "| precision | threads | step median (ms) | speed-up vs fp32, 1 thread |",
         "|---|---|---|---|",

@@ -55,7 +55,8 @@ def train_image(
     sampler = PositivePairBatchSampler(training_positives(dataset, train_idx), cfg.batch, seed=seed, indices=train_idx)
     images = ImageCache(dataset, train_idx, net_cfg.image_width, net_cfg.image_height, progress)
     torch.manual_seed(seed)
-    net = build_image_network(net_cfg)
+    # Channels-last: the CPU convolutions (depthwise ones above all) run ~1.5x faster in it (benchmarks/training.md).
+    net = build_image_network(net_cfg).to(memory_format=torch.channels_last)
     optimizer, scheduler = adam_with_step_decay(net.parameters(), cfg.lr, cfg.weight_decay, cfg.lr_decay, cfg.lr_decay_every)
     epoch_stats = []
 
@@ -65,7 +66,7 @@ def train_image(
         return list(sampler)
 
     def step(batch: list[int], rng: torch.Generator):
-        x = augment_images(images.batch(batch), cfg.augment, rng)
+        x = augment_images(images.batch(batch), cfg.augment, rng).contiguous(memory_format=torch.channels_last)
         positive, negative = batch_masks(dataset, batch)
         _, descriptors = net(x)
         loss, stats = batch_hard_triplet_loss(descriptors, positive, negative, cfg.margin)

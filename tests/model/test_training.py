@@ -145,3 +145,13 @@ def test_least_squares_head_minimises_the_squared_error(trained: Path, town: Pat
         dw = 1e-2 * torch.randn(weight.shape, generator=generator)
         db = 1e-2 * torch.randn(bias.shape, generator=generator)
         assert fitted <= error(weight + dw, bias + db) * (1 + 1e-4)
+
+
+def test_bench_training_reports_both_stages(town: Path, tmp_path: Path) -> None:
+    out = tmp_path / "training.md"
+    args = ["bench", "training", "--data", str(town), "--batch", "2", "--image-batch", "4", "--rounds", "2", "--out", str(out)]
+    assert main(args) == 0
+    text = out.read_text()
+    rows = [line for line in text.splitlines() if line.startswith(("| contiguous", "| channels_last", "| fp32", "| bf16"))]
+    assert len(rows) == 8 and all(line.rstrip().endswith("x |") for line in rows)
+    assert "| contiguous | 1 |" in text and "1.00x |" in text and "largest difference" in text

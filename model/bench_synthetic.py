@@ -56,6 +56,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--variants", nargs="+", choices=list(VARIANTS), default=list(VARIANTS),
                         help="variants to train now (several processes can share the work); the report covers every "
                         "variant whose training has finished")
+    parser.add_argument("--report-only", action="store_true", help="train nothing: evaluate the finished runs and write the report")
     parser.add_argument("--quiet", action="store_true", help="no progress bars")
 
 
@@ -203,7 +204,7 @@ def run(args: argparse.Namespace) -> int:
         synth_s = time.time() - start
     dataset = read_dataset(args.data)
     seeds = {variant: _runs_of(variant, args.seed, args.cloud_seeds) for variant in VARIANTS}
-    for variant in args.variants:
+    for variant in [] if args.report_only else args.variants:
         overrides, stages, image_from = VARIANTS[variant]
         for name, seed in seeds[variant]:
             if name == variant:

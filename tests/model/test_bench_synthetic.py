@@ -46,3 +46,13 @@ def test_report_lists_each_cloud_seed_and_their_mean(tmp_path) -> None:
     assert "| vxp | 1 | 30.0 / 50.0 |" in text and "| vxp | mean of 2 | 25.0 / 45.0 |" in text
     assert "| global-only | mean" not in text  # one finished seed: no mean row
     assert "Not trained yet (the study resumes where it stopped): global-only-seed1." in text
+
+
+def test_report_only_trains_nothing(town, tmp_path) -> None:
+    from model.cli import main
+
+    out, runs = tmp_path / "synthetic.md", tmp_path / "runs"
+    args = ["bench", "synthetic", "--data", str(town), "--runs", str(runs), "--out", str(out), "--cloud-seeds", "1"]
+    assert main([*args, "--report-only", "--quiet"]) == 0
+    assert not runs.exists()
+    assert "Not trained yet (the study resumes where it stopped): vxp, vxp-seed1, global-only," in out.read_text()

@@ -11,9 +11,9 @@
 #   schedules. The previous study's 10 / 2 / 2 left stage 1 at 2D-2D R@1 43.7 (30 epochs: 76.9).
 # - stage 3: the head starts at the least-squares fit to the teacher's descriptors on the stage-2 features
 #   (`head: least_squares`; the reference does not say how the new head starts) and the encoder is fine-tuned
-#   at the paper's 1e-4. On held-out training samples of the town (model/train_global.py), a random head at 1e-3
-#   left the descriptors no better than the teachers' mean (R^2 -0.04 after 480 steps), the least-squares head
-#   at 1e-3 went 0.40 -> 0.34, at 1e-4 0.40 -> 0.43 in 160 steps.
+#   at the paper's 1e-4. With a random head at 1e-3 the cloud descriptors of the training samples copied their
+#   image descriptors with R^2 0.148 (test regions -0.003: no better than the mean); with the fitted head at
+#   1e-4, 0.400 (0.172), and 2D-3D R@1% rose from 38.5 to 43.3 (benchmarks/synthetic.md).
 # - precision: fp32, as the paper. `bf16` (autocast of the cloud encoder in stages 2 and 3) makes the encoder's
 #   step 1.6x faster on an AMX CPU (benchmarks/training.md), but its one study run retrieved worse across
 #   modalities (2D-3D R@1 7.8-9.6 for three stage-3 variants on its stage 2, against 14.9 and 23.1 for two fp32

@@ -7,8 +7,9 @@ Augmentation: a random rigid transform of the cloud, and image and cloud mirrore
 The head is new in this stage. With a random head the first steps' gradients are large and mostly noise, and
 fine-tuning through them undoes what stage 2 taught the encoder: on the CPU preset's town, 8 epochs from a random
 head left the training samples' cloud descriptors copying their image descriptors with R^2 0.15, while a linear
-fit on the stage-2 features alone reached 0.45 (0.40 on samples it was not fitted to). `head: least_squares` therefore starts the head at the ridge
-regression on the encoder's pooled features, the "linear probe, then fine-tune" recipe.
+fit on the stage-2 features alone reached 0.45 (0.40 on samples it was not fitted to). `head: least_squares`
+therefore starts the head at the ridge regression on the encoder's pooled features, the "linear probe, then
+fine-tune" recipe.
 """
 
 from __future__ import annotations

@@ -82,7 +82,7 @@ def image_steps(cfg, dataset, batch: int, rounds: int) -> tuple[dict[tuple[str, 
                 times[(memory_format, threads)].append(time.perf_counter() - start)
             net.zero_grad(set_to_none=True)
     torch.set_num_threads(1)
-    net.eval()  # batch statistics would be the same; eval makes the comparison independent of the running stats
+    net.eval()  # no running-statistics update between the two formats' forwards
     with torch.no_grad():
         a, b = (net.to(memory_format=MEMORY_FORMATS[f])(images.contiguous(memory_format=MEMORY_FORMATS[f]))[1] for f in MEMORY_FORMATS)
     return times, float((a - b).abs().max() / a.abs().max())

@@ -19,6 +19,7 @@ import statistics
 import sys
 import time
 from pathlib import Path
+from typing import Any, Callable
 
 import numpy as np
 import torch
@@ -56,6 +57,24 @@ def forward_backward(net: CloudNetwork, clouds: list[torch.Tensor], precision: s
     return projected.features.detach()
 
 
+def alternate(
+    variants: list[tuple[str, int]], step: Callable[[str, Any], None], inputs: list[Any], rounds: int, desc: str
+) -> dict[tuple[str, int], list[float]]:
+    """Seconds of step(variant, input) for every (variant, threads) and input, the variants taking turns round by
+    round so that a noisy machine slows them alike; the first round is warm-up and not kept."""
+    times: dict[tuple[str, int], list[float]] = {variant: [] for variant in variants}
+    for round_ in tqdm(range(rounds), desc=desc):
+        for variant, threads in variants:
+            torch.set_num_threads(threads)
+            for x in inputs:
+                start = time.perf_counter()
+                step(variant, x)
+                if round_:
+                    times[(variant, threads)].append(time.perf_counter() - start)
+    torch.set_num_threads(1)
+    return times
+
+
 def image_forward_backward(net: ImageNetwork, images: torch.Tensor, memory_format: str) -> torch.Tensor:
     """One stage-1 step's network work in the given memory format; returns the descriptors."""
     fmt = MEMORY_FORMATS[memory_format]
@@ -72,20 +91,26 @@ def image_steps(cfg, dataset, batch: int, rounds: int) -> tuple[dict[tuple[str, 
     net = build_image_network(cfg.image).train()
     indices = np.linspace(0, len(dataset) - 1, batch).astype(int)
     images = ImageCache(dataset, indices, cfg.image.image_width, cfg.image.image_height, progress=False).batch(indices)
-    times: dict[tuple[str, int], list[float]] = {variant: [] for variant in IMAGE_VARIANTS}
-    for round_ in tqdm(range(rounds), desc="image rounds"):
-        for memory_format, threads in IMAGE_VARIANTS:
-            torch.set_num_threads(threads)
-            start = time.perf_counter()
-            image_forward_backward(net, images, memory_format)
-            if round_:
-                times[(memory_format, threads)].append(time.perf_counter() - start)
-            net.zero_grad(set_to_none=True)
-    torch.set_num_threads(1)
+
+    def step(memory_format: str, x: torch.Tensor) -> None:
+        image_forward_backward(net, x, memory_format)
+        net.zero_grad(set_to_none=True)
+
+    times = alternate(IMAGE_VARIANTS, step, [images], rounds, "image rounds")
     net.eval()  # no running-statistics update between the two formats' forwards
     with torch.no_grad():
         a, b = (net.to(memory_format=MEMORY_FORMATS[f])(images.contiguous(memory_format=MEMORY_FORMATS[f]))[1] for f in MEMORY_FORMATS)
     return times, float((a - b).abs().max() / a.abs().max())
+
+
+def speed_table(label: str, variants: list[tuple[str, int]], times: dict[tuple[str, int], list[float]]) -> list[str]:
+    """Markdown table: each (variant, threads)'s median step and its speed-up over the first variant's."""
+    base = statistics.median(times[variants[0]])
+    lines = [f"| {label} | threads | step median (ms) | speed-up vs {variants[0][0]}, {variants[0][1]} thread |", "|---|---|---|---|"]
+    for variant, threads in variants:
+        median = statistics.median(times[(variant, threads)])
+        lines.append(f"| {variant} | {threads} | {1000 * median:.0f} | {base / median:.2f}x |")
+    return lines
 
 
 def bf16_error(net: CloudNetwork, clouds: list[torch.Tensor]) -> tuple[float, float]:
@@ -112,21 +137,14 @@ def run(args: argparse.Namespace) -> int:
     batches = [[cloud_tensor(dataset, i)[:, :3] for i in range(first, count, 4)] for first in range(4)]
     header = machine()  # before the loops change the thread count
     image_times, format_difference = image_steps(cfg, dataset, args.image_batch, args.rounds)
-    times: dict[tuple[str, int], list[float]] = {variant: [] for variant in VARIANTS}
-    for round_ in tqdm(range(args.rounds), desc="rounds"):
-        for precision, threads in VARIANTS:
-            torch.set_num_threads(threads)
-            for clouds in batches:
-                start = time.perf_counter()
-                forward_backward(net, clouds, precision)
-                if round_:
-                    times[(precision, threads)].append(time.perf_counter() - start)
-            net.zero_grad(set_to_none=True)
-    torch.set_num_threads(1)
+
+    def step(precision: str, clouds: list[torch.Tensor]) -> None:
+        forward_backward(net, clouds, precision)
+        net.zero_grad(set_to_none=True)
+
+    times = alternate(VARIANTS, step, batches, args.rounds, "cloud rounds")
     error, cosine = bf16_error(net, batches[0])
-    base = statistics.median(times[VARIANTS[0]])
     sites = int(net.encode(batches[0]).features.shape[0])
-    image_base = statistics.median(image_times[IMAGE_VARIANTS[0]])
     lines = [
         "# Training steps: the image network's memory format, the cloud network's precision",
         "",
@@ -139,13 +157,7 @@ def run(args: argparse.Namespace) -> int:
         f"Preset `{args.preset}` ({cfg.image.backbone}, {cfg.image.image_width} x {cfg.image.image_height}), "
         f"{args.image_batch} images per step; {args.rounds - 1} timed rounds per variant, alternating.",
         "",
-        "| memory format | threads | step median (ms) | speed-up vs contiguous, 1 thread |",
-        "|---|---|---|---|",
-    ]
-    for memory_format, threads in IMAGE_VARIANTS:
-        median = statistics.median(image_times[(memory_format, threads)])
-        lines.append(f"| {memory_format} | {threads} | {1000 * median:.0f} | {image_base / median:.2f}x |")
-    lines += [
+        *speed_table("memory format", IMAGE_VARIANTS, image_times),
         "",
         f"Channels-last vs contiguous descriptors of one batch: largest difference {format_difference:.1e} of the largest"
         " value (the same arithmetic in another order).",
@@ -155,13 +167,7 @@ def run(args: argparse.Namespace) -> int:
         f"Preset `{args.preset}`, {args.batch} scans per step from `{args.data}` ({sites} output voxels in the first batch); "
         f"{args.rounds - 1} timed rounds x {len(batches)} batches per variant, alternating.",
         "",
-        "| precision | threads | step median (ms) | speed-up vs fp32, 1 thread |",
-        "|---|---|---|---|",
-    ]
-    for precision, threads in VARIANTS:
-        median = statistics.median(times[(precision, threads)])
-        lines.append(f"| {precision} | {threads} | {1000 * median:.0f} | {base / median:.2f}x |")
-    lines += [
+        *speed_table("precision", VARIANTS, times),
         "",
         f"bf16 vs fp32 on one batch: projected features relative L2 error {error:.4f}; lowest cosine between a "
         f"parameter's bf16 and fp32 gradients {cosine:.4f}.",

@@ -88,8 +88,8 @@ def least_squares_head(
     ridge: float = 1e-3,
 ) -> None:
     """Set net.head to the ridge regression of the teacher's descriptors on the encoder's GeM-pooled projected
-    voxel features of the samples in `batches` (no augmentation). The ridge is relative to the features' mean energy, so it
-    does not depend on their scale; the bias is not penalised.
+    voxel features of the samples in `batches` (no augmentation). The ridge is relative to the features' mean
+    energy, so it does not depend on their scale; the bias is not penalised.
 
     The features are computed as the training steps will compute them, in train mode (BatchNorm on batch
     statistics): a network from scratch has running statistics that describe nothing yet, and a head fitted to

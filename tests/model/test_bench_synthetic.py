@@ -1,4 +1,5 @@
-"""The synthetic study's descriptor-fit diagnostic on hand-made descriptors whose fit is known."""
+"""The synthetic study: its descriptor-fit diagnostic on descriptors whose fit is known, the report of several cloud-stage
+seeds, and --report-only."""
 
 from __future__ import annotations
 

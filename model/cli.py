@@ -14,6 +14,7 @@ import sys
 SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "synth": ("model.synth.cli", "generate a synthetic town place dataset (camera + LiDAR, several runs)"),
     "show": ("model.data.cli", "validate a place dataset and print its summary"),
+    "split": ("model.data.validation", "write a validation dataset: the test places removed, validation regions in the training area"),
     "train": ("model.train", "train a VXP stage (image, local, global) or all three on a place dataset"),
     "eval": ("model.evaluate", "evaluate a trained run: 2D-3D, 3D-2D, 2D-2D, 3D-3D Recall@N and Recall@1%%"),
     "serve": ("model.demo", "run the retrieval service over an artifact folder and a map store (--demo: a ready demo)"),

@@ -20,6 +20,7 @@ from __future__ import annotations
 import csv
 import io
 import math
+import os
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Iterable, Sequence
@@ -486,7 +487,8 @@ def write_header(root: Path | str, header: Header) -> None:
 
 
 def write_samples(root: Path | str, run: str, samples: Iterable[Sample]) -> Path:
-    """Write one run's samples.csv; image/cloud paths are stored relative to the CSV's folder."""
+    """Write one run's samples.csv; image/cloud paths are stored relative to the CSV's folder (with `..` where the
+    files live elsewhere, as a validation dataset's do: model/data/validation.py)."""
     csv_path = run_csv_path(Path(root), run)
     csv_path.parent.mkdir(parents=True, exist_ok=True)
     base = csv_path.parent.resolve()
@@ -504,8 +506,8 @@ def write_samples(root: Path | str, run: str, samples: Iterable[Sample]) -> Path
                 repr(float(s.easting)),
                 repr(float(s.height)),
                 repr(float(s.yaw)),
-                Path(s.image).resolve().relative_to(base).as_posix(),
-                Path(s.cloud).resolve().relative_to(base).as_posix(),
+                Path(os.path.relpath(Path(s.image).resolve(), base)).as_posix(),
+                Path(os.path.relpath(Path(s.cloud).resolve(), base)).as_posix(),
                 s.condition,
             ]
         )

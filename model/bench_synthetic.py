@@ -27,6 +27,7 @@ from model.evaluate import MODES, evaluate_run, run_descriptors
 from model.metrics import Evaluation
 from model.run_config import CONFIG_NAME, new_run_config, read_run_config, save_run_config
 from model.train import reuse_image_network, train_stage
+from model.training import lock_run
 
 # variant -> (overrides of the cpu preset, stages trained, run whose image network it reuses)
 VARIANTS: dict[str, tuple[list[str], tuple[str, ...], str | None]] = {
@@ -66,10 +67,11 @@ def _train(run_dir: Path, dataset, overrides: list[str], stages: tuple[str, ...]
     else:
         cfg = new_run_config(data, "cpu", [f"seed={seed}", *overrides])
         save_run_config(run_dir, cfg)
-    if image_from is not None:
-        reuse_image_network(run_dir, image_from, cfg)
-    for stage in stages:
-        train_stage(run_dir, dataset, cfg, stage, progress)
+    with lock_run(run_dir):
+        if image_from is not None:
+            reuse_image_network(run_dir, image_from, cfg)
+        for stage in stages:
+            train_stage(run_dir, dataset, cfg, stage, progress)
 
 
 def descriptor_fit(image: np.ndarray, cloud: np.ndarray) -> tuple[float, float]:

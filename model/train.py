@@ -2,8 +2,8 @@
 
 The first stage of a new run folder needs `--dataset` (and optionally `--preset`, `--set key=value`); the run's
 resolved config.yaml then fixes every later stage. A finished stage is skipped; an interrupted one resumes from
-its last checkpoint. `--image-from OTHER_RUN` reuses another run's trained image network (ablations train only
-the voxel branch differently).
+its last checkpoint; one training process holds a run folder at a time (`lock_run`). `--image-from OTHER_RUN`
+reuses another run's trained image network (ablations train only the voxel branch differently).
 """
 
 from __future__ import annotations
@@ -19,6 +19,7 @@ from model.train_global import train_global
 from model.train_image import STAGE as IMAGE_STAGE
 from model.train_image import train_image
 from model.train_local import train_local
+from model.training import lock_run
 
 STAGES = ("image", "local", "global")
 
@@ -70,9 +71,10 @@ def train_stage(run_dir: Path, dataset: PlaceDataset, cfg: RunConfig, stage: str
 
 def run(args: argparse.Namespace) -> int:
     cfg = prepare_run(args.run, args.dataset, args.preset, args.overrides)
-    if args.image_from is not None:
-        reuse_image_network(args.run, args.image_from, cfg)
-    dataset = read_dataset(cfg.dataset)
-    for stage in STAGES if args.stage == "all" else (args.stage,):
-        print(f"stage {stage}: {train_stage(args.run, dataset, cfg, stage, not args.quiet)}")
+    with lock_run(args.run):
+        if args.image_from is not None:
+            reuse_image_network(args.run, args.image_from, cfg)
+        dataset = read_dataset(cfg.dataset)
+        for stage in STAGES if args.stage == "all" else (args.stage,):
+            print(f"stage {stage}: {train_stage(args.run, dataset, cfg, stage, not args.quiet)}")
     return 0

@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import csv
 import json
-import os
 import random
 import time
 from pathlib import Path
@@ -25,6 +24,7 @@ import torch
 from tqdm import tqdm
 
 from model.errors import VxpError
+from service.fsio import FolderInUse, FolderLock, atomic_file
 
 
 PRECISIONS = ("fp32", "bf16")
@@ -66,14 +66,19 @@ def seed_everything(seed: int) -> torch.Generator:
 
 
 def atomic_torch_save(obj: Any, path: Path) -> None:
-    """Write to a temporary file, fsync, rename: a crash leaves the old checkpoint or the new, never half of one."""
-    path = Path(path)
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    with open(tmp, "wb") as fh:
+    """A crash leaves the old checkpoint or the new, never half of one (service/fsio.py's atomic_file)."""
+    with atomic_file(Path(path)) as fh:
         torch.save(obj, fh)
-        fh.flush()
-        os.fsync(fh.fileno())
-    os.replace(tmp, path)
+
+
+def lock_run(run_dir: Path) -> FolderLock:
+    """Hold a run folder for one training process: two would append to the same loss CSVs and overwrite each
+    other's checkpoints. Use as `with lock_run(run): ...`; the lock goes when the process does."""
+    try:
+        return FolderLock(Path(run_dir))
+    except FolderInUse as err:
+        raise VxpError(f"{run_dir}: in use by another training process (pid {err.holder});"
+                       " wait for it to finish or train in another run folder") from None
 
 
 def adam_with_step_decay(

@@ -1,7 +1,13 @@
-"""Atomic, durable file writes: write a temporary file, fsync it, rename it over the target, fsync the folder."""
+"""File-system safety shared by the service and training: atomic, durable writes (write a temporary file, fsync
+it, rename it over the target, fsync the folder) and exclusive folder locks.
+
+Training (model/) imports this module too; it imports nothing of the project, so the service stays free of the
+training code.
+"""
 
 from __future__ import annotations
 
+import fcntl
 import os
 import tempfile
 from collections.abc import Iterator
@@ -62,3 +68,44 @@ def fsync_folder(folder: Path) -> None:
         os.fsync(handle)
     finally:
         os.close(handle)
+
+
+class FolderInUse(Exception):
+    """Another holder has the folder's lock; `holder` is the pid it recorded."""
+
+    def __init__(self, folder: Path, holder: str) -> None:
+        super().__init__(f"{folder} is locked by pid {holder}")
+        self.folder, self.holder = folder, holder
+
+
+class FolderLock:
+    """An exclusive lock on a folder (flock on FOLDER/vxp.lock, which records the holder's pid), held until
+    `release` or the end of a `with` block. A second holder, in another process or in this one, gets
+    FolderInUse. The kernel drops the lock when its holder dies, even by SIGKILL, so a crash never leaves a
+    folder locked."""
+
+    NAME = "vxp.lock"
+
+    def __init__(self, folder: Path) -> None:
+        folder = Path(folder)
+        folder.mkdir(parents=True, exist_ok=True)
+        self._fd: int | None = os.open(folder / self.NAME, os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            fcntl.flock(self._fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            holder = os.pread(self._fd, 32, 0).decode(errors="replace").strip() or "unknown"
+            self.release()
+            raise FolderInUse(folder, holder) from None
+        os.ftruncate(self._fd, 0)
+        os.pwrite(self._fd, f"{os.getpid()}\n".encode(), 0)
+
+    def release(self) -> None:
+        if self._fd is not None:
+            os.close(self._fd)  # closing the only descriptor releases the lock
+            self._fd = None
+
+    def __enter__(self) -> "FolderLock":
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.release()

@@ -8,9 +8,7 @@ serialised by one lock so they never wait on SQLite's busy handler.
 
 from __future__ import annotations
 
-import fcntl
 import json
-import os
 import re
 import sqlite3
 import threading
@@ -24,6 +22,7 @@ from typing import Any
 import numpy as np
 
 from service.errors import BadInput, ConfigError, Conflict, NotFound
+from service.fsio import FolderInUse, FolderLock
 
 SCHEMA = """
 CREATE TABLE IF NOT EXISTS maps (
@@ -127,31 +126,20 @@ def check_map_name(name: str) -> str:
     return name
 
 
-class StoreLock:
+class StoreLock(FolderLock):
     """An exclusive lock on a store folder, held while a service uses it.
 
     SQLite would cope with two services on one store, but their index files would not: each rewrites
     `indexes/map_N.faiss` from its own memory. A second service (another process, or a second app in this one)
-    is refused with a message naming the holder. The kernel drops the lock when its holder dies, even by SIGKILL.
+    is refused with a message naming the holder.
     """
 
     def __init__(self, folder: Path) -> None:
-        folder.mkdir(parents=True, exist_ok=True)
-        self._fd: int | None = os.open(folder / "vxp.lock", os.O_RDWR | os.O_CREAT, 0o644)
         try:
-            fcntl.flock(self._fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            holder = os.pread(self._fd, 32, 0).decode(errors="replace").strip() or "unknown"
-            self.release()
-            raise ConfigError(f"the store {folder} is in use by another VXP service (pid {holder});"
+            super().__init__(folder)
+        except FolderInUse as err:
+            raise ConfigError(f"the store {folder} is in use by another VXP service (pid {err.holder});"
                               " give each service its own store folder") from None
-        os.ftruncate(self._fd, 0)
-        os.pwrite(self._fd, f"{os.getpid()}\n".encode(), 0)
-
-    def release(self) -> None:
-        if self._fd is not None:
-            os.close(self._fd)  # closing the only descriptor releases the lock
-            self._fd = None
 
 
 class Store:

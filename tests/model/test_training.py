@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 from pathlib import Path
 
 import numpy as np
@@ -16,6 +17,7 @@ from model.evaluate import evaluate_run
 from model.run_config import new_run_config, read_run_config
 from model.train_image import train_image
 from model.train_local import load_cloud_network
+from model.training import lock_run
 from tests.conftest import TINY
 
 def test_each_stage_writes_weights_losses_and_a_curve(trained: Path) -> None:
@@ -81,6 +83,17 @@ def test_cli_refuses_to_change_a_fixed_run_and_needs_a_dataset(trained: Path, tm
     assert "dataset.yaml: missing" in capsys.readouterr().err
     with pytest.raises(VxpError, match="unknown key"):
         new_run_config(tmp_path, "cpu", ["train_image.epoch=3"])
+
+
+def test_a_second_training_process_on_a_run_folder_is_refused(trained: Path, capsys) -> None:
+    before = (trained / "global" / "losses.csv").read_bytes()
+    with lock_run(trained):  # as another `vxp train` on this run would hold it
+        assert main(["train", "global", "--run", str(trained), "--quiet"]) == 2
+        err = capsys.readouterr().err
+        assert f"in use by another training process (pid {os.getpid()})" in err and err.count("\n") == 1
+    assert (trained / "global" / "losses.csv").read_bytes() == before
+    assert main(["train", "global", "--run", str(trained), "--quiet"]) == 0  # free again: the finished stage is skipped
+    assert (trained / "global" / "losses.csv").read_bytes() == before
 
 
 def test_stages_two_and_three_train_in_bf16(trained: Path, town: Path, tmp_path: Path) -> None:

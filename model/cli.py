@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import sys
 
 # name -> (module, one-line help). The module is imported lazily.
@@ -47,12 +48,16 @@ def main(argv: list[str] | None = None) -> int:
 
     try:
         result = module.run(args)
+        sys.stdout.flush()  # a closed pipe raises here, inside the handlers, not at exit
     except VxpError as err:
         print(f"vxp {name}: error: {err}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print(f"vxp {name}: interrupted", file=sys.stderr)
         return 130
+    except BrokenPipeError:  # the reader went away (`vxp eval RUN | head`): nothing left to say, as `cat` does
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())  # so the flush at exit does not fail again
+        return 141
     return int(result or 0)
 
 

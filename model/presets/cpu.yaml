@@ -8,8 +8,9 @@
 #   instead of ~2.2 s at the paper's voxel size with the same channels, or ~20 s with the paper's channels.
 # - epochs: 100 / 8 / 8 instead of 100 / 30 / 30 (a stage-2 or stage-3 epoch over the town's ~1,000 training
 #   samples takes ~70 s on 2 threads), with the learning rates of stages 1 and 2 raised 10x (chosen when all
-#   three schedules were short; stage 1 then ran 40 epochs, and kept since). Stage 1's epochs were chosen on the validation split (`vxp split`, benchmarks/validation.md):
-#   2D-2D R@1 / R@1% 68.4/84.9 after 40 epochs, 71.7/87.2 after 60, 73.4/88.4 after 80, 73.7/89.6 after 100.
+#   three schedules were short, stage 1 then at 40 epochs, and kept since). Stage 1's epochs were chosen on the
+#   validation split (`vxp split`, benchmarks/validation.md): 2D-2D R@1 / R@1% 68.4/84.9 after 40 epochs,
+#   71.7/87.2 after 60, 73.4/88.4 after 80, 73.7/89.6 after 100; 16 stage-2 epochs were not better than 8.
 # - stage 3: the head starts at the least-squares fit to the teacher's descriptors on the stage-2 features
 #   (`head: least_squares`; the reference does not say how the new head starts) and the encoder is fine-tuned
 #   at the paper's 1e-4. With a random head at 1e-3 the cloud descriptors of the training samples copied their

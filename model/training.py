@@ -24,7 +24,7 @@ import torch
 from tqdm import tqdm
 
 from model.errors import VxpError
-from service.fsio import FolderInUse, FolderLock, atomic_file
+from service.fsio import FolderInUse, FolderLock, atomic_file, remove_temporaries
 
 
 PRECISIONS = ("fp32", "bf16")
@@ -109,6 +109,7 @@ class StageRun:
     def __init__(self, run_dir: Path, stage: str, columns: list[str]):
         self.dir = Path(run_dir) / stage
         self.dir.mkdir(parents=True, exist_ok=True)
+        remove_temporaries(self.dir)  # what a writer killed mid-checkpoint left (lock_run keeps live writers out)
         self.stage = stage
         self.columns = ["epoch", "step", "loss", *columns]
         self.csv_path = self.dir / "losses.csv"

@@ -46,7 +46,10 @@ class GlobalTrainConfig:
     init: "local" starts from the stage-2 weights (VXP); "scratch" is the paper's global-only ablation.
     head: how the Linear head (new in stage 3) starts: "random" (PyTorch's default; the reference says
     nothing) or "least_squares", fitted in closed form to the teacher's descriptors on the encoder's pooled
-    features before fine-tuning (model/train_global.py says why)."""
+    features before fine-tuning (model/train_global.py says why).
+    recalibrate_bias: after the last epoch, shift the head's bias by the mean residual (teacher minus cloud
+    descriptor) of the training samples as evaluation computes them (eval mode, no augmentation), the
+    least-squares bias for the trained weights. Not in the reference; model/train_global.py says why."""
 
     epochs: int = 30
     lr: float = 1e-4
@@ -56,6 +59,7 @@ class GlobalTrainConfig:
     batch_size: int = 8
     init: Literal["local", "scratch"] = "local"
     head: Literal["random", "least_squares"] = "random"
+    recalibrate_bias: bool = False
     augment: CloudAugmentConfig = field(default_factory=CloudAugmentConfig)
     precision: str = "fp32"  # as in LocalTrainConfig
 

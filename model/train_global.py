@@ -10,6 +10,16 @@ head left the training samples' cloud descriptors copying their image descriptor
 fit on the stage-2 features alone reached 0.45 (0.40 on samples it was not fitted to). `head: least_squares`
 therefore starts the head at the ridge regression on the encoder's pooled features, the "linear probe, then
 fine-tune" recipe.
+
+The trained network is used in eval mode on unaugmented clouds, while it was fitted in train mode (BatchNorm on
+batch statistics) on augmented ones with an L1-type loss; its cloud descriptors then sit off the image
+descriptors by a common offset. On the validation split (benchmarks/validation.md) the training samples' mean
+residual had norm 0.21 after stage 3 (0.65 with the least-squares head alone), against a residual of ~1 per
+sample, and in cross-modal retrieval with Euclidean distance a common offset favours the database entries that
+lie along it. `recalibrate_bias` removes it after the last epoch: the head's bias is shifted by the training
+samples' mean residual as evaluation computes it (the least-squares bias for the trained weights), which
+raised 2D-3D R@1 there from 21.7 to 26.6 and 3D-2D from 17.0 to 21.9. Same-modality retrieval is unchanged
+(a common shift cancels in the distance).
 """
 
 from __future__ import annotations
@@ -71,10 +81,11 @@ def train_global(
         lambda epoch: shuffled_batches(train_idx, cfg.batch_size, seed, epoch),
         step, seed, "stage 3 global", progress,
     )
-    run.finish(
-        cloud_checkpoint(net, cloud_cfg, calibration),
-        {"epochs": cfg.epochs, "steps": steps, "train_samples": len(train_idx), "init": cfg.init},
-    )
+    summary = {"epochs": cfg.epochs, "steps": steps, "train_samples": len(train_idx), "init": cfg.init}
+    if cfg.recalibrate_bias:
+        shift = recalibrate_bias(net, dataset, teacher, images, train_idx, cfg.batch_size, progress)
+        summary["bias_shift_norm"] = round(float(shift.norm()), 6)
+    run.finish(cloud_checkpoint(net, cloud_cfg, calibration), summary)
     return run.model_path
 
 
@@ -116,3 +127,28 @@ def least_squares_head(
         net.head.weight.copy_(weight.float())
         net.head.bias.copy_((y_mean - weight @ x_mean).float())
     net.train(was_training)
+
+
+def recalibrate_bias(
+    net: CloudNetwork,
+    dataset: PlaceDataset,
+    teacher: ImageNetwork,
+    images: ImageCache,
+    indices: np.ndarray,
+    batch_size: int = 8,
+    progress: bool = True,
+) -> torch.Tensor:
+    """Shift net.head.bias by the mean of (teacher descriptor - cloud descriptor) over `indices`, both computed as
+    evaluation computes them (eval mode, no augmentation); returns the shift. After it, the mean residual over
+    those samples is zero: for the trained weights this bias has the least squared error. Leaves net in eval
+    mode."""
+    net.eval()
+    residual = torch.zeros(net.head.bias.shape, dtype=torch.float64)
+    with torch.no_grad():
+        for start in tqdm(range(0, len(indices), batch_size), desc="stage 3 bias recalibration", disable=not progress, leave=False):
+            batch = indices[start : start + batch_size]
+            predicted = net([cloud_tensor(dataset, i) for i in batch])
+            residual += (teacher(images.batch(batch))[1] - predicted).double().sum(0)
+        shift = (residual / len(indices)).float()
+        net.head.bias.add_(shift)
+    return shift

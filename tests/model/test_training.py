@@ -160,6 +160,29 @@ def test_least_squares_head_minimises_the_squared_error(trained: Path, town: Pat
         assert fitted <= error(weight + dw, bias + db) * (1 + 1e-4)
 
 
+def test_stage_three_recalibrates_the_bias_to_zero_mean_residual(trained: Path, town: Path) -> None:
+    """The CPU preset ends stage 3 with recalibrate_bias: over the training samples, the cloud descriptors as
+    evaluation computes them have the teacher's mean; only the head's bias differs from the last epoch's
+    weights, by the recorded shift."""
+    from model.data.geometry import train_test_split
+    from model.evaluate import run_descriptors
+
+    ds = read_dataset(town)
+    assert read_run_config(trained).train_global.recalibrate_bias
+    image, cloud = run_descriptors(trained, ds, "image", progress=False), run_descriptors(trained, ds, "cloud", progress=False)
+    position = {int(i): (run, k) for run in ds.runs for k, i in enumerate(ds.run_indices(run))}
+    rows = [position[int(i)] for i in train_test_split(ds)[0]]
+    residual = np.stack([image[r][k] - cloud[r][k] for r, k in rows]).mean(0)
+    assert np.abs(residual).max() < 1e-4
+
+    last = torch.load(trained / "global" / "last.pt", weights_only=False)["model"]
+    final = load_cloud_network(trained / "global" / "model.pt").state_dict()
+    changed = [k for k in final if not torch.equal(final[k], last[k])]
+    assert changed == ["head.bias"]
+    shift = json.loads((trained / "global" / "summary.json").read_text())["bias_shift_norm"]
+    assert shift > 0 and abs(float((final["head.bias"] - last["head.bias"]).norm()) - shift) < 1e-5
+
+
 def test_bench_training_reports_both_stages(town: Path, tmp_path: Path) -> None:
     out = tmp_path / "training.md"
     args = ["bench", "training", "--data", str(town), "--batch", "2", "--image-batch", "4", "--rounds", "2", "--out", str(out)]

@@ -15,7 +15,8 @@
 #   (`head: least_squares`; the reference does not say how the new head starts) and the encoder is fine-tuned
 #   at the paper's 1e-4. With a random head at 1e-3 the cloud descriptors of the training samples copied their
 #   image descriptors with R^2 0.148 (test regions -0.003: no better than the mean); with the fitted head at
-#   1e-4, 0.400 (0.172), and 2D-3D R@1% rose from 38.5 to 43.3 (benchmarks/synthetic.md).
+#   1e-4, 0.400 (0.172), and 2D-3D R@1% rose from 38.5 to 43.3 (an earlier study; git history of
+#   benchmarks/synthetic.md).
 # - stage 3 ends with `recalibrate_bias` (not in the reference): the head's bias is shifted by the training
 #   samples' mean residual as evaluation computes the descriptors (eval mode, no augmentation). Chosen on the
 #   validation split: 2D-3D R@1 / R@1% 21.7/41.3 -> 26.6/44.7, 3D-2D 17.0/37.9 -> 21.9/41.7 (model/train_global.py).

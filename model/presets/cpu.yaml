@@ -8,7 +8,7 @@
 #   instead of ~2.2 s at the paper's voxel size with the same channels, or ~20 s with the paper's channels.
 #   Finer voxels are not better here: 0.55 m retrieved worse on the validation split (benchmarks/validation.md).
 #   Wider channels are better but too slow for the hour: a 4x wider network (VFE 16-64, encoders 32-64-64 and
-#   64-64-64) raised cross-modal R@1% there by ~2-6 points and takes all three stages to ~70 minutes.
+#   64-64-64) beat the three preset seeds' cross-modal R@1% there by 1.5 to 6.6 points; all three stages ~70 min.
 # - epochs: 100 / 8 / 8 instead of 100 / 30 / 30 (a stage-2 or stage-3 epoch over the town's ~1,000 training
 #   samples takes ~70 s on 2 threads), with the learning rates of stages 1 and 2 raised 10x (chosen when all
 #   three schedules were short, stage 1 then at 40 epochs, and kept since). Stage 1's epochs were chosen on the

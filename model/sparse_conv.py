@@ -3,10 +3,14 @@
 A sparse tensor holds the features of its active sites only. A convolution is a "rulebook": a neighbour table
 that gives, for every output site and kernel offset, the input row it reads (or a zero row when that neighbour
 is inactive); then
-    out = gather(in, table).reshape(K_out, k^3 * C_in) @ W.reshape(k^3 * C_in, C_out)      (one gather, one GEMM)
+    out = gather(in, table).reshape(K_out, k^3 * C_in) @ W.reshape(k^3 * C_in, C_out)      (gather, then GEMM)
 which is the cross-correlation of torch.nn.Conv3d evaluated at the output sites, as spconv computes it. One
 GEMM over all offsets instead of a gather-matmul-scatter per offset is what makes this usable on a CPU:
 measured 6.6x faster forward and 3.6x faster backward than 27 index_add_ calls (40k sites, 64 channels).
+The gather and GEMM run in blocks of output rows, so that a block's gathered rows are still in cache when the
+GEMM reads them (one K_out x k^3 C_in gather is hundreds of MB at 30k sites), and training has its own backward
+(GatherMatmul): the input gradient is the same gather-GEMM over the transposed rulebook (input row, offset ->
+the output that reads it) instead of a wide GEMM and a scatter-add, and nothing gathered is kept for it.
 - SubMConv3d (submanifold): the output sites are the input sites; an output sees only active inputs.
 - SparseConv3d (regular, with stride and padding): the output sites are every output whose receptive field
   holds an active input.
@@ -131,14 +135,80 @@ def sparse_conv_rulebook(indices: Tensor, spatial_shape: List[int], kernel_size:
     return Rulebook(table, sites_from_keys(out_keys, out_shape), out_shape)
 
 
+ROWS_PER_BLOCK = 1024  # a block's gather (1024 x 27 x 64 floats: 7 MB) stays in L2/L3 for its GEMM
+
+
+def gather_matmul(source: Tensor, table: Tensor, weight: Tensor, rows: int = ROWS_PER_BLOCK) -> Tensor:
+    """out[o] = concat over k of source[table[o, k]], times weight (k^3 C_in x C_out), in blocks of output rows.
+    source ends with a zero row, which the table names for inactive neighbours."""
+    if table.size(0) == 0:
+        return source.new_zeros((0, weight.size(1)))
+    blocks: List[Tensor] = []
+    for start in range(0, table.size(0), rows):
+        block = table[start:start + rows]
+        blocks.append(source.index_select(0, block.reshape(-1)).reshape(block.size(0), -1) @ weight)
+    return torch.cat(blocks, dim=0)
+
+
+def transposed_table(table: Tensor, rows_in: int) -> Tensor:
+    """rows_in x k^3: for each input row and offset, the output that reads it (table.size(0) where none does).
+    Each output reads at most one input per offset and, for any stride, each input is read by at most one output
+    per offset, so the entry is unique."""
+    rows_out, offsets = table.size(0), table.size(1)
+    transposed = torch.full((rows_in + 1, offsets), rows_out, dtype=torch.long, device=table.device)
+    outputs = torch.arange(rows_out, device=table.device).unsqueeze(1).expand(rows_out, offsets)
+    transposed[table, torch.arange(offsets, device=table.device).expand(rows_out, offsets)] = outputs
+    return transposed[:rows_in]  # row rows_in collected the inactive entries
+
+
+def with_zero_row(features: Tensor) -> Tensor:
+    return torch.cat([features, features.new_zeros((1, features.size(1)))], dim=0)
+
+
+class GatherMatmul(torch.autograd.Function):
+    """gather_matmul with a backward of the same form (autograd's would scatter-add a K_out x k^3 C_in gradient,
+    2.4x slower here, and keep the whole gathered matrix for the weight gradient)."""
+
+    @staticmethod
+    @torch.amp.custom_fwd(device_type="cpu")
+    def forward(ctx, features: Tensor, weight: Tensor, table: Tensor) -> Tensor:  # weight: k^3 C_in x C_out
+        ctx.save_for_backward(features, weight, table)
+        return gather_matmul(with_zero_row(features), table, weight, ROWS_PER_BLOCK)
+
+    @staticmethod
+    @torch.amp.custom_bwd(device_type="cpu")  # under a bf16 autocast the backward's GEMMs run in bf16 too
+    def backward(ctx, grad: Tensor):
+        features, weight, table = ctx.saved_tensors
+        offsets, c_in, c_out = table.size(1), features.size(1), weight.size(1)
+        grad_features = grad_weight = None
+        if ctx.needs_input_grad[0]:
+            # d in[i] = sum over k of W_k^T d out[o(i, k)]: weight regrouped to k^3 C_out x C_in
+            per_offset = weight.reshape(offsets, c_in, c_out).transpose(1, 2).reshape(offsets * c_out, c_in)
+            transposed = transposed_table(table, features.size(0))
+            grad_features = gather_matmul(with_zero_row(grad), transposed, per_offset, ROWS_PER_BLOCK)
+        if ctx.needs_input_grad[1]:
+            source = with_zero_row(features)
+            grad_weight = weight.new_zeros(weight.shape)
+            for start in range(0, table.size(0), ROWS_PER_BLOCK):
+                block = table[start:start + ROWS_PER_BLOCK]
+                gathered = source.index_select(0, block.reshape(-1)).reshape(block.size(0), -1)
+                grad_weight += gathered.t() @ grad[start:start + ROWS_PER_BLOCK]  # summed in fp32 under autocast
+        return grad_features, grad_weight, None
+
+
+@torch.jit.unused
+def _gather_matmul_with_backward(features: Tensor, weight: Tensor, table: Tensor) -> Tensor:
+    return GatherMatmul.apply(features, weight, table)
+
+
 def apply_rulebook(features: Tensor, weight: Tensor, bias: Optional[Tensor], rulebook: Rulebook) -> Tensor:
     """Gather every output's k^3 neighbours (a zero row for inactive ones) -> one matmul.
     weight: C_out x C_in x k x k x k."""
-    c_out, c_in = weight.size(0), weight.size(1)
-    table = rulebook.table
-    padded = torch.cat([features, features.new_zeros((1, c_in))], dim=0)
-    gathered = padded.index_select(0, table.reshape(-1)).reshape(table.size(0), table.size(1) * c_in)
-    out = gathered @ weight.permute(2, 3, 4, 1, 0).reshape(-1, c_out)
+    matrix = weight.permute(2, 3, 4, 1, 0).reshape(-1, weight.size(0))  # k^3 C_in x C_out, offsets z-major
+    if torch.jit.is_scripting():  # TorchScript has no custom autograd; the exported encoder only runs forward
+        out = gather_matmul(with_zero_row(features), rulebook.table, matrix)
+    else:
+        out = _gather_matmul_with_backward(features, matrix, rulebook.table)
     if bias is not None:
         out = out + bias
     return out

@@ -4,6 +4,7 @@ import pytest
 import torch
 import torch.nn.functional as F
 
+from model import sparse_conv
 from model.data.format import load_cloud
 from model.errors import VxpError
 from model.sparse_conv import (
@@ -66,14 +67,34 @@ def test_equals_dense_convolution_at_the_active_sites(kind, stride):
         assert torch.equal(active, reach)
 
 
-def test_weight_gradient_equals_the_dense_one():
-    x = random_sparse([6, 6, 6], batch=1, density=0.2, channels=3, seed=7)
-    layer = SubMConv3d(3, 4)
-    layer(x).features.square().sum().backward()
-    sparse_grad = layer.weight.grad.clone()
-    layer.weight.grad = None
-    at_sites(dense_reference(layer, x), x.indices).square().sum().backward()
-    torch.testing.assert_close(sparse_grad, layer.weight.grad, rtol=1e-4, atol=1e-5)
+@pytest.mark.parametrize("kind,stride", LAYERS)
+@pytest.mark.parametrize("rows_per_block", [1024, 7])
+def test_gradients_equal_the_dense_ones(kind, stride, rows_per_block, monkeypatch):
+    """Training's own backward (transposed rulebook, in blocks of rows, several blocks at 7) against autograd
+    through the dense convolution: the input and the weight gradients."""
+    monkeypatch.setattr(sparse_conv, "ROWS_PER_BLOCK", rows_per_block)
+    x = random_sparse([6, 7, 8], batch=2, density=0.2, channels=3, seed=7)
+    layer = make_layer(kind, stride, 3, 4)
+    features = x.features.clone().requires_grad_(True)
+    y = layer(SparseTensor(features, x.indices, x.spatial_shape, x.batch_size))
+    target = torch.randn(y.features.shape, generator=torch.Generator().manual_seed(1))
+    (y.features * target).sum().backward()
+    sparse_grads = features.grad.clone(), layer.weight.grad.clone(), layer.bias.grad.clone()
+    layer.zero_grad()
+    features.grad = None
+    dense = dense_reference(layer, SparseTensor(features, x.indices, x.spatial_shape, x.batch_size))
+    (at_sites(dense, y.indices) * target).sum().backward()
+    for sparse, reference in zip(sparse_grads, (features.grad, layer.weight.grad, layer.bias.grad)):
+        torch.testing.assert_close(sparse, reference, rtol=1e-4, atol=1e-5)
+
+
+def test_backward_passes_gradcheck():
+    g = torch.Generator().manual_seed(3)
+    x = random_sparse([4, 5, 5], batch=1, density=0.3, channels=2, seed=5)
+    table = sparse_conv.sparse_conv_rulebook(x.indices, x.spatial_shape, 3, 2, 1).table
+    features = torch.randn(len(x.indices), 2, dtype=torch.double, generator=g, requires_grad=True)
+    weight = torch.randn(27 * 2, 3, dtype=torch.double, generator=g, requires_grad=True)
+    assert torch.autograd.gradcheck(sparse_conv.GatherMatmul.apply, (features, weight, table))
 
 
 def test_samples_of_a_batch_do_not_interact():

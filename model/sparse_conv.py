@@ -135,7 +135,9 @@ def sparse_conv_rulebook(indices: Tensor, spatial_shape: List[int], kernel_size:
     return Rulebook(table, sites_from_keys(out_keys, out_shape), out_shape)
 
 
-ROWS_PER_BLOCK = 1024  # a block's gather (1024 x 27 x 64 floats: 7 MB) stays in L2/L3 for its GEMM
+# A block's gather (1024 x 27 x 64 floats: 7 MB) is still in cache for its GEMM: 2.2x faster than one gather and
+# GEMM over 32k sites here (128 to 1024 rows measured alike; larger blocks keep both threads' GEMMs wide).
+ROWS_PER_BLOCK = 1024
 
 
 def gather_matmul(source: Tensor, table: Tensor, weight: Tensor, rows: int = ROWS_PER_BLOCK) -> Tensor:
@@ -166,8 +168,9 @@ def with_zero_row(features: Tensor) -> Tensor:
 
 
 class GatherMatmul(torch.autograd.Function):
-    """gather_matmul with a backward of the same form (autograd's would scatter-add a K_out x k^3 C_in gradient,
-    2.4x slower here, and keep the whole gathered matrix for the weight gradient)."""
+    """gather_matmul with a backward of the same form. Autograd's would multiply into a K_out x k^3 C_in gradient
+    (a GEMM with inner size C_out, memory-bound: 40 GFLOP/s against the forward's 91 on one thread here) and
+    scatter-add it, and would keep the whole gathered matrix for the weight gradient."""
 
     @staticmethod
     @torch.amp.custom_fwd(device_type="cpu")

@@ -8,7 +8,7 @@ a from-scratch small ViT, the backbone comparison), then with the preset's image
 and evaluate every variant in all four modes on the test regions. `--cloud-seeds` repeats the cloud stages of
 the cross-modal variants with other training seeds (on the same image network), since a single run of them
 moves by several points with float rounding alone. Finished stages are reused, so an interrupted study resumes.
-Nothing is tuned on the test regions: every value comes from the `cpu` preset.
+Nothing is tuned on the test regions: every value comes from the preset (`cpu`, or `--preset`, e.g. `cpu-wide`).
 """
 
 from __future__ import annotations
@@ -21,6 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from model.bench import machine
+from model.config import read_preset
 from model.data.format import HEADER_NAME, PlaceDataset, read_dataset
 from model.data.geometry import train_test_split
 from model.evaluate import MODES, evaluate_run, run_descriptors
@@ -29,7 +30,7 @@ from model.run_config import CONFIG_NAME, new_run_config, read_run_config, save_
 from model.train import reuse_image_network, train_stage
 from model.training import lock_run
 
-# variant -> (overrides of the cpu preset, stages trained, run whose image network it reuses)
+# variant -> (overrides of the preset, stages trained, run whose image network it reuses)
 VARIANTS: dict[str, tuple[list[str], tuple[str, ...], str | None]] = {
     "vxp": ([], ("image", "local", "global"), None),
     "global-only": (["train_global.init=scratch"], ("global",), "vxp"),
@@ -51,6 +52,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--runs", type=Path, default=Path("runs/bench-synthetic"), help="folder for the run folders")
     parser.add_argument("--out", type=Path, default=Path("benchmarks/synthetic.md"), help="report to write")
     parser.add_argument("--seed", type=int, default=0, help="town and training seed")
+    parser.add_argument("--preset", default="cpu", help="preset of every run (the variants override it); new runs only")
     parser.add_argument("--cloud-seeds", nargs="+", type=int, default=[], metavar="SEED",
                         help="more training seeds for stages 2 and 3 of the cross-modal variants (runs VARIANT-seedN, "
                         "reusing the image network of the --seed run); the report adds each seed's row and the mean")
@@ -61,11 +63,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--quiet", action="store_true", help="no progress bars")
 
 
-def _train(run_dir: Path, dataset, overrides: list[str], stages: tuple[str, ...], image_from: Path | None, data: Path, seed: int, progress: bool) -> None:
+def _train(run_dir: Path, dataset, preset: str, overrides: list[str], stages: tuple[str, ...], image_from: Path | None,
+           data: Path, seed: int, progress: bool) -> None:
     if (run_dir / CONFIG_NAME).is_file():
         cfg = read_run_config(run_dir)
     else:
-        cfg = new_run_config(data, "cpu", [f"seed={seed}", *overrides])
+        cfg = new_run_config(data, preset, [f"seed={seed}", *overrides])
         save_run_config(run_dir, cfg)
     with lock_run(run_dir):
         if image_from is not None:
@@ -134,9 +137,10 @@ def write_report(
     command: str,
     synth_s: float | None,
     missing: list[str],
+    preset: str = "cpu",
 ) -> None:
     lines = [
-        "# Synthetic-town benchmark (CPU preset)",
+        f"# Synthetic-town benchmark (`{preset}` preset)",
         "",
         f"Command: `{command}`",
         f"Machine: {machine()}.",
@@ -197,6 +201,7 @@ def write_report(
 
 def run(args: argparse.Namespace) -> int:
     progress = not args.quiet
+    read_preset(args.preset)  # an unknown preset fails here, not after the town is generated
     synth_s = None
     if not (args.data / HEADER_NAME).is_file():
         from model.synth.town import generate, preset
@@ -211,10 +216,10 @@ def run(args: argparse.Namespace) -> int:
         for name, seed in seeds[variant]:
             if name == variant:
                 source = None if image_from is None else args.runs / image_from
-                _train(args.runs / name, dataset, overrides, stages, source, args.data, seed, progress)
+                _train(args.runs / name, dataset, args.preset, overrides, stages, source, args.data, seed, progress)
             else:  # another seed of the cloud stages, on the study's image network
                 cloud_stages = tuple(stage for stage in stages if stage != "image")
-                _train(args.runs / name, dataset, overrides, cloud_stages, args.runs / "vxp", args.data, seed, progress)
+                _train(args.runs / name, dataset, args.preset, overrides, cloud_stages, args.runs / "vxp", args.data, seed, progress)
     results: dict[str, dict[str, Evaluation]] = {}
     fits: dict[str, dict[str, tuple[float, float]]] = {}
     for variant, (_, stages, _) in VARIANTS.items():
@@ -226,10 +231,12 @@ def run(args: argparse.Namespace) -> int:
                 if stages != ("image",):
                     fits[name] = _fit_by_split(run_dir, dataset)
     options = [("data", args.data), ("runs", args.runs), ("out", args.out), ("seed", args.seed)]
+    if args.preset != "cpu":
+        options.append(("preset", args.preset))
     if args.cloud_seeds:
         options.append(("cloud-seeds", " ".join(map(str, args.cloud_seeds))))
     command = "vxp bench synthetic " + " ".join(f"--{k} {v}" for k, v in options)
     missing = [n for runs_ in seeds.values() for n, _ in runs_ if n not in results]
-    write_report(args.out, results, fits, seeds, args.runs, command, synth_s, missing)
+    write_report(args.out, results, fits, seeds, args.runs, command, synth_s, missing, args.preset)
     print(f"wrote {args.out}")
     return 0

@@ -147,8 +147,7 @@ def read_yaml(path: Path) -> dict[str, Any]:
     return data
 
 
-def load_config(cls: type[T], preset: str | Path, overrides: list[str] | dict[str, Any] | None = None) -> T:
-    """A preset name (model/presets/NAME.yaml) or a YAML file path, plus overrides."""
+def _preset_path(preset: str | Path) -> Path:
     path = Path(preset)
     if not path.suffix:
         path = PRESETS_DIR / f"{preset}.yaml"
@@ -156,9 +155,29 @@ def load_config(cls: type[T], preset: str | Path, overrides: list[str] | dict[st
             raise VxpError(f"unknown preset {preset!r} (known: {', '.join(preset_names())})")
     elif not path.is_file():
         raise VxpError(f"{path}: config file not found")
+    return path
+
+
+def read_preset(preset: str | Path, seen: tuple[Path, ...] = ()) -> dict[str, Any]:
+    """A preset's values. `extends: NAME` (a preset name, or a YAML path relative to this file) starts from that
+    preset and overrides what this file sets, so a variant preset states only what it changes."""
+    path = _preset_path(preset).resolve()
+    if path in seen:
+        raise VxpError(f"{path}: presets extend each other in a loop ({' -> '.join(p.name for p in (*seen, path))})")
     data = read_yaml(path)
+    base = data.pop("extends", None)
+    if base is None:
+        return data
+    if not isinstance(base, str):
+        raise VxpError(f"{path}: extends must name one preset, got {base!r}")
+    parent = base if not Path(base).suffix else path.parent / base
+    return _merge(read_preset(parent, (*seen, path)), data)
+
+
+def load_config(cls: type[T], preset: str | Path, overrides: list[str] | dict[str, Any] | None = None) -> T:
+    """A preset name (model/presets/NAME.yaml) or a YAML file path, plus overrides."""
     extra = overrides if isinstance(overrides, dict) else parse_overrides(overrides)
-    return from_dict(cls, _merge(data, extra), "")
+    return from_dict(cls, _merge(read_preset(preset), extra), "")
 
 
 def save_config(config: Any, path: Path) -> str:

@@ -57,3 +57,14 @@ def test_report_only_trains_nothing(town, tmp_path) -> None:
     assert main([*args, "--report-only", "--quiet"]) == 0
     assert not runs.exists()
     assert "Not trained yet (the study resumes where it stopped): vxp, vxp-seed1, global-only," in out.read_text()
+
+
+def test_report_names_a_non_default_preset_and_rejects_an_unknown_one(town, tmp_path) -> None:
+    from model.cli import main
+
+    out = tmp_path / "synthetic.md"
+    args = ["bench", "synthetic", "--data", str(town), "--runs", str(tmp_path / "runs"), "--out", str(out), "--quiet"]
+    assert main([*args, "--preset", "cpu-wide", "--report-only"]) == 0
+    text = out.read_text()
+    assert text.startswith("# Synthetic-town benchmark (`cpu-wide` preset)") and "--seed 0 --preset cpu-wide`" in text
+    assert main([*args, "--preset", "nope"]) != 0

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal
@@ -67,3 +68,32 @@ def test_unknown_preset_lists_the_known_ones() -> None:
 
 def test_override_values_parse_as_yaml() -> None:
     assert parse_overrides(["a.b=3", "a.c=null", "d=[1, 2]"]) == {"a": {"b": 3, "c": None}, "d": [1, 2]}
+
+
+def test_a_preset_extends_another_and_overrides_what_it_sets(tmp_path: Path) -> None:
+    (tmp_path / "base.yaml").write_text("name: base\ninner: {epochs: 5, lr: 0.5}\n")
+    (tmp_path / "child.yaml").write_text("extends: base.yaml\ninner: {epochs: 7}\n")
+    assert load_config(Outer, tmp_path / "child.yaml", ["inner.kind=b"]) == Outer(name="base", inner=Inner(epochs=7, lr=0.5, kind="b"))
+
+
+@pytest.mark.parametrize(
+    "files, message",
+    [
+        ({"a.yaml": "extends: b.yaml\n", "b.yaml": "extends: a.yaml\n"}, r"extend each other in a loop \(a.yaml -> b.yaml -> a.yaml\)"),
+        ({"a.yaml": "extends: [b, c]\n"}, r"extends must name one preset"),
+        ({"a.yaml": "extends: missing.yaml\n"}, r"missing.yaml: config file not found"),
+    ],
+)
+def test_bad_extends_is_named(tmp_path: Path, files: dict[str, str], message: str) -> None:
+    for name, text in files.items():
+        (tmp_path / name).write_text(text)
+    with pytest.raises(VxpError, match=message):
+        load_config(Outer, tmp_path / "a.yaml")
+
+
+def test_cpu_wide_is_cpu_with_the_wider_cloud_network(tmp_path: Path) -> None:
+    from model.run_config import new_run_config  # the real presets (model/presets)
+
+    cpu, wide = (new_run_config(tmp_path, name) for name in ("cpu", "cpu-wide"))
+    assert wide.cloud.network.encoder3 == (64, 64, 64) and cpu.cloud.network.encoder3 == (32, 32)
+    assert dataclasses.replace(wide, cloud=cpu.cloud) == cpu

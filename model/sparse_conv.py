@@ -140,6 +140,11 @@ def sparse_conv_rulebook(indices: Tensor, spatial_shape: List[int], kernel_size:
 ROWS_PER_BLOCK = 1024
 
 
+def gather_rows(source: Tensor, block: Tensor) -> Tensor:
+    """len(block) x k^3 C: the source rows that each row of a rulebook block names, side by side."""
+    return source.index_select(0, block.reshape(-1)).reshape(block.size(0), -1)
+
+
 def gather_matmul(source: Tensor, table: Tensor, weight: Tensor, rows: int = ROWS_PER_BLOCK) -> Tensor:
     """out[o] = concat over k of source[table[o, k]], times weight (k^3 C_in x C_out), in blocks of output rows.
     source ends with a zero row, which the table names for inactive neighbours."""
@@ -147,8 +152,7 @@ def gather_matmul(source: Tensor, table: Tensor, weight: Tensor, rows: int = ROW
         return source.new_zeros((0, weight.size(1)))
     blocks: List[Tensor] = []
     for start in range(0, table.size(0), rows):
-        block = table[start:start + rows]
-        blocks.append(source.index_select(0, block.reshape(-1)).reshape(block.size(0), -1) @ weight)
+        blocks.append(gather_rows(source, table[start:start + rows]) @ weight)
     return torch.cat(blocks, dim=0)
 
 
@@ -193,8 +197,7 @@ class GatherMatmul(torch.autograd.Function):
             source = with_zero_row(features)
             grad_weight = weight.new_zeros(weight.shape)
             for start in range(0, table.size(0), ROWS_PER_BLOCK):
-                block = table[start:start + ROWS_PER_BLOCK]
-                gathered = source.index_select(0, block.reshape(-1)).reshape(block.size(0), -1)
+                gathered = gather_rows(source, table[start:start + ROWS_PER_BLOCK])
                 grad_weight += gathered.t() @ grad[start:start + ROWS_PER_BLOCK]  # summed in fp32 under autocast
         return grad_features, grad_weight, None
 
@@ -205,7 +208,7 @@ def _gather_matmul_with_backward(features: Tensor, weight: Tensor, table: Tensor
 
 
 def apply_rulebook(features: Tensor, weight: Tensor, bias: Optional[Tensor], rulebook: Rulebook) -> Tensor:
-    """Gather every output's k^3 neighbours (a zero row for inactive ones) -> one matmul.
+    """Gather every output's k^3 neighbours (a zero row for inactive ones) -> matmul, in blocks of output rows.
     weight: C_out x C_in x k x k x k."""
     matrix = weight.permute(2, 3, 4, 1, 0).reshape(-1, weight.size(0))  # k^3 C_in x C_out, offsets z-major
     if torch.jit.is_scripting():  # TorchScript has no custom autograd; the exported encoder only runs forward

@@ -179,22 +179,23 @@ class GatherMatmul(torch.autograd.Function):
     @staticmethod
     @torch.amp.custom_fwd(device_type="cpu")
     def forward(ctx, features: Tensor, weight: Tensor, table: Tensor) -> Tensor:  # weight: k^3 C_in x C_out
-        ctx.save_for_backward(features, weight, table)
-        return gather_matmul(with_zero_row(features), table, weight, ROWS_PER_BLOCK)
+        source = with_zero_row(features)
+        ctx.save_for_backward(source, weight, table)  # the weight gradient gathers from the same padded rows
+        # ROWS_PER_BLOCK read at call time (not gather_matmul's default, bound at import) so tests can vary it
+        return gather_matmul(source, table, weight, ROWS_PER_BLOCK)
 
     @staticmethod
     @torch.amp.custom_bwd(device_type="cpu")  # under a bf16 autocast the backward's GEMMs run in bf16 too
     def backward(ctx, grad: Tensor):
-        features, weight, table = ctx.saved_tensors
-        offsets, c_in, c_out = table.size(1), features.size(1), weight.size(1)
+        source, weight, table = ctx.saved_tensors
+        offsets, c_in, c_out = table.size(1), source.size(1), weight.size(1)
         grad_features = grad_weight = None
         if ctx.needs_input_grad[0]:
             # d in[i] = sum over k of W_k^T d out[o(i, k)]: weight regrouped to k^3 C_out x C_in
             per_offset = weight.reshape(offsets, c_in, c_out).transpose(1, 2).reshape(offsets * c_out, c_in)
-            transposed = transposed_table(table, features.size(0))
+            transposed = transposed_table(table, source.size(0) - 1)
             grad_features = gather_matmul(with_zero_row(grad), transposed, per_offset, ROWS_PER_BLOCK)
         if ctx.needs_input_grad[1]:
-            source = with_zero_row(features)
             grad_weight = weight.new_zeros(weight.shape)
             for start in range(0, table.size(0), ROWS_PER_BLOCK):
                 gathered = gather_rows(source, table[start:start + ROWS_PER_BLOCK])

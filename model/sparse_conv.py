@@ -10,7 +10,8 @@ measured 6.6x faster forward and 3.6x faster backward than 27 index_add_ calls (
 The gather and GEMM run in blocks of output rows, so that a block's gathered rows are still in cache when the
 GEMM reads them (one K_out x k^3 C_in gather is hundreds of MB at 30k sites), and training has its own backward
 (GatherMatmul): the input gradient is the same gather-GEMM over the transposed rulebook (input row, offset ->
-the output that reads it) instead of a wide GEMM and a scatter-add, and nothing gathered is kept for it.
+the output that reads it) instead of a wide GEMM and a scatter-add, and nothing gathered is kept for it. A
+submanifold rulebook is its own transpose with the offsets mirrored, so its backward needs no second table.
 - SubMConv3d (submanifold): the output sites are the input sites; an output sees only active inputs.
 - SparseConv3d (regular, with stride and padding): the output sites are every output whose receptive field
   holds an active input.
@@ -42,6 +43,7 @@ class Rulebook(NamedTuple):
     #                K_in (one past the last input row) where that neighbour is inactive
     out_indices: Tensor  # K_out x 4 output sites
     out_shape: List[int]
+    symmetric: bool  # submanifold: table[o, k] = i exactly when table[i, k^3 - 1 - k] = o (the mirrored offset)
 
 
 def with_features(x: SparseTensor, features: Tensor) -> SparseTensor:
@@ -80,7 +82,7 @@ def submanifold_rulebook(indices: Tensor, spatial_shape: List[int], kernel_size:
     volume = padded[0] * padded[1] * padded[2]
     table = torch.full((n, kernel_size * kernel_size * kernel_size), n, dtype=torch.long, device=indices.device)
     if n == 0:
-        return Rulebook(table, indices, spatial_shape)
+        return Rulebook(table, indices, spatial_shape, True)
     cells = _keys(indices[:, 0], indices[:, 1:] + r, padded)
     offsets = kernel_offsets(kernel_size, indices.device) - r  # k^3 x 3
     delta = (offsets[:, 0] * padded[1] + offsets[:, 1]) * padded[2] + offsets[:, 2]  # cell step of each offset
@@ -94,7 +96,7 @@ def submanifold_rulebook(indices: Tensor, spatial_shape: List[int], kernel_size:
         grid[local] = rows.to(torch.int32)
         found = grid[local.unsqueeze(1) + delta.unsqueeze(0)].long()
         table[rows] = torch.where(found >= 0, found, torch.full_like(found, n))
-    return Rulebook(table, indices, spatial_shape)
+    return Rulebook(table, indices, spatial_shape, True)
 
 
 def _keys(batch: Tensor, zyx: Tensor, spatial_shape: List[int]) -> Tensor:
@@ -132,7 +134,7 @@ def sparse_conv_rulebook(indices: Tensor, spatial_shape: List[int], kernel_size:
     # Each output reads at most one input per offset, so no entry is written twice.
     table = torch.full((out_keys.numel(), k * k * k), n, dtype=torch.long, device=indices.device)
     table[inverse, kernel] = rows
-    return Rulebook(table, sites_from_keys(out_keys, out_shape), out_shape)
+    return Rulebook(table, sites_from_keys(out_keys, out_shape), out_shape, False)
 
 
 # A block's gather (1024 x 27 x 64 floats: 7 MB) is still in cache for its GEMM: 2.2x faster than one gather and
@@ -178,9 +180,10 @@ class GatherMatmul(torch.autograd.Function):
 
     @staticmethod
     @torch.amp.custom_fwd(device_type="cpu")
-    def forward(ctx, features: Tensor, weight: Tensor, table: Tensor) -> Tensor:  # weight: k^3 C_in x C_out
+    def forward(ctx, features: Tensor, weight: Tensor, table: Tensor, symmetric: bool) -> Tensor:  # weight: k^3 C_in x C_out
         source = with_zero_row(features)
         ctx.save_for_backward(source, weight, table)  # the weight gradient gathers from the same padded rows
+        ctx.symmetric = symmetric
         # ROWS_PER_BLOCK read at call time (not gather_matmul's default, bound at import) so tests can vary it
         return gather_matmul(source, table, weight, ROWS_PER_BLOCK)
 
@@ -192,20 +195,23 @@ class GatherMatmul(torch.autograd.Function):
         grad_features = grad_weight = None
         if ctx.needs_input_grad[0]:
             # d in[i] = sum over k of W_k^T d out[o(i, k)]: weight regrouped to k^3 C_out x C_in
-            per_offset = weight.reshape(offsets, c_in, c_out).transpose(1, 2).reshape(offsets * c_out, c_in)
-            transposed = transposed_table(table, source.size(0) - 1)
-            grad_features = gather_matmul(with_zero_row(grad), transposed, per_offset, ROWS_PER_BLOCK)
+            per_offset = weight.reshape(offsets, c_in, c_out).transpose(1, 2)
+            if ctx.symmetric:  # o(i, k) = table[i, mirrored k]: the same table with the offsets of W reversed
+                per_offset, transposed = per_offset.flip(0), table
+            else:
+                transposed = transposed_table(table, source.size(0) - 1)
+            grad_features = gather_matmul(with_zero_row(grad), transposed, per_offset.reshape(offsets * c_out, c_in), ROWS_PER_BLOCK)
         if ctx.needs_input_grad[1]:
             grad_weight = weight.new_zeros(weight.shape)
             for start in range(0, table.size(0), ROWS_PER_BLOCK):
                 gathered = gather_rows(source, table[start:start + ROWS_PER_BLOCK])
                 grad_weight += gathered.t() @ grad[start:start + ROWS_PER_BLOCK]  # summed in fp32 under autocast
-        return grad_features, grad_weight, None
+        return grad_features, grad_weight, None, None
 
 
 @torch.jit.unused
-def _gather_matmul_with_backward(features: Tensor, weight: Tensor, table: Tensor) -> Tensor:
-    return GatherMatmul.apply(features, weight, table)
+def _gather_matmul_with_backward(features: Tensor, weight: Tensor, table: Tensor, symmetric: bool) -> Tensor:
+    return GatherMatmul.apply(features, weight, table, symmetric)
 
 
 def apply_rulebook(features: Tensor, weight: Tensor, bias: Optional[Tensor], rulebook: Rulebook) -> Tensor:
@@ -215,7 +221,7 @@ def apply_rulebook(features: Tensor, weight: Tensor, bias: Optional[Tensor], rul
     if torch.jit.is_scripting():  # TorchScript has no custom autograd; the exported encoder only runs forward
         out = gather_matmul(with_zero_row(features), rulebook.table, matrix)
     else:
-        out = _gather_matmul_with_backward(features, matrix, rulebook.table)
+        out = _gather_matmul_with_backward(features, matrix, rulebook.table, rulebook.symmetric)
     if bias is not None:
         out = out + bias
     return out

@@ -88,13 +88,27 @@ def test_gradients_equal_the_dense_ones(kind, stride, rows_per_block, monkeypatc
         torch.testing.assert_close(sparse, reference, rtol=1e-4, atol=1e-5)
 
 
-def test_backward_passes_gradcheck():
+@pytest.mark.parametrize("kind", ["subm", "conv"])
+def test_backward_passes_gradcheck(kind):
     g = torch.Generator().manual_seed(3)
     x = random_sparse([4, 5, 5], batch=1, density=0.3, channels=2, seed=5)
-    table = sparse_conv.sparse_conv_rulebook(x.indices, x.spatial_shape, 3, 2, 1).table
+    if kind == "subm":
+        rulebook = submanifold_rulebook(x.indices, x.spatial_shape, 3)
+    else:
+        rulebook = sparse_conv.sparse_conv_rulebook(x.indices, x.spatial_shape, 3, 2, 1)
     features = torch.randn(len(x.indices), 2, dtype=torch.double, generator=g, requires_grad=True)
     weight = torch.randn(27 * 2, 3, dtype=torch.double, generator=g, requires_grad=True)
-    assert torch.autograd.gradcheck(sparse_conv.GatherMatmul.apply, (features, weight, table))
+    assert torch.autograd.gradcheck(sparse_conv.GatherMatmul.apply, (features, weight, rulebook.table, rulebook.symmetric))
+
+
+def test_a_submanifold_table_is_its_own_transpose_with_mirrored_offsets():
+    """What lets a submanifold layer's backward reuse its forward table; a strided one is not symmetric."""
+    x = random_sparse([5, 6, 7], batch=2, density=0.3, channels=1, seed=4)
+    for kernel in (3, 5):
+        rulebook = submanifold_rulebook(x.indices, x.spatial_shape, kernel)
+        assert rulebook.symmetric
+        assert torch.equal(sparse_conv.transposed_table(rulebook.table, len(x.indices)), rulebook.table.flip(1))
+    assert not sparse_conv.sparse_conv_rulebook(x.indices, x.spatial_shape, 3, 2, 1).symmetric
 
 
 def test_samples_of_a_batch_do_not_interact():

@@ -6,6 +6,8 @@
 # stage times (stage 1 ~1,400 s; stages 2 and 3 562 and 570 s before the sparse-convolution change, which made a
 # stage-2 epoch 1.4-2.0x faster) gives ~34 minutes for `cpu` and ~47 for this preset (estimates, not runs): past
 # `cpu`'s bound of well under an hour. On a slower day here its stages 2 and 3 alone took 1,549 s and 1,378 s.
+# These figures, and benchmarks/synthetic-cpu-wide.md, were measured when `cpu` had the stride-8 MobileNetV2 image
+# network at 100 stage-1 epochs; `cpu` now has the stride-16 one at 40 (which this preset inherits), untested here.
 # Widths: VFE 16-64 (cpu 16-32), encoder2 32-64-64 (cpu 32-32; the reference's own), encoder3 64-64-64 (cpu 32-32;
 # the reference 128-256-256): 613k parameters (cpu 155k, paper 5.9M).
 extends: cpu

@@ -14,11 +14,12 @@
 #   64-64-64) beat the three preset seeds' cross-modal R@1% there by 1.5 to 6.6 points (the `cpu-wide` preset).
 #   These and the stage-2/3 settings below were chosen with the stride-8 image network.
 # - epochs: 40 / 8 / 8 instead of 100 / 30 / 30 (a stage-2 or stage-3 epoch over the town's ~1,000 training
-#   samples takes ~70 s on 2 threads), with the learning rates of stages 1 and 2 raised 10x (chosen when all
+#   samples takes ~70-90 s on 2 threads), with the learning rates of stages 1 and 2 raised 10x (chosen when all
 #   three schedules were short, and kept since). Stage 1: at stride 8 the validation split chose 100 epochs
 #   (2D-2D R@1 / R@1% 68.4/84.9 after 40, 71.7/87.2 after 60, 73.4/88.4 after 80, 73.7/89.6 after 100); stride
 #   16 was chosen at 40, which beat stride 8 at 100 there (97.6 against 73.7), and 40 keeps the three stages
-#   well under the hour; longer stride-16 runs are untested. 16 stage-2 epochs were not better than 8.
+#   under the hour (stage 1 1,215 s, all three ~47 min on a 2-core AVX2 AMD EPYC, benchmarks/synthetic.md);
+#   longer stride-16 runs are untested. 16 stage-2 epochs were not better than 8.
 # - stage 3: the head starts at the least-squares fit to the teacher's descriptors on the stage-2 features
 #   (`head: least_squares`; the reference does not say how the new head starts) and the encoder is fine-tuned
 #   at the paper's 1e-4. With a random head at 1e-3 the cloud descriptors of the training samples copied their

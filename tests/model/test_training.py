@@ -30,7 +30,8 @@ def test_each_stage_writes_weights_losses_and_a_curve(trained: Path) -> None:
         assert all(np.isfinite(losses))
         assert json.loads((folder / "summary.json").read_text())["wall_time_s"] >= 0
     cfg = read_run_config(trained)
-    assert cfg.cloud.network.out_channels == 32 and cfg.cloud.feature_map == (6, 8)  # derived from MobileNet
+    # derived from the cpu preset's MobileNet cut at stride 16: 96 channels, a 48 x 64 image -> a 3 x 4 map
+    assert cfg.cloud.network.out_channels == 96 and cfg.cloud.feature_map == (3, 4)
 
 
 def test_stage_three_starts_from_stage_two(trained: Path, town: Path, tmp_path: Path) -> None:

@@ -15,8 +15,10 @@ from __future__ import annotations
 
 import argparse
 import json
+import shutil
 import time
 from pathlib import Path
+from typing import Sequence
 
 import numpy as np
 
@@ -26,6 +28,7 @@ from model.data.format import HEADER_NAME, PlaceDataset, read_dataset
 from model.data.geometry import train_test_split
 from model.evaluate import MODES, evaluate_run, run_descriptors
 from model.metrics import Evaluation
+from model.plots import plot_recall_panels
 from model.run_config import CONFIG_NAME, new_run_config, read_run_config, save_run_config
 from model.train import reuse_image_network, train_stage
 from model.training import lock_run
@@ -128,6 +131,39 @@ def _cells(*evaluations: dict[str, Evaluation]) -> list[str]:
     return cells
 
 
+# pictures of the VXP run copied beside the report: run-relative source -> name in the pictures folder
+VXP_PICTURES = {
+    "eval/recall_at_k.png": "vxp_recall_at_k.png",
+    "eval/results.md": "vxp_results.md",
+    "eval/retrievals_2D-3D.png": "vxp_retrievals_2D-3D.png",
+    **{f"{stage}/loss_curve.png": f"vxp_{stage}_loss.png" for stage in ("image", "local", "global")},
+}
+
+
+def write_pictures(
+    folder: Path, results: dict[str, dict[str, Evaluation]], seeds: dict[str, list[tuple[str, int]]], runs: Path
+) -> list[Path]:
+    """Recall@K of every trained variant per mode (seed means), and the VXP run's own pictures, into `folder`."""
+    panels: dict[str, dict[str, np.ndarray]] = {}
+    for variant, runs_ in seeds.items():
+        done = [results[name] for name, _ in runs_ if name in results]
+        # a variant that reuses another's image network has that run's 2D-2D curve: drawn once
+        for mode in MODES if "image" in VARIANTS[variant][1] else [m for m in MODES if m != "2D-2D"]:
+            curves = [e[mode].mean.recall_at for e in done if mode in e]
+            if curves:
+                label = variant if len(curves) == 1 else f"{variant} (mean of {len(curves)} seeds)"
+                panels.setdefault(mode, {})[label] = np.mean(curves, axis=0)
+    written = []
+    if panels:
+        panels = {mode: panels[mode] for mode in MODES if mode in panels}
+        written.append(plot_recall_panels(panels, folder / "recall_by_variant.png", "Recall@K on the test regions"))
+    for source, name in VXP_PICTURES.items():
+        if (runs / "vxp" / source).is_file():
+            folder.mkdir(parents=True, exist_ok=True)
+            written.append(Path(shutil.copyfile(runs / "vxp" / source, folder / name)))
+    return written
+
+
 def write_report(
     path: Path,
     results: dict[str, dict[str, Evaluation]],
@@ -138,6 +174,7 @@ def write_report(
     synth_s: float | None,
     missing: list[str],
     preset: str = "cpu",
+    pictures: Sequence[Path] = (),
 ) -> None:
     lines = [
         f"# Synthetic-town benchmark (`{preset}` preset)",
@@ -195,6 +232,10 @@ def write_report(
     if missing:
         lines += ["", f"Not trained yet (the study resumes where it stopped): {', '.join(missing)}."]
     lines += ["", "Per-run details: `RUN/eval/results.md`, recall curves `RUN/eval/recall_at_k.png`, loss curves `RUN/<stage>/loss_curve.png`."]
+    relative = [p.relative_to(path.parent).as_posix() for p in pictures]
+    if relative:
+        lines += ["", "## Pictures", "", "Copies of the VXP run's pictures and the variants' Recall@K, written by this command:", ""]
+        lines += [f"![{Path(r).stem}]({r})" if r.endswith(".png") else f"- [{Path(r).name}]({r})" for r in relative]
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text("\n".join(lines) + "\n", encoding="utf-8")
 
@@ -237,6 +278,7 @@ def run(args: argparse.Namespace) -> int:
         options.append(("cloud-seeds", " ".join(map(str, args.cloud_seeds))))
     command = "vxp bench synthetic " + " ".join(f"--{k} {v}" for k, v in options)
     missing = [n for runs_ in seeds.values() for n, _ in runs_ if n not in results]
-    write_report(args.out, results, fits, seeds, args.runs, command, synth_s, missing, args.preset)
+    pictures = write_pictures(args.out.with_suffix(""), results, seeds, args.runs)
+    write_report(args.out, results, fits, seeds, args.runs, command, synth_s, missing, args.preset, pictures)
     print(f"wrote {args.out}")
     return 0

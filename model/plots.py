@@ -27,12 +27,9 @@ def _save(fig: Figure, path: Path | str) -> Path:
     return path
 
 
-def plot_recall_curves(results: Mapping[str, Sequence[float]], path: Path | str, title: str = "Recall@K") -> Path:
-    """One line per method or mode: label -> [Recall@1, Recall@2, ...] in percent (e.g. MeanRecall.recall_at)."""
+def _draw_recall_curves(ax: Any, results: Mapping[str, Sequence[float]], title: str) -> None:
     if not results:
         raise VxpError("no recall curves to plot: the results are empty")
-    fig = Figure(figsize=(6, 4.5))
-    ax = fig.add_subplot()
     for label, curve in results.items():
         y = np.asarray(curve, dtype=np.float64)
         if y.ndim != 1 or len(y) == 0:
@@ -41,6 +38,27 @@ def plot_recall_curves(results: Mapping[str, Sequence[float]], path: Path | str,
     ax.set(title=title, xlabel="K (top-K retrieved)", ylabel="Recall@K (%)", ylim=(0, 100))
     ax.grid(True, alpha=0.3)
     ax.legend(loc="lower right")
+
+
+def plot_recall_curves(results: Mapping[str, Sequence[float]], path: Path | str, title: str = "Recall@K") -> Path:
+    """One line per method or mode: label -> [Recall@1, Recall@2, ...] in percent (e.g. MeanRecall.recall_at)."""
+    fig = Figure(figsize=(6, 4.5))
+    _draw_recall_curves(fig.add_subplot(), results, title)
+    return _save(fig, path)
+
+
+def plot_recall_panels(panels: Mapping[str, Mapping[str, Sequence[float]]], path: Path | str, title: str) -> Path:
+    """One panel per mode, one line per method in each: panel title -> label -> Recall@K curve (the paper's
+    Recall@N figures, methods compared within a retrieval mode)."""
+    if not panels:
+        raise VxpError("no recall panels to plot: the results are empty")
+    columns = min(2, len(panels))
+    rows = -(-len(panels) // columns)
+    fig = Figure(figsize=(6 * columns, 4.5 * rows))
+    for i, (panel, results) in enumerate(panels.items()):
+        _draw_recall_curves(fig.add_subplot(rows, columns, i + 1), results, panel)
+    fig.suptitle(title)
+    fig.tight_layout()
     return _save(fig, path)
 
 

@@ -68,3 +68,34 @@ def test_report_names_a_non_default_preset_and_rejects_an_unknown_one(town, tmp_
     text = out.read_text()
     assert text.startswith("# Synthetic-town benchmark (`cpu-wide` preset)") and "--seed 0 --preset cpu-wide`" in text
     assert main([*args, "--preset", "nope"]) != 0
+
+
+def test_pictures_compare_the_variants_and_copy_the_vxp_run(tmp_path) -> None:
+    from model.bench_synthetic import MODES, _runs_of, write_pictures, write_report
+
+    seeds = {v: _runs_of(v, 0, [1]) for v in ("vxp", "global-only", "ortho-vxp", "vit-image")}
+    results = {
+        "vxp": {m: _evaluation(20.0, 40.0) for m in MODES},
+        "vxp-seed1": {m: _evaluation(30.0, 50.0) for m in MODES},
+        "global-only": {m: _evaluation(10.0, 20.0) for m in MODES},
+        "vit-image": {"2D-2D": _evaluation(5.0, 10.0)},
+    }
+    runs = tmp_path / "runs"
+    (runs / "vxp" / "eval").mkdir(parents=True)
+    (runs / "vxp" / "eval" / "results.md").write_text("| mode |\n")
+    (runs / "vxp" / "local").mkdir()
+    (runs / "vxp" / "local" / "loss_curve.png").write_bytes(b"\x89PNG stand-in")
+    out = tmp_path / "bench" / "synthetic.md"
+    pictures = write_pictures(out.with_suffix(""), results, seeds, runs)
+    folder = tmp_path / "bench" / "synthetic"
+    # the comparison is drawn; of the VXP run's pictures, only the ones that exist are copied, byte for byte
+    assert sorted(p.name for p in pictures) == ["recall_by_variant.png", "vxp_local_loss.png", "vxp_results.md"]
+    assert (folder / "recall_by_variant.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert (folder / "vxp_local_loss.png").read_bytes() == b"\x89PNG stand-in"
+    write_report(out, results, {}, seeds, runs, "vxp bench synthetic", None, [], pictures=pictures)
+    text = out.read_text()
+    assert "![recall_by_variant](synthetic/recall_by_variant.png)" in text
+    assert "- [vxp_results.md](synthetic/vxp_results.md)" in text
+    # nothing trained: no pictures, and no picture section in the report
+    assert write_pictures(tmp_path / "empty", {}, seeds, tmp_path / "none") == []
+    assert not (tmp_path / "empty").exists()

@@ -11,6 +11,7 @@ from model.plots import (
     plot_loss_curve,
     plot_pair_on_trajectory,
     plot_recall_curves,
+    plot_recall_panels,
     plot_retrievals_on_trajectory,
     smooth,
 )
@@ -94,3 +95,14 @@ def test_pair_on_trajectory_from_evaluation(tmp_path):
     desc = {"a": xy[:, :1] / 50.0, "b": xy[:, :1] / 50.0 + 0.1}
     ev = evaluate_run_pairs(desc, desc, runs, Thresholds(positive_m=20.0), progress=False)
     _assert_png(plot_pair_on_trajectory(ev.pairs[0], runs, tmp_path / "pair.png"))
+
+
+def test_recall_panels_png(tmp_path):
+    panels = {mode: {"vxp": np.linspace(40, 90, 25), "global-only": np.linspace(20, 70, 25)}
+              for mode in ("2D-3D", "3D-2D", "3D-3D")}
+    _assert_png(plot_recall_panels(panels, tmp_path / "panels.png", "variants"), min_size=(800, 600))
+    with pytest.raises(VxpError, match="results are empty"):
+        plot_recall_panels({}, tmp_path / "p.png", "variants")
+    with pytest.raises(VxpError, match="'vxp'"):
+        plot_recall_panels({"2D-3D": {"vxp": []}}, tmp_path / "p.png", "variants")
+    assert not (tmp_path / "p.png").exists()

@@ -147,16 +147,17 @@ def write_pictures(
     panels: dict[str, dict[str, np.ndarray]] = {}
     for variant, runs_ in seeds.items():
         done = [results[name] for name, _ in runs_ if name in results]
-        # a variant that reuses another's image network has that run's 2D-2D curve: drawn once
-        for mode in MODES if "image" in VARIANTS[variant][1] else [m for m in MODES if m != "2D-2D"]:
-            curves = [e[mode].mean.recall_at for e in done if mode in e]
-            if curves:
-                label = variant if len(curves) == 1 else f"{variant} (mean of {len(curves)} seeds)"
-                panels.setdefault(mode, {})[label] = np.mean(curves, axis=0)
+        for mode in MODES:
+            # 2D-2D is the image network's: drawn once, by the variant that trains it (its other seeds reuse it)
+            curves = [e[mode].mean.recall_at for e in (done[:1] if mode == "2D-2D" else done) if mode in e]
+            if curves and (mode != "2D-2D" or "image" in VARIANTS[variant][1]):
+                panels.setdefault(mode, {})[variant] = np.mean(curves, axis=0)
     written = []
     if panels:
         panels = {mode: panels[mode] for mode in MODES if mode in panels}
-        written.append(plot_recall_panels(panels, folder / "recall_by_variant.png", "Recall@K on the test regions"))
+        colors = {variant: f"C{i}" for i, variant in enumerate(VARIANTS)}
+        title = "Recall@K on the test regions (cloud variants: mean over their cloud-stage seeds)"
+        written.append(plot_recall_panels(panels, folder / "recall_by_variant.png", title, colors))
     for source, name in VXP_PICTURES.items():
         if (runs / "vxp" / source).is_file():
             folder.mkdir(parents=True, exist_ok=True)
@@ -235,9 +236,10 @@ def write_report(
     relative = [p.relative_to(path.parent).as_posix() for p in pictures]
     if relative:
         lines += ["", "## Pictures", "", "Copies of the VXP run's pictures and the variants' Recall@K, written by this command:", ""]
-        lines += [f"![{Path(r).stem}]({r})" if r.endswith(".png") else f"- [{Path(r).name}]({r})" for r in relative]
+        for r in relative:  # one paragraph each: consecutive images would render side by side
+            lines += [f"![{Path(r).stem}]({r})" if r.endswith(".png") else f"[{Path(r).name}]({r})", ""]
     path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text("\n".join(lines) + "\n", encoding="utf-8")
+    path.write_text("\n".join(lines).rstrip("\n") + "\n", encoding="utf-8")
 
 
 def run(args: argparse.Namespace) -> int:

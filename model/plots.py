@@ -27,14 +27,17 @@ def _save(fig: Figure, path: Path | str) -> Path:
     return path
 
 
-def _draw_recall_curves(ax: Any, results: Mapping[str, Sequence[float]], title: str) -> None:
+def _draw_recall_curves(
+    ax: Any, results: Mapping[str, Sequence[float]], title: str, colors: Mapping[str, str] | None = None
+) -> None:
     if not results:
         raise VxpError("no recall curves to plot: the results are empty")
     for label, curve in results.items():
         y = np.asarray(curve, dtype=np.float64)
         if y.ndim != 1 or len(y) == 0:
             raise VxpError(f"recall curve {label!r} must be a non-empty list of Recall@K values, got shape {y.shape}")
-        ax.plot(np.arange(1, len(y) + 1), y, marker="o", markersize=3, label=label)
+        color = None if colors is None else colors.get(label)
+        ax.plot(np.arange(1, len(y) + 1), y, marker="o", markersize=3, label=label, color=color)
     ax.set(title=title, xlabel="K (top-K retrieved)", ylabel="Recall@K (%)", ylim=(0, 100))
     ax.grid(True, alpha=0.3)
     ax.legend(loc="lower right")
@@ -47,16 +50,19 @@ def plot_recall_curves(results: Mapping[str, Sequence[float]], path: Path | str,
     return _save(fig, path)
 
 
-def plot_recall_panels(panels: Mapping[str, Mapping[str, Sequence[float]]], path: Path | str, title: str) -> Path:
+def plot_recall_panels(
+    panels: Mapping[str, Mapping[str, Sequence[float]]], path: Path | str, title: str,
+    colors: Mapping[str, str] | None = None,
+) -> Path:
     """One panel per mode, one line per method in each: panel title -> label -> Recall@K curve (the paper's
-    Recall@N figures, methods compared within a retrieval mode)."""
+    Recall@N figures, methods compared within a retrieval mode); `colors` keeps a method's colour across panels."""
     if not panels:
         raise VxpError("no recall panels to plot: the results are empty")
     columns = min(2, len(panels))
     rows = -(-len(panels) // columns)
     fig = Figure(figsize=(6 * columns, 4.5 * rows))
     for i, (panel, results) in enumerate(panels.items()):
-        _draw_recall_curves(fig.add_subplot(rows, columns, i + 1), results, panel)
+        _draw_recall_curves(fig.add_subplot(rows, columns, i + 1), results, panel, colors)
     fig.suptitle(title)
     fig.tight_layout()
     return _save(fig, path)

@@ -70,8 +70,13 @@ def test_report_names_a_non_default_preset_and_rejects_an_unknown_one(town, tmp_
     assert main([*args, "--preset", "nope"]) != 0
 
 
-def test_pictures_compare_the_variants_and_copy_the_vxp_run(tmp_path) -> None:
+def test_pictures_compare_the_variants_and_copy_the_vxp_run(tmp_path, monkeypatch) -> None:
+    import model.bench_synthetic as bench
     from model.bench_synthetic import MODES, _runs_of, write_pictures, write_report
+
+    drawn = {}
+    draw = bench.plot_recall_panels
+    monkeypatch.setattr(bench, "plot_recall_panels", lambda panels, *a: drawn.update(panels) or draw(panels, *a))
 
     seeds = {v: _runs_of(v, 0, [1]) for v in ("vxp", "global-only", "ortho-vxp", "vit-image")}
     results = {
@@ -91,11 +96,15 @@ def test_pictures_compare_the_variants_and_copy_the_vxp_run(tmp_path) -> None:
     # the comparison is drawn; of the VXP run's pictures, only the ones that exist are copied, byte for byte
     assert sorted(p.name for p in pictures) == ["recall_by_variant.png", "vxp_local_loss.png", "vxp_results.md"]
     assert (folder / "recall_by_variant.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    # cross-modal curves are seed means; 2D-2D once per image network (global-only reuses VXP's)
+    assert list(drawn) == list(MODES) and list(drawn["2D-3D"]) == ["vxp", "global-only"]
+    assert drawn["2D-3D"]["vxp"][0] == pytest.approx(25.0) and list(drawn["2D-2D"]) == ["vxp", "vit-image"]
+    assert drawn["2D-2D"]["vxp"][0] == pytest.approx(20.0)  # the study seed's image network, not a mean
     assert (folder / "vxp_local_loss.png").read_bytes() == b"\x89PNG stand-in"
     write_report(out, results, {}, seeds, runs, "vxp bench synthetic", None, [], pictures=pictures)
     text = out.read_text()
     assert "![recall_by_variant](synthetic/recall_by_variant.png)" in text
-    assert "- [vxp_results.md](synthetic/vxp_results.md)" in text
+    assert "\n[vxp_results.md](synthetic/vxp_results.md)\n" in text
     # nothing trained: no pictures, and no picture section in the report
     assert write_pictures(tmp_path / "empty", {}, seeds, tmp_path / "none") == []
     assert not (tmp_path / "empty").exists()

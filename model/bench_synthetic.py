@@ -1,4 +1,5 @@
-"""`vxp bench synthetic`: the whole study on the `small` synthetic town, written to benchmarks/synthetic.md.
+"""`vxp bench synthetic`: the whole study on the `small` synthetic town, written to benchmarks/synthetic.md
+(its pictures, the variants' Recall@K and the VXP run's curves, to benchmarks/synthetic/).
 
 From a fixed seed: generate the town, train the image network twice (the CPU preset's ImageNet MobileNetV2 and
 a from-scratch small ViT, the backbone comparison), then with the preset's image network train

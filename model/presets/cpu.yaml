@@ -7,8 +7,9 @@
 #   40 stage-1 epochs and these stages 2/3: 2D-2D R@1 97.6 against 69.2, 2D-3D R@1% 61.8 against 46.7, 3D-2D
 #   50.6 against 42.0. Its step costs ~1.3x stride 8's.
 # - voxel grid: 0.8 x 0.8 x 0.4 m voxels (a 55^3 grid, output 14^3) instead of 0.4 x 0.4 x 0.2 (110^3, output
-#   28^3), and narrow channels (output D = 96, the image network's): a batch of 8 town scans trains in ~1 s
-#   instead of ~2.2 s at the paper's voxel size with the same channels, or ~20 s with the paper's channels.
+#   28^3), and narrow channels (output D = 96, the image network's): a batch of 8 town scans trained in ~1 s
+#   instead of ~2.2 s at the paper's voxel size with the same channels, or ~20 s with the paper's channels
+#   (measured with the stride-8 image network's D = 32; stage 2 now runs at ~0.7 s per step on 2 threads).
 #   Finer voxels are not better here: 0.55 m retrieved worse on the validation split (benchmarks/validation.md).
 #   Wider channels are better but too slow for the hour: a 4x wider network (VFE 16-64, encoders 32-64-64 and
 #   64-64-64) beat the three preset seeds' cross-modal R@1% there by 1.5 to 6.6 points (the `cpu-wide` preset).

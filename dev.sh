@@ -22,7 +22,8 @@ install() {
     python3 -m venv .venv
     .venv/bin/pip install -q --upgrade pip
   fi
-  # torch is pinned in pyproject.toml (2.13.0, the CPU build on this machine's disk).
+  # torch is pinned in pyproject.toml. For a particular build (CPU-only, or CUDA for a GPU), install it into
+  # .venv first (see the comment there); pip keeps a torch that satisfies the pin.
   echo "installing the project into .venv (log: .venv/pip.log)"
   if ! .venv/bin/pip install -q -e '.[dev]' >.venv/pip.log 2>&1; then
     grep -v '^WARNING: Location' .venv/pip.log | tail -30 >&2

@@ -41,7 +41,6 @@ from model.run_config import read_run_config
 from model.train_image import load_image_network
 from model.train_local import load_cloud_network
 
-KITTI = Path(__file__).resolve().parents[2] / "shared" / "data" / "kitti_object"
 VIT_S8_GFLOP = 45.0  # per 224 x 224 image (the issue's figure)
 PAPER_IMAGE = "image, paper ViT-S/8 224"
 TARGET_P50_MS, TARGET_SPEEDUP = 120.0, 2.0  # the issue's targets for the paper-size image encoder on 2 cores
@@ -162,13 +161,15 @@ def recall_changes(run_dir: Path, dataset: PlaceDataset, variants: list[ImageVar
     return out
 
 
-def kitti_scan_and_camera() -> tuple[torch.Tensor, Calibration]:
+def kitti_scan_and_camera(kitti: Path) -> tuple[torch.Tensor, Calibration]:
+    """Frame 000000 of a KITTI object-benchmark folder (calib/, velodyne/) and its left colour camera."""
     from model.convert.kitti import camera2_calibration, object_lidar_to_camera2, parse_calib
 
-    calib_path = KITTI / "calib" / "000000.txt"
-    scan_path = KITTI / "velodyne" / "000000.bin"
-    if not scan_path.is_file():
-        raise VxpError(f"bench encoders: the real KITTI scan {scan_path} is missing")
+    calib_path = kitti / "calib" / "000000.txt"
+    scan_path = kitti / "velodyne" / "000000.bin"
+    for path in (calib_path, scan_path):
+        if not path.is_file():
+            raise VxpError(f"bench encoders: {path} is missing; pass --kitti DIR, a KITTI object folder with calib/ and velodyne/")
     raw = parse_calib(calib_path)
     calibration = camera2_calibration(raw, object_lidar_to_camera2(raw, calib_path), 1242, 375, calib_path)
     return torch.from_numpy(load_cloud(scan_path)), calibration
@@ -192,6 +193,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("artifacts", type=Path, help="an artifact folder written by `vxp export`")
     parser.add_argument("--run", type=Path, help="the training run it came from (default: manifest source.path)")
     parser.add_argument("--out", type=Path, default=Path("benchmarks/encoders.md"), help="report to write")
+    parser.add_argument("--kitti", type=Path, default=Path("tests/data/kitti_object"),
+                        help="KITTI object-benchmark folder whose frame 000000 is the real 64-beam scan")
     parser.add_argument("--threads", type=int, default=2, help="torch and onnxruntime intra-op threads")
     parser.add_argument("--repeats", type=int, default=20, help="timed calls per variant, CPU-preset networks")
     parser.add_argument("--paper-repeats", type=int, default=5, help="timed calls per variant, paper-size networks")
@@ -218,7 +221,7 @@ def run(args: argparse.Namespace) -> int:
     with_bf16 = bf16 > fp32
     with tempfile.TemporaryDirectory() as tmp:
         work = Path(tmp)
-        kitti, kitti_camera = kitti_scan_and_camera()
+        kitti, kitti_camera = kitti_scan_and_camera(args.kitti)
         synthetic = synthetic_scan(work)
         scans = {f"synthetic 32-beam scan ({len(synthetic)} pts)": synthetic, f"KITTI 64-beam scan ({len(kitti)} pts)": kitti}
         sections, recall, images = _cpu_preset_sections(args, run_dir, dataset, scans, work, with_bf16, progress)

@@ -15,16 +15,12 @@ from torch import Tensor, nn
 
 from model.errors import VxpError
 from model.gem import GeM
-from model.mobilenet import TRUNCATION, MobileNetV2Features, load_imagenet_weights
+from model.mobilenet import IMAGENET_WEIGHTS, TRUNCATION, MobileNetV2Features, load_imagenet_weights
 from model.vit import VisionTransformer, load_dino_checkpoint
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
 BACKBONES = ("vit", "mobilenet")
-# The one real pretrained image backbone on these machines (see its SOURCE.md), beside the repository.
-MOBILENET_IMAGENET_WEIGHTS = (
-    Path(__file__).resolve().parents[2] / "shared" / "data" / "mobilenetv2_imagenet" / "mobilenetv2_features.pt"
-)
 
 
 class ImageNetwork(nn.Module):
@@ -105,7 +101,7 @@ PRESETS: dict[str, ImageNetworkConfig] = {
     ),
     "cpu-mobilenet": ImageNetworkConfig(
         backbone="mobilenet", image_height=128, image_width=160, mobilenet_stride=8,
-        pretrained=str(MOBILENET_IMAGENET_WEIGHTS),
+        pretrained=str(IMAGENET_WEIGHTS),
     ),
 }
 

@@ -1,7 +1,7 @@
 """MobileNetV2 (Sandler et al. 2018) feature extractor with torchvision's `features.*` module names.
 
 The only real pretrained image backbone available offline is torchvision's ImageNet-1k MobileNetV2
-(../shared/data/mobilenetv2_imagenet). Like the paper's VGG16/ResNet18 backbone ablation, VXP can use a
+(`model/weights/`, with its SOURCE.md). Like the paper's VGG16/ResNet18 backbone ablation, VXP can use a
 truncated CNN as the image encoder: `features[:7]` gives a 32-channel map at stride 8, `features[:14]` a
 96-channel map at stride 16. The names follow the checkpoint's layout (each inverted residual is one flat
 `conv` Sequential), so its weights load strictly.
@@ -21,6 +21,8 @@ from model.vit import load_state_dict_strictly
 _INVERTED_RESIDUAL_SETTING = (
     (1, 16, 1, 1), (6, 24, 2, 2), (6, 32, 3, 2), (6, 64, 4, 2), (6, 96, 3, 1), (6, 160, 3, 2), (6, 320, 1, 1),
 )
+# Package data, so an installed package has it too.
+IMAGENET_WEIGHTS = Path(__file__).resolve().parent / "weights" / "mobilenetv2_imagenet.pt"
 # stride -> number of `features` modules kept, and the channels they end with.
 TRUNCATION = {8: (7, 32), 16: (14, 96)}
 

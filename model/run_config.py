@@ -83,16 +83,17 @@ class RunConfig:
         object.__setattr__(self, "cloud", dataclasses.replace(self.cloud, feature_map=self.image.grid, network=network))
 
 
-REPOSITORY = Path(__file__).resolve().parents[1]
+# A relative `image.pretrained` in a preset names package data of `model` (model/weights/).
+MODEL_PACKAGE = Path(__file__).resolve().parent
 
 
 def new_run_config(dataset: Path | str, preset: str = "cpu", overrides: list[str] | None = None) -> RunConfig:
     """A preset (or YAML file) plus overrides, for a dataset. A relative `image.pretrained` path in a preset is
-    relative to the repository root; the run's config.yaml records it absolute."""
+    relative to the installed `model` package; the run's config.yaml records it absolute."""
     cfg = load_config(RunConfig, preset, [f"dataset={Path(dataset).resolve()}", *(overrides or [])])
     pretrained = cfg.image.pretrained
     if pretrained is not None and not Path(pretrained).is_absolute():
-        image = dataclasses.replace(cfg.image, pretrained=str((REPOSITORY / pretrained).resolve()))
+        image = dataclasses.replace(cfg.image, pretrained=str((MODEL_PACKAGE / pretrained).resolve()))
         cfg = dataclasses.replace(cfg, image=image)
     if cfg.image.pretrained is not None and not Path(cfg.image.pretrained).is_file():
         raise VxpError(f"image.pretrained: weights file {cfg.image.pretrained} not found")

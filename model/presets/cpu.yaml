@@ -40,7 +40,7 @@ image:
   image_height: 128
   image_width: 160
   mobilenet_stride: 16
-  pretrained: ../shared/data/mobilenetv2_imagenet/mobilenetv2_features.pt
+  pretrained: weights/mobilenetv2_imagenet.pt  # relative: inside the installed `model` package
   descriptor_dim: 256
 cloud:
   voxel:

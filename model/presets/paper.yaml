@@ -1,4 +1,4 @@
-# The reference's values (../shared/docs/vxp-reference.md). Every field is written out so this file is the
+# The paper's values (from the paper and its authors' release). Every field is written out so this file is the
 # protocol at a glance; the cloud network's output channels and feature-map size follow the image network.
 seed: 0
 image:

@@ -2,14 +2,18 @@
 
 from __future__ import annotations
 
+import argparse
 from pathlib import Path
 
+import pytest
 
 from export import bench
 from export.artifacts import IMAGE_FILE, ImageEncoder
 from model.data.format import read_dataset
+from model.errors import VxpError
 from model.run_config import read_run_config
 from model.train_image import load_image_network
+from tests.paths import KITTI_OBJECT
 
 
 def test_latency_reports_median_and_p95() -> None:
@@ -40,3 +44,13 @@ def test_verdict_compares_the_fastest_variant_with_the_targets() -> None:
     verdict = bench._verdict(rows, fp32=450.0)
     assert verdict.startswith("Fastest: b, p50 100 ms, 3.00x") and "not met" not in verdict and "take 100 ms" in verdict
     assert "not met" in bench._verdict(rows[:2], fp32=450.0)  # 150 ms > 120 ms
+
+
+def test_the_real_kitti_scan_comes_from_the_kitti_option(tmp_path: Path) -> None:
+    scan, camera = bench.kitti_scan_and_camera(KITTI_OBJECT)
+    assert scan.shape[1] == 4 and len(scan) > 100_000 and (camera.image_width, camera.image_height) == (1242, 375)
+    parser = argparse.ArgumentParser()
+    bench.add_arguments(parser)
+    assert parser.parse_args(["A"]).kitti == Path("tests/data/kitti_object")
+    with pytest.raises(VxpError, match="--kitti DIR"):
+        bench.kitti_scan_and_camera(tmp_path)

@@ -1,4 +1,3 @@
-from pathlib import Path
 
 import pytest
 import torch
@@ -10,8 +9,8 @@ from model.run_config import GlobalTrainConfig, LocalTrainConfig
 from model.training import autocast
 from model.voxel_network import VoxelNetworkConfig
 from model.voxelize import VoxelConfig
+from tests.paths import KITTI_OBJECT
 
-DATA = Path(__file__).resolve().parents[3] / "shared/data/kitti_object"
 FORWARD = ((0.0, -1.0, 0.0, 0.0), (0.0, 0.0, -1.0, 0.0), (1.0, 0.0, 0.0, 0.0), (0.0, 0.0, 0.0, 1.0))
 CAMERA = Calibration(image_width=320, image_height=240, fx=0.6, fy=0.8, cx=0.5, cy=0.5, lidar_to_camera=FORWARD)
 SMALL = CloudNetworkConfig(
@@ -97,16 +96,15 @@ def test_config_validation():
         CloudNetworkConfig(feature_map=(0, 28))
 
 
-@pytest.mark.skipif(not (DATA / "velodyne/000000.bin").is_file(), reason="the shared KITTI frames are not present")
 def test_paper_network_on_a_real_kitti_scan_scripted_equals_eager():
     from model.convert.kitti import camera2_calibration, object_lidar_to_camera2, parse_calib
 
-    calib_path = DATA / "calib/000000.txt"
+    calib_path = KITTI_OBJECT / "calib/000000.txt"
     raw = parse_calib(calib_path)
     calibration = camera2_calibration(raw, object_lidar_to_camera2(raw, calib_path), 1242, 375, calib_path)
     torch.manual_seed(0)
     net = CloudNetwork(calibration).eval()
-    scan = torch.from_numpy(load_cloud(DATA / "velodyne/000000.bin"))
+    scan = torch.from_numpy(load_cloud(KITTI_OBJECT / "velodyne/000000.bin"))
     with torch.no_grad():
         eager = net(scan)
         scripted = torch.jit.script(net)(scan)

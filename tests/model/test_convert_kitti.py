@@ -25,18 +25,18 @@ from model.data.format import Region, Thresholds, load_cloud, load_image, read_d
 from model.data.geometry import positives, query_database, train_test_split
 from model.errors import DatasetError, VxpError
 from tests.model.fixtures_raw import kitti_scaled_p2, legs_trajectory, write_kitti_sequence
+from tests.paths import KITTI_OBJECT
 
-OBJECT = Path(__file__).resolve().parents[3] / "shared" / "data" / "kitti_object"
 FRAMES = ("000000", "000001", "000002")
 
 
 def object_frame(frame: str):
-    path = OBJECT / "calib" / f"{frame}.txt"
+    path = KITTI_OBJECT / "calib" / f"{frame}.txt"
     calib = parse_calib(path)
-    with Image.open(OBJECT / "image_2" / f"{frame}.png") as im:
+    with Image.open(KITTI_OBJECT / "image_2" / f"{frame}.png") as im:
         width, height = im.size
     calibration = camera2_calibration(calib, object_lidar_to_camera2(calib, path), width, height, path)
-    return calib, calibration, load_cloud(OBJECT / "velodyne" / f"{frame}.bin")
+    return calib, calibration, load_cloud(KITTI_OBJECT / "velodyne" / f"{frame}.bin")
 
 
 @pytest.mark.parametrize("frame", FRAMES)
@@ -97,7 +97,7 @@ def test_ground_points_land_below_horizon_with_depth_falling_downwards(frame, tm
     high = inside & (scan[:, 2] > 1.0) & (depth > 10)
     assert np.median(uv[high, 1]) < np.median(uv[ground, 1])
     out = tmp_path / f"overlay_{frame}.png"
-    _overlay(load_image(OBJECT / "image_2" / f"{frame}.png"), uv[inside], depth[inside], out)
+    _overlay(load_image(KITTI_OBJECT / "image_2" / f"{frame}.png"), uv[inside], depth[inside], out)
     assert out.stat().st_size > 10_000
 
 

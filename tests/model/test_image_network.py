@@ -9,13 +9,12 @@ from model.errors import VxpError
 from model.image_network import (
     IMAGENET_MEAN,
     IMAGENET_STD,
-    MOBILENET_IMAGENET_WEIGHTS,
     ImageNetwork,
     ImageNetworkConfig,
     build_image_network,
     image_network_preset,
 )
-from model.mobilenet import MobileNetV2Features
+from model.mobilenet import IMAGENET_WEIGHTS, MobileNetV2Features
 
 
 def _tiny_cfg(**overrides) -> ImageNetworkConfig:
@@ -44,8 +43,7 @@ def test_paper_preset_is_vit_s8_at_224(paper_net):
 
 @pytest.mark.parametrize(
     "name, channels, grid",
-    [("cpu-vit", 192, (8, 10)), pytest.param("cpu-mobilenet", 32, (16, 20), marks=pytest.mark.skipif(
-        not MOBILENET_IMAGENET_WEIGHTS.is_file(), reason="shared MobileNetV2 weights not present"))],
+    [("cpu-vit", 192, (8, 10)), ("cpu-mobilenet", 32, (16, 20))],
 )
 def test_cpu_preset_shapes(name, channels, grid):
     cfg = image_network_preset(name)
@@ -57,10 +55,8 @@ def test_cpu_preset_shapes(name, channels, grid):
 
 
 def test_mobilenet_preset_loads_the_imagenet_weights():
-    if not MOBILENET_IMAGENET_WEIGHTS.is_file():
-        pytest.skip("shared MobileNetV2 weights not present")
     net = build_image_network(image_network_preset("cpu-mobilenet"))
-    state = torch.load(MOBILENET_IMAGENET_WEIGHTS, map_location="cpu", weights_only=False)
+    state = torch.load(IMAGENET_WEIGHTS, map_location="cpu", weights_only=False)
     assert torch.equal(net.backbone.features[0][0].weight, state["features.0.0.weight"])
 
 

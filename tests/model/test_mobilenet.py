@@ -1,5 +1,3 @@
-from pathlib import Path
-
 import numpy as np
 import pytest
 import torch
@@ -7,19 +5,16 @@ import torch.nn.functional as F
 
 from model.data.format import load_image
 from model.errors import VxpError
-from model.mobilenet import MobileNetV2Features, load_imagenet_weights
+from model.mobilenet import IMAGENET_WEIGHTS, MobileNetV2Features, load_imagenet_weights
+from tests.paths import KITTI_OBJECT
 
-SHARED = Path(__file__).resolve().parents[3] / "shared" / "data"
-WEIGHTS = SHARED / "mobilenetv2_imagenet" / "mobilenetv2_features.pt"
-KITTI_IMAGES = sorted((SHARED / "kitti_object" / "image_2").glob("*.png"))
+KITTI_IMAGES = sorted((KITTI_OBJECT / "image_2").glob("*.png"))
 IMAGENET_MEAN = torch.tensor([0.485, 0.456, 0.406]).view(1, 3, 1, 1)
 IMAGENET_STD = torch.tensor([0.229, 0.224, 0.225]).view(1, 3, 1, 1)
 
-needs_weights = pytest.mark.skipif(not WEIGHTS.is_file(), reason="shared MobileNetV2 weights not present")
-
 
 def _file_state() -> dict[str, torch.Tensor]:
-    return torch.load(WEIGHTS, map_location="cpu", weights_only=False)
+    return torch.load(IMAGENET_WEIGHTS, map_location="cpu", weights_only=False)
 
 
 def _kitti_batch(count: int) -> torch.Tensor:
@@ -42,18 +37,16 @@ def test_unsupported_stride_is_rejected():
         MobileNetV2Features(32)
 
 
-@needs_weights
 @pytest.mark.parametrize("stride, kept", [(8, 7), (16, 14)])
 def test_real_weights_load_strictly(stride, kept):
     model = MobileNetV2Features(stride)
-    load_imagenet_weights(model, WEIGHTS)
+    load_imagenet_weights(model, IMAGENET_WEIGHTS)
     state = _file_state()
     ours = model.state_dict()
     assert set(ours) == {k for k in state if int(k.split(".")[1]) < kept}
     assert all(torch.equal(ours[k], state[k]) for k in ours)
 
 
-@needs_weights
 def test_a_key_missing_from_the_weights_is_an_error(tmp_path):
     state = _file_state()
     del state["features.3.conv.4.running_var"]
@@ -64,10 +57,9 @@ def test_a_key_missing_from_the_weights_is_an_error(tmp_path):
         load_imagenet_weights(MobileNetV2Features(8), tmp_path / "absent.pt")
 
 
-@needs_weights
 def test_real_image_gives_finite_structured_features_in_eval_mode():
     model = MobileNetV2Features(8)
-    load_imagenet_weights(model, WEIGHTS)
+    load_imagenet_weights(model, IMAGENET_WEIGHTS)
     model.eval()
     batch = _kitti_batch(2)
     with torch.no_grad():
@@ -87,12 +79,11 @@ def test_real_image_gives_finite_structured_features_in_eval_mode():
     assert not np.allclose(features[0].numpy(), features[1].numpy(), atol=1e-2)
 
 
-@needs_weights
 def test_imagenet_batchnorm_statistics_keep_real_image_activations_at_unit_scale():
     # The running statistics learnt on ImageNet normalise a real photo's activations to O(1) (measured: mean
     # |x| 0.65 on KITTI); the same architecture with fresh weights stays near 0.002, so this tells them apart.
     model = MobileNetV2Features(8)
-    load_imagenet_weights(model, WEIGHTS)
+    load_imagenet_weights(model, IMAGENET_WEIGHTS)
     model.eval()
     with torch.no_grad():
         features = model.forward_features(_kitti_batch(1))

@@ -1,4 +1,3 @@
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -9,8 +8,9 @@ from model.errors import VxpError
 from model.projection import OrthoProjection, VoxelPixelProjection, output_voxel_size
 from model.sparse_conv import SparseTensor
 from model.voxelize import VoxelConfig
+from tests.paths import KITTI_OBJECT
 
-KITTI_CALIB = Path(__file__).resolve().parents[3] / "shared/data/kitti_object/calib/000000.txt"
+KITTI_CALIB = KITTI_OBJECT / "calib/000000.txt"
 OUT = [28, 28, 28]
 # LiDAR (x forward, y left, z up) -> camera (x right, y down, z forward), camera 0.5 m above the LiDAR
 FORWARD = ((0.0, -1.0, 0.0, 0.0), (0.0, 0.0, -1.0, 0.5), (1.0, 0.0, 0.0, 0.0), (0.0, 0.0, 0.0, 1.0))
@@ -45,7 +45,6 @@ def test_voxels_behind_the_camera_or_outside_the_map_are_dropped():
     assert (p.depth > 0).all() and p.v.max() < 12 and p.u.max() < 40 and p.v.min() >= 0 and p.u.min() >= 0
 
 
-@pytest.mark.skipif(not KITTI_CALIB.is_file(), reason="the shared KITTI frames are not present")
 def test_agrees_with_calibration_project_on_the_kitti_frame():
     from model.convert.kitti import camera2_calibration, object_lidar_to_camera2, parse_calib
 

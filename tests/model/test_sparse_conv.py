@@ -1,4 +1,3 @@
-from pathlib import Path
 
 import pytest
 import torch
@@ -17,8 +16,9 @@ from model.sparse_conv import (
     submanifold_rulebook,
 )
 from model.voxelize import VoxelConfig, Voxelizer
+from tests.paths import KITTI_OBJECT
 
-KITTI_SCAN = Path(__file__).resolve().parents[3] / "shared/data/kitti_object/velodyne/000000.bin"
+KITTI_SCAN = KITTI_OBJECT / "velodyne/000000.bin"
 LAYERS = [("subm", 1), ("conv", 1), ("conv", 2)]
 
 
@@ -210,7 +210,6 @@ def test_matches_spconv_on_random_input(kind, stride):
     assert_same_as_spconv(kind, stride, random_sparse([12, 13, 11], batch=3, density=0.05, channels=6, seed=10))
 
 
-@pytest.mark.skipif(not KITTI_SCAN.is_file(), reason="the shared KITTI frames are not present")
 @pytest.mark.parametrize("kind,stride", LAYERS)
 def test_matches_spconv_on_a_voxelised_kitti_scan(kind, stride):
     config = VoxelConfig()

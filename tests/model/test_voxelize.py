@@ -1,5 +1,4 @@
 import math
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -8,8 +7,9 @@ import torch
 from model.data.format import load_cloud
 from model.errors import VxpError
 from model.voxelize import VoxelConfig, Voxelizer
+from tests.paths import KITTI_OBJECT
 
-KITTI_SCAN = Path(__file__).resolve().parents[3] / "shared/data/kitti_object/velodyne/000000.bin"
+KITTI_SCAN = KITTI_OBJECT / "velodyne/000000.bin"
 SMALL = VoxelConfig(range_min=(0.0, -2.0, -1.0), range_max=(4.0, 2.0, 1.0), voxel_size=(1.0, 1.0, 0.5), max_points=3, max_voxels=50)
 
 
@@ -123,7 +123,6 @@ def test_bad_input_raises_a_clear_error():
         VoxelConfig(range_min=(0.0, 0.0, 0.0), range_max=(1.0, 0.0, 1.0))
 
 
-@pytest.mark.skipif(not KITTI_SCAN.is_file(), reason="the shared KITTI frames are not present")
 def test_real_kitti_scan_respects_grid_and_limits():
     cloud = torch.from_numpy(load_cloud(KITTI_SCAN))
     config = VoxelConfig()

@@ -1,0 +1,5 @@
+"""Files the tests read, all inside the repository (tests/data/, each folder with its SOURCE.md)."""
+
+from pathlib import Path
+
+KITTI_OBJECT = Path(__file__).resolve().parent / "data" / "kitti_object"  # three real KITTI frames

@@ -15,7 +15,7 @@ from typing import Literal
 
 from model.augment import CloudAugmentConfig
 from model.cloud_network import CloudNetworkConfig
-from model.config import config_from_file, load_config, save_config
+from model.config import config_from_file, load_config, parse_overrides, save_config
 from model.errors import VxpError
 from model.image_network import ImageNetworkConfig
 from model.train_image import ImageTrainConfig
@@ -88,9 +88,14 @@ MODEL_PACKAGE = Path(__file__).resolve().parent
 
 
 def new_run_config(dataset: Path | str, preset: str = "cpu", overrides: list[str] | None = None) -> RunConfig:
-    """A preset (or YAML file) plus overrides, for a dataset. A relative `image.pretrained` path in a preset is
-    relative to the installed `model` package; the run's config.yaml records it absolute."""
-    cfg = load_config(RunConfig, preset, [f"dataset={Path(dataset).resolve()}", *(overrides or [])])
+    """A preset (or YAML file) plus overrides, for a dataset. A relative `image.pretrained` path is relative to
+    the installed `model` package when a preset sets it, to the working folder when an override does; the run's
+    config.yaml records it absolute."""
+    extra = parse_overrides(overrides)
+    image = extra.get("image")
+    if isinstance(image, dict) and isinstance(image.get("pretrained"), str):
+        image["pretrained"] = str(Path(image["pretrained"]).resolve())
+    cfg = load_config(RunConfig, preset, {**extra, "dataset": str(Path(dataset).resolve())})
     pretrained = cfg.image.pretrained
     if pretrained is not None and not Path(pretrained).is_absolute():
         image = dataclasses.replace(cfg.image, pretrained=str((MODEL_PACKAGE / pretrained).resolve()))

@@ -51,10 +51,12 @@ def test_no_tracked_file_outside_docs_reads_beside_the_repository() -> None:
 
 
 def test_the_check_sees_a_climb_past_the_root() -> None:
-    # The patterns above on the forms they must catch: a check that matches nothing passes vacuously.
-    assert PARENTS.findall('Path(__file__).resolve().parents[3] / "x"') == ["3"]
-    assert PARENT_CHAIN.findall("Path(__file__).resolve().parent.parent") == [".parent.parent"]
-    assert ABSOLUTE_CHECKOUT.search('DATA = "/work/main/data"') and not ABSOLUTE_CHECKOUT.search('"tests/data"')
+    # The patterns above on the forms they must catch (a check that matches nothing passes vacuously); the samples
+    # are split so that this file does not match them itself.
+    resolved = "Path(__file__)" + ".resolve()"
+    assert PARENTS.findall(resolved + '.parents[3] / "x"') == ["3"]
+    assert PARENT_CHAIN.findall(resolved + ".parent.parent") == [".parent.parent"]
+    assert ABSOLUTE_CHECKOUT.search('DATA = "/work' + '/main/data"') and not ABSOLUTE_CHECKOUT.search('"tests/data"')
 
 
 def test_the_cpu_preset_finds_the_packaged_weights(tmp_path: Path) -> None:

@@ -97,3 +97,18 @@ def test_cpu_wide_is_cpu_with_the_wider_cloud_network(tmp_path: Path) -> None:
     cpu, wide = (new_run_config(tmp_path, name) for name in ("cpu", "cpu-wide"))
     assert wide.cloud.network.encoder3 == (64, 64, 64) and cpu.cloud.network.encoder3 == (32, 32)
     assert dataclasses.replace(wide, cloud=cpu.cloud) == cpu
+
+
+def test_a_relative_pretrained_path_is_the_package_s_in_a_preset_and_the_working_folder_s_on_the_command_line(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from model.mobilenet import IMAGENET_WEIGHTS
+    from model.run_config import new_run_config
+
+    assert Path(new_run_config(tmp_path, "cpu").image.pretrained) == IMAGENET_WEIGHTS.resolve()
+    (tmp_path / "mine.pt").write_bytes(IMAGENET_WEIGHTS.read_bytes())
+    monkeypatch.chdir(tmp_path)
+    cfg = new_run_config(tmp_path, "cpu", ["image.pretrained=mine.pt"])
+    assert Path(cfg.image.pretrained) == tmp_path.resolve() / "mine.pt"
+    with pytest.raises(VxpError, match="missing.pt not found"):
+        new_run_config(tmp_path, "cpu", ["image.pretrained=missing.pt"])

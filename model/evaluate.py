@@ -1,7 +1,10 @@
 """Evaluation of a trained run: 2D-3D, 3D-2D, 2D-2D and 3D-3D retrieval with Recall@N and Recall@1%.
 
 Descriptors are computed once per run and modality with the trained networks (images: stage 1; clouds: stage 3)
-and cached in RUN/eval/descriptors/, keyed by the checkpoint's hash so retraining invalidates them. Every ordered
+and cached as RUN/eval/descriptors/DATASET_KEY/RUN_NAME.MODALITY.CHECKPOINT_HASH.npy: the checkpoint's hash makes
+retraining invalidate them, and the dataset key (a hash of the header, every sample, and each image's and cloud's
+size and modification time) keeps datasets whose runs share names (every synthetic town has run00, run01, ...)
+apart, and notices a samples.csv or a file changed in place. Files are written whole or not at all. Every ordered
 pair of different runs is evaluated (queries: the query run's samples inside the test regions; database: the
 whole database run) and averaged, per mode and per condition pair (model/metrics.py holds the conventions).
 Outputs: RUN/eval/results.json, results.md, recall_at_k.png, and one retrievals-on-trajectory PNG per mode.
@@ -26,6 +29,7 @@ from model.train_image import STAGE as IMAGE_STAGE
 from model.train_image import load_image_network
 from model.train_global import STAGE as GLOBAL_STAGE
 from model.train_local import load_cloud_network
+from service.fsio import atomic_file
 
 # mode -> (query modality, database modality)
 MODES: dict[str, tuple[str, str]] = {
@@ -39,6 +43,17 @@ CHECKPOINTS = {"image": (IMAGE_STAGE, "model.pt"), "cloud": (GLOBAL_STAGE, "mode
 
 def _file_hash(path: Path) -> str:
     return hashlib.sha256(Path(path).read_bytes()).hexdigest()[:16]
+
+
+def _dataset_key(dataset: PlaceDataset) -> str:
+    """A hash of what a dataset's descriptors depend on: the header, the samples in order (ids, positions, file
+    paths: samples.csv) and the size and modification time of each image and cloud, so that one replaced in
+    place is noticed at the cost of a stat per file (hashing the files' bytes would read the whole dataset)."""
+    digest = hashlib.sha256(repr(dataset.header).encode())
+    for s in dataset.samples:
+        stats = [(st.st_size, st.st_mtime_ns) for st in (s.image.stat(), s.cloud.stat())]
+        digest.update(f"{s!r} {stats}\n".encode())
+    return digest.hexdigest()[:16]
 
 
 def _image_encoder(run_dir: Path, dataset: PlaceDataset, batch_size: int = 32) -> Callable[[np.ndarray], np.ndarray]:
@@ -76,7 +91,7 @@ def run_descriptors(
     checkpoint = Path(run_dir) / stage / name
     if not checkpoint.is_file():
         raise VxpError(f"{checkpoint}: missing; train stage '{stage}' of this run first")
-    cache_dir = Path(run_dir) / "eval" / "descriptors"
+    cache_dir = Path(run_dir) / "eval" / "descriptors" / _dataset_key(dataset)
     cache_dir.mkdir(parents=True, exist_ok=True)
     key = _file_hash(checkpoint)
     encoder = None
@@ -86,7 +101,9 @@ def run_descriptors(
         if not path.is_file():
             if encoder is None:
                 encoder = (_image_encoder if modality == "image" else _cloud_encoder)(run_dir, dataset)
-            np.save(path, encoder(dataset.run_indices(run)).astype(np.float32))
+            descriptors = encoder(dataset.run_indices(run)).astype(np.float32)
+            with atomic_file(path) as fh:  # an interrupted eval leaves no truncated .npy to be read later
+                np.save(fh, descriptors)
         result[run] = np.load(path)
     return result
 

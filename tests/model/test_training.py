@@ -68,11 +68,11 @@ def test_evaluation_writes_every_mode_and_caches_descriptors(trained: Path, town
     report = json.loads((trained / "eval" / "results.json").read_text())
     assert "2D-3D" in json.dumps(report)
     assert (trained / "eval" / "recall_at_k.png").stat().st_size > 0
-    cached = sorted(p.name for p in (trained / "eval" / "descriptors").iterdir())
+    cached = sorted(p.name for p in (trained / "eval" / "descriptors").rglob("*.npy"))
     assert len(cached) == 2 * len(ds.runs)  # one file per run and modality, reused on the next call
-    before = {p: p.stat().st_mtime_ns for p in (trained / "eval" / "descriptors").iterdir()}
+    before = {p: p.stat().st_mtime_ns for p in (trained / "eval" / "descriptors").rglob("*.npy")}
     evaluate_run(trained, ds, ["2D-3D"], progress=False)
-    assert before == {p: p.stat().st_mtime_ns for p in (trained / "eval" / "descriptors").iterdir()}
+    assert before == {p: p.stat().st_mtime_ns for p in (trained / "eval" / "descriptors").rglob("*.npy")}
 
 
 def test_cli_refuses_to_change_a_fixed_run_and_needs_a_dataset(trained: Path, tmp_path: Path, capsys) -> None:

@@ -13,7 +13,8 @@ from service.jobs import JobRunner
 from service.retrieval import Retrieval
 from service.settings import ADMIN_TOKEN_ENV, Settings
 
-bearer = HTTPBearer(auto_error=False, description="`Authorization: Bearer <token>`: the admin token for writes.")
+bearer = HTTPBearer(auto_error=False, description="`Authorization: Bearer <token>`: the admin token for writes; for"
+                    " reads, the read or the admin token when a read token (VXP_READ_TOKEN) is configured.")
 Credentials = Annotated[HTTPAuthorizationCredentials | None, Depends(bearer)]
 
 

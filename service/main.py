@@ -30,7 +30,8 @@ log = logging.getLogger("vxp.service")
 
 DESCRIPTION = """Camera-LiDAR place recognition (VXP): geo-tagged maps of images or LiDAR scans in FAISS indexes.
 Query a map with an image or a point cloud (the modality is detected from the file) and get the nearest places.
-Writes need `Authorization: Bearer <admin token>`; queries need the read token when one is configured."""
+Writes need `Authorization: Bearer <admin token>`; reads and queries are open, or need the read token (or the admin
+token) when one is configured."""
 
 
 @asynccontextmanager
@@ -155,6 +156,16 @@ def _validation_message(err: RequestValidationError) -> str:
     return "invalid request: " + "; ".join(parts)
 
 
+def _allow_header(request: Request, err: HTTPException) -> dict[str, str] | None:
+    """The Allow header of a 405: every method the spec lists for the path. Starlette names only the methods of the
+    first route that matched the path (POST for /v1/maps, which also has GET)."""
+    route = request.scope.get("route")
+    operations = request.app.openapi()["paths"].get(getattr(route, "path_format", None))
+    if not operations:
+        return err.headers
+    return {"Allow": ", ".join(sorted(method.upper() for method in operations))}
+
+
 def install_error_handlers(app: FastAPI) -> None:
     """Every error is JSON `{"error": "..."}`; bad input never becomes a 500."""
 
@@ -169,10 +180,11 @@ def install_error_handlers(app: FastAPI) -> None:
         return JSONResponse({"error": _validation_message(err), "detail": detail}, status_code=422)
 
     @app.exception_handler(HTTPException)
-    async def http_error(_: Request, err: HTTPException) -> JSONResponse:
+    async def http_error(request: Request, err: HTTPException) -> JSONResponse:
         if isinstance(err.__cause__, ServiceError):  # FastAPI wraps errors raised while reading the body
             return JSONResponse({"error": err.__cause__.message}, status_code=err.__cause__.status)
-        return JSONResponse({"error": str(err.detail)}, status_code=err.status_code, headers=err.headers)
+        headers = _allow_header(request, err) if err.status_code == 405 else err.headers
+        return JSONResponse({"error": str(err.detail)}, status_code=err.status_code, headers=headers)
 
     @app.exception_handler(Exception)
     async def internal_error(request: Request, err: Exception) -> JSONResponse:

@@ -7,14 +7,14 @@ from typing import Annotated
 from fastapi import APIRouter, Path
 
 from service.deps import JobsDep, Reader
-from service.routes import READ_ERRORS, errors
+from service.routes import OPTIONAL_AUTH, READ_ERRORS, errors
 from service.schemas import JobOut
 
 router = APIRouter(prefix="/v1/jobs", tags=["places"])
 
 
 @router.get("/{job_id}", response_model=JobOut, dependencies=Reader, responses=errors(*READ_ERRORS),
-            summary="Progress and outcome of a bulk upload job")
+            openapi_extra=OPTIONAL_AUTH, summary="Progress and outcome of a bulk upload job")
 def show_job(job_id: Annotated[str, Path(max_length=64)], jobs: JobsDep) -> JobOut:
     job = jobs.store.get_job(job_id)
     return JobOut.of(job, jobs.store.map_name(job.map_id))

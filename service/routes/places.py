@@ -9,21 +9,20 @@ from fastapi.responses import JSONResponse
 
 from service.deps import Admin, JobsDep, Reader, ServiceDep, SettingsDep, read_upload
 from service.jobs import parse_tags
-from service.routes import READ_ERRORS, WRITE_ERRORS, MapPath, errors
+from service.routes import BODY_ERROR, OPTIONAL_AUTH, READ_ERRORS, WRITE_ERRORS, Absent, MapPath, OptionalForm, errors
 from service.schemas import JobOut, PlaceList, PlaceOut
 from service.store import Pose
 
 router = APIRouter(prefix="/v1/maps/{name}/places", tags=["places"])
 
 PlaceId = Annotated[int, Path(ge=1, le=2**62, description="The place's id.")]
-OptionalForm = Annotated[float | None, Form(allow_inf_nan=False)]
 UPLOAD_DOC = "An image (JPEG, PNG) or point cloud (LAS, LAZ, PLY, PCD, .npy, KITTI .bin); the format is detected from the bytes."
 
 
 @router.post(
     "", status_code=201, response_model=PlaceOut, dependencies=Admin,
     responses={200: {"model": PlaceOut, "description": "The same file at the same pose was already in the map."},
-               **errors(*WRITE_ERRORS)},
+               **errors(BODY_ERROR, *WRITE_ERRORS)},
     summary="Add one place; returns once it is durable",
 )
 def add_place(
@@ -34,9 +33,9 @@ def add_place(
     northing: Annotated[float, Form(allow_inf_nan=False, description="Metres.")],
     easting: Annotated[float, Form(allow_inf_nan=False, description="Metres.")],
     height: OptionalForm = None,
-    yaw: Annotated[float | None, Form(allow_inf_nan=False, description="Heading in radians.")] = None,
+    yaw: Annotated[float | Absent, Form(allow_inf_nan=False, description="Heading in radians.")] = None,
     timestamp: OptionalForm = None,
-    tags: Annotated[str | None, Form(description='A JSON object of strings, e.g. {"run": "day-1"}.')] = None,
+    tags: Annotated[str | Absent, Form(description='A JSON object of strings, e.g. {"run": "day-1"}.')] = None,
 ) -> JSONResponse:
     record = service.get_map(name)
     data = read_upload(file, settings.max_body_bytes)
@@ -47,7 +46,8 @@ def add_place(
 
 
 @router.post(
-    "/bulk", status_code=202, response_model=JobOut, dependencies=Admin, responses=errors(*WRITE_ERRORS),
+    "/bulk", status_code=202, response_model=JobOut, dependencies=Admin,
+    responses=errors(BODY_ERROR, *WRITE_ERRORS),
     summary="Add many places from a tar or zip archive with a places.csv manifest, as a job",
     description="places.csv at the archive's root: `file,northing,easting[,height][,yaw][,timestamp][,tags]`."
     " Follow the job's progress with GET /v1/jobs/{id}.",
@@ -64,7 +64,7 @@ def add_places_bulk(
 
 
 @router.get("", response_model=PlaceList, dependencies=Reader, responses=errors(*READ_ERRORS),
-            summary="List a map's places in id order")
+            openapi_extra=OPTIONAL_AUTH, summary="List a map's places in id order")
 def list_places(
     name: MapPath,
     service: ServiceDep,
@@ -77,14 +77,15 @@ def list_places(
                      limit=limit)
 
 
-@router.get("/{place_id}", response_model=PlaceOut, dependencies=Reader, responses=errors(*READ_ERRORS),
-            summary="Show one place")
+# {place_id:int} routes only numbers here, so GET or DELETE /places/bulk is answered 405 (Allow: POST), not 422.
+@router.get("/{place_id:int}", response_model=PlaceOut, dependencies=Reader, responses=errors(*READ_ERRORS),
+            openapi_extra=OPTIONAL_AUTH, summary="Show one place")
 def show_place(name: MapPath, place_id: PlaceId, service: ServiceDep) -> PlaceOut:
     record = service.get_map(name)
     return PlaceOut.of(service.store.get_place(record.id, place_id), record.name)
 
 
-@router.delete("/{place_id}", status_code=204, dependencies=Admin, responses=errors(*WRITE_ERRORS),
+@router.delete("/{place_id:int}", status_code=204, dependencies=Admin, responses=errors(*WRITE_ERRORS),
                summary="Delete one place (from the record, then from the index)")
 def delete_place(name: MapPath, place_id: PlaceId, service: ServiceDep) -> Response:
     record = service.get_map(name)

@@ -5,21 +5,22 @@ from __future__ import annotations
 from typing import Annotated
 
 from fastapi import APIRouter, File, Form, UploadFile
+from pydantic import Field
 
 from service.deps import Reader, ServiceDep, SettingsDep, read_upload
 from service.errors import BadInput, Conflict
 from service.retrieval import MAX_K, Prior
-from service.routes import READ_ERRORS, MapPath, errors
+from service.routes import BODY_ERROR, OPTIONAL_AUTH, READ_ERRORS, Absent, MapPath, OptionalForm, errors
 from service.routes.places import UPLOAD_DOC
 from service.schemas import DescriptorQuery, EncodeOut, QueryOut
 
 router = APIRouter(tags=["query"])
-FILE_ERRORS = errors(*READ_ERRORS, 409, 413, 415)
-OptionalForm = Annotated[float | None, Form(allow_inf_nan=False)]
+FILE_ERRORS = errors(BODY_ERROR, *READ_ERRORS, 409, 413, 415)
+Radius = Annotated[float, Field(gt=0)]  # the bound inside the union, so the spec gets exclusiveMinimum
 
 
 @router.post("/v1/encode", response_model=EncodeOut, dependencies=Reader, responses=FILE_ERRORS,
-             summary="Encode an image or a point cloud to its descriptor")
+             openapi_extra=OPTIONAL_AUTH, summary="Encode an image or a point cloud to its descriptor")
 def encode(
     service: ServiceDep, settings: SettingsDep, file: Annotated[UploadFile, File(description=UPLOAD_DOC)]
 ) -> EncodeOut:
@@ -31,6 +32,7 @@ def encode(
 
 @router.post(
     "/v1/maps/{name}/query", response_model=QueryOut, dependencies=Reader, responses=FILE_ERRORS,
+    openapi_extra=OPTIONAL_AUTH,
     summary="Top-k places of a map for an image or a point cloud (2D-3D, 3D-2D, 2D-2D, 3D-3D)",
     description="The query's modality is detected from the file. A prior (northing, easting, radius: all three)"
     " restricts the answer to places within radius metres.",
@@ -43,7 +45,7 @@ def query_file(
     k: Annotated[int, Form(ge=1, le=MAX_K)] = 5,
     prior_northing: OptionalForm = None,
     prior_easting: OptionalForm = None,
-    prior_radius: Annotated[float | None, Form(gt=0, allow_inf_nan=False)] = None,
+    prior_radius: Annotated[Radius | Absent, Form(allow_inf_nan=False)] = None,
 ) -> QueryOut:
     record = service.get_map(name)
     service.check_model(record)
@@ -54,7 +56,8 @@ def query_file(
 
 
 @router.post("/v1/maps/{name}/query/descriptor", response_model=QueryOut, dependencies=Reader,
-             responses=errors(*READ_ERRORS, 409), summary="Top-k places of a map for a descriptor")
+             responses=errors(BODY_ERROR, *READ_ERRORS, 409), openapi_extra=OPTIONAL_AUTH,
+             summary="Top-k places of a map for a descriptor")
 def query_descriptor(name: MapPath, body: DescriptorQuery, service: ServiceDep) -> QueryOut:
     record = service.get_map(name)
     if body.model_hash is not None and body.model_hash.removeprefix("sha256:") != service.model_hash:

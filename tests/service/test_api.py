@@ -137,6 +137,17 @@ def test_openapi_spec_describes_every_route(client) -> None:
             "/v1/maps/{name}/query/descriptor", "/v1/encode", "/v1/jobs/{job_id}", "/v1/health", "/v1/ready",
             "/metrics"} <= set(spec["paths"])
     assert "HTTPBearer" in spec["components"]["securitySchemes"]
+    # Reads are open unless a read token is configured, so the token is optional there ({}); writes need it.
+    assert spec["paths"]["/v1/maps"]["get"]["security"] == [{"HTTPBearer": []}, {}]
+    assert spec["paths"]["/v1/maps"]["post"]["security"] == [{"HTTPBearer": []}]
+
+
+def test_undeclared_methods_are_405_naming_every_method_of_the_path(client) -> None:
+    for method, path, allow in [("OPTIONS", "/v1/maps", "GET, POST"), ("GET", "/v1/maps/m/places/bulk", "POST"),
+                                ("PUT", "/v1/maps/m/places/1", "DELETE, GET")]:
+        response = client.request(method, path)
+        assert (response.status_code, response.headers["allow"]) == (405, allow), (method, path)
+        assert response.json() == {"error": "Method Not Allowed"}
 
 
 def test_ready_waits_for_the_indexes_while_health_answers(make_client, monkeypatch) -> None:

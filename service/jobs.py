@@ -1,9 +1,13 @@
 """Bulk upload: a tar or zip archive of files plus a manifest CSV, added to a map as a background job.
 
-The archive is written durably under `store/uploads/` and its listing validated before the job is acknowledged
-(limits on members and unpacked size against archive bombs; member names that would escape the archive, links
-and devices rejected). One worker thread runs jobs in order. A job interrupted by a kill is run again at the
-next start; places already recorded are recognised by their content hash, so nothing is added twice.
+The archive is written durably under `store/uploads/`, its listing and manifest validated before the job is
+acknowledged (limits on members and unpacked size against archive bombs; member names that would escape the archive,
+links, devices and encrypted members rejected). One worker thread runs jobs in order. A row whose file cannot be read
+or used (larger than VXP_MAX_BODY_BYTES, damaged, undecodable, the wrong modality) fails alone: the job's errors give
+its line, file and cause. The whole job fails, with the cause, only when the archive no longer passes those checks
+as it starts (damaged on disk since, or a restart brought lower limits or other artifacts). A job interrupted by a
+kill is run again at the next start; places already recorded are recognised by their content hash, so nothing is
+added twice.
 
 Manifest `places.csv` at the archive's root, one row per place:
     file,northing,easting[,height][,yaw][,timestamp][,tags]
@@ -16,30 +20,40 @@ import csv
 import io
 import json
 import logging
+import lzma
 import posixpath
+import stat
 import tarfile
 import threading
 import time
 import uuid
 import zipfile
+import zlib
 from collections import defaultdict
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
+from contextlib import closing
 from dataclasses import dataclass
+from functools import partial
 from pathlib import Path
-from typing import BinaryIO
+from typing import IO, BinaryIO
 
 from service import metrics
 from service.errors import BadInput, NotFound, ServiceError, TooLarge, UnsupportedFormat
 from service.fsio import copy_atomic, fsync_folder
-from service.retrieval import Retrieval
+from service.retrieval import Retrieval, check_pose
 from service.store import JobRecord, MapRecord, Pose
 
 MANIFEST_NAME = "places.csv"
 REQUIRED_COLUMNS = ("file", "northing", "easting")
 OPTIONAL_COLUMNS = ("height", "yaw", "timestamp", "tags")
 MAX_MANIFEST_BYTES = 64 << 20
+MANIFEST_LIMIT = f"the limit for {MANIFEST_NAME}"
 MAX_REPORTED_ERRORS = 100
 PROGRESS_EVERY = 10  # rows between progress writes to the record
+# What zipfile, tarfile and their decompressors raise on a damaged archive,
+ARCHIVE_ERRORS = (zipfile.BadZipFile, tarfile.TarError, EOFError, OSError, zlib.error, lzma.LZMAError)
+# and on a member: NotImplementedError for a zip compression method zipfile lacks.
+MEMBER_ERRORS = (*ARCHIVE_ERRORS, NotImplementedError)
 
 log = logging.getLogger("vxp.service")
 
@@ -78,36 +92,47 @@ def _archive_kind(path: Path) -> str:
     raise UnsupportedFormat("the bulk upload is not a zip or tar archive (tar may be gzip, bzip2 or xz compressed)")
 
 
-def list_members(path: Path, max_members: int, max_unpacked: int) -> list[Member]:
-    """The archive's regular files, checked against the limits while reading (a bomb is stopped early)."""
-    members: list[Member] = []
-    total = 0
-
-    def admit(name: str, size: int) -> None:
-        nonlocal total
-        total += size
-        if len(members) >= max_members:
-            raise TooLarge(f"the archive has more than {max_members} members (VXP_MAX_ARCHIVE_MEMBERS)")
-        if total > max_unpacked:
-            raise TooLarge(f"the archive unpacks to more than {max_unpacked} bytes (VXP_MAX_UNPACKED_BYTES)")
-        members.append(Member(safe_name(name), size))
-
+def _files(path: Path) -> Iterator[tuple[str, int, Callable[[], IO[bytes] | None]]]:
+    """(name, declared size, opener) of the archive's regular files in archive order; directories are skipped,
+    links, devices and encrypted members refused. Listing and reading both go through here: both see the same."""
     try:
         if _archive_kind(path) == "zip":
             with zipfile.ZipFile(path) as archive:
                 for info in archive.infolist():
-                    if not info.is_dir():
-                        admit(info.filename, info.file_size)
+                    if info.is_dir():
+                        continue
+                    if stat.S_ISLNK(info.external_attr >> 16):  # a Unix symlink: its data is the target's path
+                        raise _not_regular(info.filename)
+                    if info.flag_bits & 0x1:  # zipfile would need a password
+                        raise BadInput(f"archive member {info.filename!r} is encrypted; encryption is not supported")
+                    yield safe_name(info.filename), info.file_size, partial(archive.open, info)
         else:
             with tarfile.open(path, "r:*") as archive:
                 for info in archive:
                     if info.isdir():
                         continue
                     if not info.isfile():
-                        raise BadInput(f"archive member {info.name!r} is a link or device; only regular files are allowed")
-                    admit(info.name, info.size)
-    except (zipfile.BadZipFile, tarfile.TarError, EOFError, OSError) as err:
+                        raise _not_regular(info.name)
+                    yield safe_name(info.name), info.size, partial(archive.extractfile, info)
+    except ARCHIVE_ERRORS as err:
         raise BadInput(f"the archive is corrupt: {err}") from None
+
+
+def _not_regular(name: str) -> BadInput:
+    return BadInput(f"archive member {name!r} is a link or device; only regular files are allowed")
+
+
+def list_members(path: Path, max_members: int, max_unpacked: int) -> list[Member]:
+    """The archive's regular files, checked against the limits while reading (a bomb is stopped early)."""
+    members: list[Member] = []
+    total = 0
+    for name, size, _ in _files(path):
+        total += size
+        if len(members) >= max_members:
+            raise TooLarge(f"the archive has more than {max_members} members (VXP_MAX_ARCHIVE_MEMBERS)")
+        if total > max_unpacked:
+            raise TooLarge(f"the archive unpacks to more than {max_unpacked} bytes (VXP_MAX_UNPACKED_BYTES)")
+        members.append(Member(name, size))
     names = [m.name for m in members]
     if len(set(names)) != len(names):
         duplicate = next(n for n in names if names.count(n) > 1)
@@ -115,53 +140,65 @@ def list_members(path: Path, max_members: int, max_unpacked: int) -> list[Member
     return members
 
 
-def read_members(path: Path, wanted: set[str], max_bytes: int) -> Iterator[tuple[str, bytes]]:
-    """(name, bytes) of the wanted members in archive order (one sequential pass, cheap for compressed tar)."""
-    if _archive_kind(path) == "zip":
-        with zipfile.ZipFile(path) as archive:
-            for info in archive.infolist():
-                name = safe_name(info.filename)
-                if name in wanted:
-                    yield name, _bounded(archive.open(info), name, max_bytes)
-    else:
-        with tarfile.open(path, "r:*") as archive:
-            for info in archive:
-                name = safe_name(info.name)
-                if info.isfile() and name in wanted:
-                    handle = archive.extractfile(info)
-                    assert handle is not None  # a regular file always has data
-                    yield name, _bounded(handle, name, max_bytes)
+def read_members(path: Path, wanted: set[str], max_bytes: int, limit: str) -> Iterator[tuple[str, Callable[[], bytes]]]:
+    """(name, read) of the wanted members in archive order (one sequential pass, cheap for compressed tar).
+    read() returns the member's bytes or raises an error naming it, so one bad member need not end the pass."""
+    for name, _, opener in _files(path):
+        if name in wanted:
+            yield name, partial(_read, opener, name, max_bytes, limit)
 
 
-def _bounded(handle: BinaryIO, name: str, max_bytes: int) -> bytes:
+def _read(opener: Callable[[], IO[bytes] | None], name: str, max_bytes: int, limit: str) -> bytes:
     """Read at most max_bytes: the size in an archive header may lie."""
-    with handle:
-        data = handle.read(max_bytes + 1)
+    try:
+        handle = opener()
+        assert handle is not None  # a regular file always has data
+        with handle:
+            data = handle.read(max_bytes + 1)
+    except MEMBER_ERRORS as err:  # e.g. a bad CRC, also what a zip member inflating past its declared size gives
+        raise BadInput(f"archive member {name!r} could not be read: {err}") from None
     if len(data) > max_bytes:
-        raise TooLarge(f"archive member {name!r} is larger than {max_bytes} bytes (VXP_MAX_BODY_BYTES)")
+        raise TooLarge(f"archive member {name!r} is larger than {max_bytes} bytes ({limit})")
     return data
 
 
 def parse_manifest(text: str, members: set[str]) -> list[Row]:
     """Rows of places.csv; every problem names its line."""
     reader = csv.DictReader(io.StringIO(text))
-    columns = reader.fieldnames or []
-    missing = [c for c in REQUIRED_COLUMNS if c not in columns]
-    if missing:
-        raise BadInput(f"{MANIFEST_NAME} lacks the columns {missing}; it needs {list(REQUIRED_COLUMNS)}")
-    unknown = [c for c in columns if c not in REQUIRED_COLUMNS + OPTIONAL_COLUMNS]
-    if unknown:
-        raise BadInput(f"{MANIFEST_NAME} has unknown columns {unknown}")
-    rows = []
-    for line, raw in enumerate(reader, start=2):
-        where = f"{MANIFEST_NAME} line {line}"
-        file = safe_name((raw.get("file") or "").strip())
-        if file not in members:
-            raise BadInput(f"{where}: file {file!r} is not in the archive")
-        rows.append(Row(line, file, _pose(raw, where), parse_tags(raw.get("tags"), where)))
+    try:
+        columns = reader.fieldnames or []
+        missing = [c for c in REQUIRED_COLUMNS if c not in columns]
+        if missing:
+            raise BadInput(f"{MANIFEST_NAME} lacks the columns {missing}; it needs {list(REQUIRED_COLUMNS)}")
+        unknown = [c for c in columns if c not in REQUIRED_COLUMNS + OPTIONAL_COLUMNS]
+        if unknown:
+            raise BadInput(f"{MANIFEST_NAME} has unknown columns {unknown}")
+        twice = [c for c in REQUIRED_COLUMNS + OPTIONAL_COLUMNS if columns.count(c) > 1]
+        if twice:
+            raise BadInput(f"{MANIFEST_NAME} has the columns {twice} more than once")
+        rows = [_row(raw, reader.line_num, members) for raw in reader]  # line_num: the line the row ends on
+    except csv.Error as err:  # e.g. a field over the csv module's size limit; line_num is the line before the record
+        raise BadInput(f"{MANIFEST_NAME} line {reader.line_num + 1}: {err}") from None
     if not rows:
         raise BadInput(f"{MANIFEST_NAME} has no rows")
     return rows
+
+
+def _row(raw: dict[str, str | None], line: int, members: set[str]) -> Row:
+    where = f"{MANIFEST_NAME} line {line}"
+    if None in raw:  # DictReader keeps the fields past the header's columns under None
+        raise BadInput(f"{where}: the row has more fields than the header has columns")
+    file = (raw.get("file") or "").strip()
+    if not file:
+        raise BadInput(f"{where}: file is empty")
+    try:
+        file = safe_name(file)
+    except BadInput as err:
+        raise BadInput(f"{where}: {err.message}") from None
+    if file not in members:
+        directory = any(m.startswith(file + "/") for m in members)
+        raise BadInput(f"{where}: file {file!r} is {'a directory' if directory else 'not in the archive'}")
+    return Row(line, file, _pose(raw, where), parse_tags(raw.get("tags"), where))
 
 
 def _pose(raw: dict[str, str | None], where: str) -> Pose:
@@ -177,7 +214,10 @@ def _pose(raw: dict[str, str | None], where: str) -> Pose:
             values[name] = float(text)
         except ValueError:
             raise BadInput(f"{where}: {name} {text!r} is not a number") from None
-    return Pose(**values)  # type: ignore[arg-type]
+    try:
+        return check_pose(Pose(**values))  # type: ignore[arg-type]
+    except BadInput as err:  # NaN or infinite
+        raise BadInput(f"{where}: {err.message}") from None
 
 
 def parse_tags(text: str | None, where: str) -> dict[str, str]:
@@ -195,14 +235,15 @@ def parse_tags(text: str | None, where: str) -> dict[str, str]:
     return tags
 
 
-
 def inspect_archive(path: Path, max_members: int, max_unpacked: int) -> list[Row]:
     """Validate the archive's listing and manifest; returns the rows to add."""
     members = list_members(path, max_members, max_unpacked)
     names = {m.name for m in members}
     if MANIFEST_NAME not in names:
         raise BadInput(f"the archive has no {MANIFEST_NAME} at its root")
-    manifest = dict(read_members(path, {MANIFEST_NAME}, MAX_MANIFEST_BYTES))[MANIFEST_NAME]
+    with closing(read_members(path, {MANIFEST_NAME}, MAX_MANIFEST_BYTES, MANIFEST_LIMIT)) as reading:
+        _, read = next(reading)  # the listing has it; closing ends the pass there
+        manifest = read()
     try:
         text = manifest.decode("utf-8-sig")
     except UnicodeDecodeError:
@@ -275,6 +316,9 @@ class JobRunner:
                 self._run(self.store.get_job(job_id))
             except NotFound:
                 log.info("bulk job %s stopped: its map was deleted", job_id)
+            except ServiceError as err:  # the archive, the limits or the model changed since the job was accepted
+                log.warning("bulk job %s failed: %s", job_id, err.message)
+                self._finish(job_id, "failed", err.message)
             except Exception:  # a bug must not kill the worker; the job is marked failed with the reason
                 log.exception("bulk job %s failed", job_id)
                 self._finish(job_id, "failed", "internal error while processing the archive")
@@ -283,6 +327,8 @@ class JobRunner:
         if job.status in ("done", "failed"):
             return
         record = self.store.get_map(self.store.map_name(job.map_id))
+        # Checked again, as on submission: a restart may bring other artifacts or limits, the archive may be damaged.
+        self.retrieval.check_model(record)
         path = Path(job.archive)
         rows = inspect_archive(path, self.settings.max_archive_members, self.settings.max_unpacked_bytes)
         by_file: dict[str, list[Row]] = defaultdict(list)
@@ -292,7 +338,11 @@ class JobRunner:
         counts = {"processed": 0, "added": 0, "existing": 0, "failed": 0}
         errors: list[dict[str, object]] = []
         self.store.update_job(job.id, status="running", starts=job.starts + 1, errors=errors, **counts)
-        for name, data in read_members(path, set(by_file), self.settings.max_body_bytes):
+        for name, read in read_members(path, set(by_file), self.settings.max_body_bytes, "VXP_MAX_BODY_BYTES"):
+            try:
+                data: bytes | ServiceError = read()
+            except ServiceError as err:  # too large or damaged: its rows fail alone, like those of a bad file
+                data = err
             for row in by_file[name]:
                 if self._stop.is_set():
                     self.store.update_job(job.id, errors=errors, **counts)
@@ -307,16 +357,19 @@ class JobRunner:
         path.unlink(missing_ok=True)
         fsync_folder(self.folder)
 
-    def _add(self, record: MapRecord, row: Row, data: bytes, errors: list[dict[str, object]]) -> str:
-        try:
-            _, created = self.retrieval.add_place(record, data, row.pose, row.tags, name=row.file)
-        except NotFound:
-            raise
-        except ServiceError as err:
-            if len(errors) < MAX_REPORTED_ERRORS:
-                errors.append({"line": row.line, "file": row.file, "error": err.message})
-            return "failed"
-        return "added" if created else "existing"
+    def _add(self, record: MapRecord, row: Row, data: bytes | ServiceError, errors: list[dict[str, object]]) -> str:
+        """Add the row's place from its member's bytes (or the error that kept them from being read)."""
+        if isinstance(data, bytes):
+            try:
+                _, created = self.retrieval.add_place(record, data, row.pose, row.tags, name=row.file)
+                return "added" if created else "existing"
+            except NotFound:
+                raise
+            except ServiceError as err:
+                data = err
+        if len(errors) < MAX_REPORTED_ERRORS:
+            errors.append({"line": row.line, "file": row.file, "error": data.message})
+        return "failed"
 
     def _finish(self, job_id: str, status: str, message: str) -> None:
         try:
@@ -325,3 +378,4 @@ class JobRunner:
             return
         errors = job.errors + [{"line": 0, "file": "", "error": message}]
         self.store.update_job(job_id, status=status, errors=errors, finished_at=time.time())
+        Path(job.archive).unlink(missing_ok=True)  # a finished job is not run again

@@ -28,18 +28,20 @@ import torch
 from torch import Tensor, nn
 from tqdm import tqdm
 
-from model.cloud_network import CloudNetwork
-from model.config import from_dict
 from model.data.format import Calibration, PlaceDataset, read_dataset
+from model.data.loading import ImageCache, cloud_tensor
 from model.errors import VxpError
-from model.image_network import ImageNetwork, ImageNetworkConfig
-from model.place_data import ImageCache, cloud_tensor
-from model.run_config import CONFIG_NAME, RunConfig, read_run_config
-from model.train_global import STAGE as GLOBAL_STAGE
-from model.train_image import STAGE as IMAGE_STAGE
-from model.train_image import load_image_network
-from model.train_local import load_cloud_network
-from model.training import load_weights
+from model.nets.cloud_network import CloudNetwork, CloudNetworkConfig
+from model.nets.image_network import ImageNetwork, ImageNetworkConfig
+from model.nets.loaders import (
+    CONFIG_NAME,
+    GLOBAL_STAGE,
+    IMAGE_STAGE,
+    checkpoint_path,
+    load_cloud_checkpoint,
+    load_image_network,
+    run_dataset,
+)
 
 FORMAT = "vxp-artifacts/1"
 IMAGE_FILE, CLOUD_FILE, MANIFEST_FILE = "image_encoder.onnx", "cloud_encoder.pt", "manifest.json"
@@ -203,9 +205,10 @@ def sha256_of(*paths: Path) -> str:
 
 
 def build_manifest(
-    run_dir: Path, cfg: RunConfig, image_cfg: ImageNetworkConfig, calibration: Calibration, folder: Path, parity: Parity
+    run_dir: Path, cloud_cfg: CloudNetworkConfig, image_cfg: ImageNetworkConfig, calibration: Calibration, folder: Path,
+    parity: Parity,
 ) -> dict[str, object]:
-    voxel = cfg.cloud.voxel
+    voxel = cloud_cfg.voxel
     return {
         "format": FORMAT,
         "descriptor_dim": image_cfg.descriptor_dim,
@@ -214,7 +217,7 @@ def build_manifest(
                           "width": image_cfg.image_width, "height": image_cfg.image_height},
         "cloud_encoder": {"file": CLOUD_FILE, "point_cloud_range": [*voxel.range_min, *voxel.range_max],
                           "voxel_size": list(voxel.voxel_size), "max_points_per_voxel": voxel.max_points,
-                          "max_voxels": voxel.max_voxels, "projection": cfg.cloud.projection},
+                          "max_voxels": voxel.max_voxels, "projection": cloud_cfg.projection},
         "camera": {k: (list(map(list, v)) if k == "lidar_to_camera" else v) for k, v in dataclasses.asdict(calibration).items()},
         "model_hash": sha256_of(folder / IMAGE_FILE, folder / CLOUD_FILE),
         "source": {
@@ -229,7 +232,7 @@ def build_manifest(
 
 
 def checkpoints(run_dir: Path) -> tuple[Path, Path]:
-    return Path(run_dir) / IMAGE_STAGE / "model.pt", Path(run_dir) / GLOBAL_STAGE / "model.pt"
+    return checkpoint_path(run_dir, IMAGE_STAGE), checkpoint_path(run_dir, GLOBAL_STAGE)
 
 
 def export_run(run_dir: Path, out: Path, samples: int = 16, overwrite: bool = False, progress: bool = True) -> dict[str, object]:
@@ -237,16 +240,14 @@ def export_run(run_dir: Path, out: Path, samples: int = 16, overwrite: bool = Fa
     run_dir, out = Path(run_dir), Path(out)
     if out.exists() and not overwrite:
         raise VxpError(f"export: {out} already exists; remove it or pass --force to replace it")
-    cfg = read_run_config(run_dir)
+    dataset_path = run_dataset(run_dir)
     for path in checkpoints(run_dir):
         if not path.is_file():
             raise VxpError(f"export: {path} is missing; train every stage of the run first (`vxp train all`)")
-    dataset = read_dataset(cfg.dataset)
+    dataset = read_dataset(dataset_path)
     indices = parity_samples(dataset, samples)
     image_net, image_cfg = load_image_network(run_dir)
-    cloud_path = checkpoints(run_dir)[1]
-    cloud_net = load_cloud_network(cloud_path)
-    calibration = from_dict(Calibration, load_weights(cloud_path)["calibration"])
+    cloud_net, cloud_cfg, calibration = load_cloud_checkpoint(checkpoints(run_dir)[1])
 
     out.parent.mkdir(parents=True, exist_ok=True)
     staging = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
@@ -259,7 +260,7 @@ def export_run(run_dir: Path, out: Path, samples: int = 16, overwrite: bool = Fa
         if failures:
             shown = "; ".join(failures[:5]) + (f"; and {len(failures) - 5} more" if len(failures) > 5 else "")
             raise VxpError(f"export: parity failed, nothing written to {out}: {shown}")
-        manifest = build_manifest(run_dir, cfg, image_cfg, calibration, staging, parity)
+        manifest = build_manifest(run_dir, cloud_cfg, image_cfg, calibration, staging, parity)
         (staging / MANIFEST_FILE).write_text(json.dumps(manifest, indent=2) + "\n", encoding="utf-8")
         _move_into_place(staging, out)
     finally:

@@ -20,7 +20,7 @@ import faiss
 import numpy as np
 
 from service.errors import NotReady
-from service.fsio import write_atomic
+from vxp.fsio import write_atomic
 from service.store import MapRecord, Store
 
 INDEX_KINDS = ("exact", "hnsw", "ivf")

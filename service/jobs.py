@@ -39,7 +39,7 @@ from typing import IO, BinaryIO
 
 from service import metrics
 from service.errors import BadInput, NotFound, ServiceError, TooLarge, UnsupportedFormat
-from service.fsio import copy_atomic, fsync_folder
+from vxp.fsio import copy_atomic, fsync_folder
 from service.retrieval import Retrieval, check_pose
 from service.store import JobRecord, MapRecord, Pose
 

@@ -21,7 +21,7 @@ from service import metrics
 from service.encoders import Encoders
 from service.errors import BadInput, Conflict, NotFound, NotReady
 from service.formats import Decoded, Limits, decode
-from service.fsio import remove_temporaries
+from vxp.fsio import remove_temporaries
 from service.index import INDEX_KINDS, MapIndex, exact_search
 from service.settings import Settings
 from service.store import MapRecord, PlaceRecord, Pose, Store, check_map_name

@@ -22,7 +22,7 @@ from typing import Any
 import numpy as np
 
 from service.errors import BadInput, ConfigError, Conflict, NotFound
-from service.fsio import FolderInUse, FolderLock
+from vxp.fsio import FolderInUse, FolderLock
 
 SCHEMA = """
 CREATE TABLE IF NOT EXISTS maps (

@@ -10,11 +10,11 @@ import pytest
 import torch
 
 from model.data.format import read_dataset
-from model.run_config import new_run_config, save_run_config
 from model.synth.town import generate, preset
-from model.train_global import train_global
-from model.train_image import train_image
-from model.train_local import train_local
+from model.train.global_stage import train_global
+from model.train.image_stage import train_image
+from model.train.local_stage import train_local
+from model.train.run_config import new_run_config, save_run_config
 
 torch.set_num_threads(1)
 

@@ -3,13 +3,14 @@
 from __future__ import annotations
 
 import re
+import shutil
 import subprocess
 import sys
 import zipfile
 from pathlib import Path
 
-from model.mobilenet import IMAGENET_WEIGHTS
-from model.run_config import new_run_config
+from model.nets.mobilenet import IMAGENET_WEIGHTS
+from model.train.run_config import new_run_config
 
 REPOSITORY = Path(__file__).resolve().parents[1]
 SHARED = "../" + "shared"  # split so that this file does not match its own check
@@ -66,14 +67,20 @@ def test_the_cpu_preset_finds_the_packaged_weights(tmp_path: Path) -> None:
 
 
 def test_the_wheel_ships_the_weights_and_not_the_test_data(tmp_path: Path) -> None:
-    # Without build isolation: the venv's setuptools builds it, so the test needs no network (~5 s).
+    # Built from a copy of the tracked files (so nothing is written into the checkout, and nothing untracked
+    # helps), without build isolation: the venv's setuptools builds it, with no network (~5 s).
+    source = tmp_path / "source"
+    for path in _tracked_files():
+        if path.is_file():
+            (source / path.relative_to(REPOSITORY)).parent.mkdir(parents=True, exist_ok=True)
+            shutil.copy2(path, source / path.relative_to(REPOSITORY))
     build = subprocess.run(
-        [sys.executable, "-m", "pip", "wheel", "-q", "--no-deps", "--no-build-isolation", "-w", str(tmp_path), str(REPOSITORY)],
+        [sys.executable, "-m", "pip", "wheel", "-q", "--no-deps", "--no-build-isolation", "-w", str(tmp_path), str(source)],
         capture_output=True, text=True, timeout=300,
     )
     assert build.returncode == 0, build.stderr[-3000:]
     (wheel,) = tmp_path.glob("vxp-*.whl")
     names = zipfile.ZipFile(wheel).namelist()
-    assert "model/weights/mobilenetv2_imagenet.pt" in names and "model/weights/SOURCE.md" in names
+    assert "model/nets/weights/mobilenetv2_imagenet.pt" in names and "model/nets/weights/SOURCE.md" in names
     assert "model/presets/cpu.yaml" in names
     assert not [n for n in names if n.startswith("tests/") or "kitti_object" in n]

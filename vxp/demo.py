@@ -6,7 +6,8 @@ the day run's LiDAR scans of the `small` town (seed 0, the town the artifacts we
 .demo/ and bulk-loaded through the service's own seed-archive path. It then prints a curl command that queries
 that map with a camera image from the night run (2D-3D across conditions).
 
-This wrapper lives on the training side because it generates the town; the service itself never imports `model`.
+It sits above both packages because it generates the town (model) and serves it (service); the service itself never
+imports `model`.
 """
 
 from __future__ import annotations

@@ -6,7 +6,7 @@ retraining invalidate them, and the dataset key (a hash of the header, every sam
 size and modification time) keeps datasets whose runs share names (every synthetic town has run00, run01, ...)
 apart, and notices a samples.csv or a file changed in place. Files are written whole or not at all. Every ordered
 pair of different runs is evaluated (queries: the query run's samples inside the test regions; database: the
-whole database run) and averaged, per mode and per condition pair (model/metrics.py holds the conventions).
+whole database run) and averaged, per mode and per condition pair (model/eval/recall.py holds the conventions).
 Outputs: RUN/eval/results.json, results.md, recall_at_k.png, and one retrievals-on-trajectory PNG per mode.
 """
 
@@ -21,15 +21,19 @@ import torch
 from tqdm import tqdm
 
 from model.data.format import PlaceDataset
+from model.data.loading import ImageCache, cloud_tensor
 from model.errors import VxpError
-from model.metrics import Evaluation, RunSamples, evaluate_run_pairs, write_results_json, write_results_markdown
-from model.place_data import ImageCache, cloud_tensor
-from model.plots import plot_pair_on_trajectory, plot_recall_curves
-from model.train_image import STAGE as IMAGE_STAGE
-from model.train_image import load_image_network
-from model.train_global import STAGE as GLOBAL_STAGE
-from model.train_local import load_cloud_network
-from service.fsio import atomic_file
+from model.eval.plots import plot_pair_on_trajectory, plot_recall_curves
+from model.eval.recall import Evaluation, RunSamples, evaluate_run_pairs, write_results_json, write_results_markdown
+from model.nets.loaders import (
+    GLOBAL_STAGE,
+    IMAGE_STAGE,
+    checkpoint_path,
+    load_cloud_network,
+    load_image_network,
+    run_dataset,
+)
+from vxp.fsio import atomic_file
 
 # mode -> (query modality, database modality)
 MODES: dict[str, tuple[str, str]] = {
@@ -38,7 +42,7 @@ MODES: dict[str, tuple[str, str]] = {
     "2D-2D": ("image", "image"),
     "3D-3D": ("cloud", "cloud"),
 }
-CHECKPOINTS = {"image": (IMAGE_STAGE, "model.pt"), "cloud": (GLOBAL_STAGE, "model.pt")}
+STAGES = {"image": IMAGE_STAGE, "cloud": GLOBAL_STAGE}  # the stage whose checkpoint encodes each modality
 
 
 def _file_hash(path: Path) -> str:
@@ -71,7 +75,7 @@ def _image_encoder(run_dir: Path, dataset: PlaceDataset, batch_size: int = 32) -
 
 
 def _cloud_encoder(run_dir: Path, dataset: PlaceDataset, batch_size: int = 8) -> Callable[[np.ndarray], np.ndarray]:
-    net = load_cloud_network(Path(run_dir) / GLOBAL_STAGE / "model.pt")
+    net = load_cloud_network(checkpoint_path(run_dir, GLOBAL_STAGE))
 
     def encode(indices: np.ndarray) -> np.ndarray:
         out = []
@@ -87,8 +91,8 @@ def run_descriptors(
     run_dir: Path, dataset: PlaceDataset, modality: str, progress: bool = True
 ) -> dict[str, np.ndarray]:
     """Per run of the dataset, one descriptor row per sample (in the run's sample order), cached on disk."""
-    stage, name = CHECKPOINTS[modality]
-    checkpoint = Path(run_dir) / stage / name
+    stage = STAGES[modality]
+    checkpoint = checkpoint_path(run_dir, stage)
     if not checkpoint.is_file():
         raise VxpError(f"{checkpoint}: missing; train stage '{stage}' of this run first")
     cache_dir = Path(run_dir) / "eval" / "descriptors" / _dataset_key(dataset)
@@ -146,10 +150,9 @@ def add_arguments(parser) -> None:
 
 def run(args) -> int:
     from model.data.format import read_dataset
-    from model.metrics import markdown_tables
-    from model.run_config import read_run_config
+    from model.eval.recall import markdown_tables
 
-    dataset = read_dataset(args.dataset if args.dataset is not None else read_run_config(args.run).dataset)
+    dataset = read_dataset(args.dataset if args.dataset is not None else run_dataset(args.run))
     results = evaluate_run(args.run, dataset, args.modes, args.out, progress=not args.quiet)
     print(markdown_tables(results))
     return 0

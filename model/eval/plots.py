@@ -1,30 +1,18 @@
-"""Pictures of results: Recall@K curves, training loss curves, retrieved places on the trajectory.
-
-Figures are drawn on matplotlib's Agg canvas directly (no pyplot): no display, no global figure state, safe
-to call from a training loop or a worker thread.
-"""
+"""Pictures of evaluation results: Recall@K curves and retrieved places on the trajectory (model/figures.py draws)."""
 
 from __future__ import annotations
 
-import csv
 from pathlib import Path
 from typing import Any, Mapping, Sequence
 
 import numpy as np
-from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
 from model.errors import VxpError
-from model.metrics import PairRecall, RunSamples
+from model.eval.recall import PairRecall, RunSamples
+from model.figures import save_png
 
 HIT, MISS = "#2ca02c", "#d62728"
-
-
-def _save(fig: Figure, path: Path | str) -> Path:
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    FigureCanvasAgg(fig).print_png(str(path))
-    return path
 
 
 def _draw_recall_curves(
@@ -47,7 +35,7 @@ def plot_recall_curves(results: Mapping[str, Sequence[float]], path: Path | str,
     """One line per method or mode: label -> [Recall@1, Recall@2, ...] in percent (e.g. MeanRecall.recall_at)."""
     fig = Figure(figsize=(6, 4.5))
     _draw_recall_curves(fig.add_subplot(), results, title)
-    return _save(fig, path)
+    return save_png(fig, path)
 
 
 def plot_recall_panels(
@@ -65,60 +53,7 @@ def plot_recall_panels(
         _draw_recall_curves(fig.add_subplot(rows, columns, i + 1), results, panel, colors)
     fig.suptitle(title)
     fig.tight_layout()
-    return _save(fig, path)
-
-
-def smooth(values: np.ndarray, weight: float = 0.9) -> np.ndarray:
-    """Exponential moving average, debiased at the start (TensorBoard's smoothing)."""
-    if not 0.0 <= weight < 1.0:
-        raise ValueError(f"smoothing weight must lie in [0, 1), got {weight}")
-    out, acc = np.empty(len(values)), 0.0
-    for t, v in enumerate(values):
-        acc = weight * acc + (1.0 - weight) * v
-        out[t] = acc / (1.0 - weight ** (t + 1))
-    return out
-
-
-def _read_rows(source: Path | str | Sequence[Mapping[str, Any]]) -> tuple[str, list[Mapping[str, Any]]]:
-    if isinstance(source, (str, Path)):
-        path = Path(source)
-        if not path.is_file():
-            raise VxpError(f"{path}: loss CSV not found")
-        with path.open(newline="", encoding="utf-8") as fh:
-            return str(path), list(csv.DictReader(fh))
-    return "loss rows", list(source)
-
-
-def plot_loss_curve(
-    source: Path | str | Sequence[Mapping[str, Any]],
-    path: Path | str,
-    step_key: str = "step",
-    loss_key: str = "loss",
-    title: str = "Training loss",
-    smoothing: float = 0.9,
-) -> Path:
-    """Loss per step from a training CSV (or its rows as dicts), raw and smoothed."""
-    where, rows = _read_rows(source)
-    if not rows:
-        raise VxpError(f"{where}: no loss rows to plot")
-    missing = [k for k in (step_key, loss_key) if k not in rows[0]]
-    if missing:
-        raise VxpError(f"{where}: missing column(s) {', '.join(missing)}; found {', '.join(map(str, rows[0]))}")
-    try:
-        steps = np.array([float(r[step_key]) for r in rows])
-        loss = np.array([float(r[loss_key]) for r in rows])
-    except (TypeError, ValueError) as err:
-        raise VxpError(f"{where}: non-numeric {step_key!r} or {loss_key!r} value: {err}") from None
-    fig = Figure(figsize=(7, 4))
-    ax = fig.add_subplot()
-    ax.plot(steps, loss, color="#1f77b4", alpha=0.3, linewidth=1, label="per step")
-    finite = np.isfinite(loss)
-    smoothed = smooth(loss[finite], smoothing)
-    ax.plot(steps[finite], smoothed, color="#1f77b4", linewidth=2, label=f"smoothed (EMA {smoothing})")
-    ax.set(title=title, xlabel=step_key, ylabel=loss_key)
-    ax.grid(True, alpha=0.3)
-    ax.legend(loc="upper right")
-    return _save(fig, path)
+    return save_png(fig, path)
 
 
 def plot_retrievals_on_trajectory(
@@ -153,7 +88,7 @@ def plot_retrievals_on_trajectory(
     ax.set(title=f"{title}: {share:.1f}% of {len(hit)}", xlabel="easting (m)", ylabel="northing (m)")
     ax.set_aspect("equal", adjustable="datalim")
     ax.legend(loc="best", fontsize=8)
-    return _save(fig, path)
+    return save_png(fig, path)
 
 
 def plot_pair_on_trajectory(pair: PairRecall, runs: Mapping[str, RunSamples], path: Path | str) -> Path:

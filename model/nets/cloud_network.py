@@ -18,11 +18,11 @@ from torch import Tensor, nn
 
 from model.data.format import Calibration
 from model.errors import VxpError
-from model.gem import GeM
-from model.projection import OrthoProjection, PixelFeatures, VoxelPixelProjection
-from model.sparse_conv import SparseTensor, with_features
-from model.voxel_network import VoxelNetwork, VoxelNetworkConfig
-from model.voxelize import VoxelConfig, Voxelizer
+from model.nets.gem import GeM
+from model.nets.projection import OrthoProjection, PixelFeatures, VoxelPixelProjection
+from model.nets.sparse_conv import SparseTensor, with_features
+from model.nets.voxel_network import VoxelNetwork, VoxelNetworkConfig
+from model.nets.voxelize import VoxelConfig, Voxelizer
 
 PROJECTIONS = ("perspective", "ortho")
 
@@ -62,7 +62,7 @@ class CloudNetwork(nn.Module):
 
     def encode(self, clouds: Union[Tensor, List[Tensor]]) -> SparseTensor:
         """V_out (paper eq. 2) for one cloud or a list of clouds (N_i x 3 | N_i x 4, LiDAR frame, metres), fp32
-        features. The training stages may run this part alone in bf16 autocast (model/training.py)."""
+        features. The training stages may run this part alone in bf16 autocast (model/train/runner.py)."""
         return self._encode(_as_list(clouds))
 
     @torch.jit.export

@@ -8,15 +8,14 @@ projects voxels onto; the descriptor is NOT L2-normalised (the reference retriev
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass
-from pathlib import Path
 
 import torch
 from torch import Tensor, nn
 
 from model.errors import VxpError
-from model.gem import GeM
-from model.mobilenet import IMAGENET_WEIGHTS, TRUNCATION, MobileNetV2Features, load_imagenet_weights
-from model.vit import VisionTransformer, load_dino_checkpoint
+from model.nets.gem import GeM
+from model.nets.mobilenet import TRUNCATION, MobileNetV2Features, load_imagenet_weights
+from model.nets.vit import VisionTransformer, load_dino_checkpoint
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
@@ -88,28 +87,6 @@ class ImageNetworkConfig:
 
     def to_dict(self) -> dict[str, object]:
         return asdict(self)
-
-
-# Presets. `paper` is the reference exactly: DINO ViT-S/8 at 224 x 224 (pass the DINO checkpoint as
-# `pretrained`; None trains from random init). The CPU presets keep stage 1 affordable on 2 cores:
-# - cpu-vit: a from-scratch ViT (patch 16, dim 192, depth 6, 3 heads) at 160 x 128, a 10 x 8 local map;
-# - cpu-mobilenet: ImageNet MobileNetV2 cut at stride 8 at 160 x 128, a 32-channel 20 x 16 local map.
-PRESETS: dict[str, ImageNetworkConfig] = {
-    "paper": ImageNetworkConfig(),
-    "cpu-vit": ImageNetworkConfig(
-        image_height=128, image_width=160, vit_patch_size=16, vit_embed_dim=192, vit_depth=6, vit_num_heads=3
-    ),
-    "cpu-mobilenet": ImageNetworkConfig(
-        backbone="mobilenet", image_height=128, image_width=160, mobilenet_stride=8,
-        pretrained=str(IMAGENET_WEIGHTS),
-    ),
-}
-
-
-def image_network_preset(name: str) -> ImageNetworkConfig:
-    if name not in PRESETS:
-        raise VxpError(f"unknown image network preset {name!r}; choose one of {', '.join(PRESETS)}")
-    return ImageNetworkConfig(**asdict(PRESETS[name]))  # a copy, so callers may change it
 
 
 def build_image_network(cfg: ImageNetworkConfig) -> ImageNetwork:

@@ -1,7 +1,7 @@
 """MobileNetV2 (Sandler et al. 2018) feature extractor with torchvision's `features.*` module names.
 
 The only real pretrained image backbone available offline is torchvision's ImageNet-1k MobileNetV2
-(`model/weights/`, with its SOURCE.md). Like the paper's VGG16/ResNet18 backbone ablation, VXP can use a
+(`model/nets/weights/`, with its SOURCE.md). Like the paper's VGG16/ResNet18 backbone ablation, VXP can use a
 truncated CNN as the image encoder: `features[:7]` gives a 32-channel map at stride 8, `features[:14]` a
 96-channel map at stride 16. The names follow the checkpoint's layout (each inverted residual is one flat
 `conv` Sequential), so its weights load strictly.
@@ -15,7 +15,7 @@ import torch
 from torch import Tensor, nn
 
 from model.errors import VxpError
-from model.vit import load_state_dict_strictly
+from model.nets.vit import load_state_dict_strictly
 
 # (expansion t, output channels c, repeats n, first stride s): Table 2 of the MobileNetV2 paper.
 _INVERTED_RESIDUAL_SETTING = (

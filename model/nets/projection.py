@@ -24,8 +24,8 @@ from torch import Tensor, nn
 
 from model.data.format import Calibration
 from model.errors import VxpError
-from model.sparse_conv import SparseTensor
-from model.voxelize import VoxelConfig
+from model.nets.sparse_conv import SparseTensor
+from model.nets.voxelize import VoxelConfig
 
 MIN_DEPTH = 1e-6  # the same "positive depth" as Calibration.project
 

@@ -17,7 +17,7 @@ import torch
 from torch import Tensor, nn
 
 from model.errors import VxpError
-from model.voxelize import VoxelConfig
+from model.nets.voxelize import VoxelConfig
 
 BN_EPS = 1e-3  # the BatchNorm settings of the reference (VFE and sparse convolutions)
 BN_MOMENTUM = 0.01

@@ -18,7 +18,7 @@ import torch
 from torch import Tensor, nn
 
 from model.errors import VxpError
-from model.sparse_conv import (
+from model.nets.sparse_conv import (
     Rulebook,
     SparseConv3d,
     SparseTensor,
@@ -27,8 +27,8 @@ from model.sparse_conv import (
     submanifold_rulebook,
     with_features,
 )
-from model.vfe import BN_EPS, BN_MOMENTUM, VFE
-from model.voxelize import VoxelConfig
+from model.nets.vfe import BN_EPS, BN_MOMENTUM, VFE
+from model.nets.voxelize import VoxelConfig
 
 KERNEL = 3
 

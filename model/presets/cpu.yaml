@@ -29,7 +29,7 @@
 #   benchmarks/synthetic.md).
 # - stage 3 ends with `recalibrate_bias` (not in the reference): the head's bias is shifted by the training
 #   samples' mean residual as evaluation computes the descriptors (eval mode, no augmentation). Chosen on the
-#   validation split: 2D-3D R@1 / R@1% 21.7/41.3 -> 26.6/44.7, 3D-2D 17.0/37.9 -> 21.9/41.7 (model/train_global.py).
+#   validation split: 2D-3D R@1 / R@1% 21.7/41.3 -> 26.6/44.7, 3D-2D 17.0/37.9 -> 21.9/41.7 (model/train/global_stage.py).
 # - precision: fp32, as the paper. `bf16` (autocast of the cloud encoder in stages 2 and 3) makes the encoder's
 #   step 1.6x faster on an AMX CPU (benchmarks/training.md), but its one study run retrieved worse across
 #   modalities (2D-3D R@1 7.8-9.6 for three stage-3 variants on its stage 2, against 14.9 and 23.1 for two fp32
@@ -40,7 +40,7 @@ image:
   image_height: 128
   image_width: 160
   mobilenet_stride: 16
-  pretrained: weights/mobilenetv2_imagenet.pt  # relative: inside the installed `model` package
+  pretrained: nets/weights/mobilenetv2_imagenet.pt  # relative: inside the installed `model` package
   descriptor_dim: 256
 cloud:
   voxel:

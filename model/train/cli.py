@@ -14,12 +14,12 @@ from pathlib import Path
 
 from model.data.format import PlaceDataset, read_dataset
 from model.errors import VxpError
-from model.run_config import CONFIG_NAME, RunConfig, new_run_config, read_run_config, save_run_config
-from model.train_global import train_global
-from model.train_image import STAGE as IMAGE_STAGE
-from model.train_image import train_image
-from model.train_local import train_local
-from model.training import lock_run
+from model.nets.loaders import CHECKPOINT_NAME, IMAGE_STAGE
+from model.train.global_stage import train_global
+from model.train.image_stage import train_image
+from model.train.local_stage import train_local
+from model.train.run_config import CONFIG_NAME, RunConfig, new_run_config, read_run_config, save_run_config
+from model.train.runner import lock_run
 
 STAGES = ("image", "local", "global")
 
@@ -54,9 +54,9 @@ def reuse_image_network(run_dir: Path, source: Path, cfg: RunConfig) -> None:
     if source_cfg.image != cfg.image or source_cfg.dataset != cfg.dataset:
         raise VxpError(f"--image-from {source}: its image network or dataset differs from this run's config")
     src, dst = Path(source) / IMAGE_STAGE, Path(run_dir) / IMAGE_STAGE
-    if not (src / "model.pt").is_file():
+    if not (src / CHECKPOINT_NAME).is_file():
         raise VxpError(f"--image-from {source}: its image stage has not finished")
-    if not (dst / "model.pt").is_file():
+    if not (dst / CHECKPOINT_NAME).is_file():
         shutil.copytree(src, dst, dirs_exist_ok=True)
 
 

@@ -30,37 +30,35 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from model.augment import joint_mirror, random_rigid
-from model.cloud_network import CloudNetwork, CloudNetworkConfig
 from model.data.format import PlaceDataset
-from model.image_network import ImageNetwork
-from model.losses import global_loss
-from model.place_data import ImageCache, cloud_tensor
-from model.run_config import GlobalTrainConfig
-from model.train_local import STAGE as LOCAL_STAGE
-from model.train_local import cloud_checkpoint, load_cloud_network, teacher_and_images
-from model.training import StageRun, adam_with_step_decay, autocast, fit, shuffled_batches
-
-STAGE = "global"
+from model.data.loading import ImageCache, cloud_tensor
+from model.nets.cloud_network import CloudNetwork, CloudNetworkConfig
+from model.nets.image_network import ImageNetwork
+from model.nets.loaders import GLOBAL_STAGE, LOCAL_STAGE, checkpoint_path, cloud_checkpoint, load_cloud_network
+from model.train.augment import joint_mirror, random_rigid
+from model.train.local_stage import teacher_and_images
+from model.train.losses import global_loss
+from model.train.run_config import GlobalTrainConfig
+from model.train.runner import StageRun, adam_with_step_decay, autocast, fit, shuffled_batches
 
 
 def train_global(
     run_dir: Path, dataset: PlaceDataset, cloud_cfg: CloudNetworkConfig, cfg: GlobalTrainConfig, seed: int, progress: bool = True
 ) -> Path:
-    run = StageRun(run_dir, STAGE, ["lr"])
+    run = StageRun(run_dir, GLOBAL_STAGE, ["lr"])
     if run.finished:
         return run.model_path
     teacher, images, train_idx = teacher_and_images(run_dir, dataset, progress)
     calibration = dataset.header.calibration
     torch.manual_seed(seed)
     if cfg.init == "local":
-        net = load_cloud_network(Path(run_dir) / LOCAL_STAGE / "model.pt").train()
+        net = load_cloud_network(checkpoint_path(run_dir, LOCAL_STAGE)).train()
     else:
         net = CloudNetwork(calibration, cloud_cfg)
     if cfg.head == "least_squares" and not run.resumable:
         # epoch 0's batches: the batch statistics the first steps will see
         least_squares_head(net, dataset, teacher, images, shuffled_batches(train_idx, cfg.batch_size, seed, 0), progress)
-    optimizer, scheduler = adam_with_step_decay(net.parameters(), cfg.lr, cfg.weight_decay, cfg.lr_decay, cfg.lr_decay_every)
+    optimizer, scheduler = adam_with_step_decay(net.parameters(), cfg)
 
     def step(batch: np.ndarray, rng: torch.Generator):
         pairs = []

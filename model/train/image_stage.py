@@ -11,44 +11,36 @@ from pathlib import Path
 
 import torch
 
-from model.augment import ImageAugmentConfig, augment_images
 from model.data.format import PlaceDataset
 from model.data.geometry import train_test_split
-from model.image_network import ImageNetwork, ImageNetworkConfig, build_image_network
-from model.losses import batch_hard_triplet_loss
-from model.place_data import ImageCache
-from model.sampler import BatchExpansion, PositivePairBatchSampler, batch_masks, epoch_non_zero_share, training_positives
-from model.training import StageRun, adam_with_step_decay, fit, load_weights
-
-STAGE = "image"
+from model.data.loading import ImageCache
+from model.nets.image_network import ImageNetworkConfig, build_image_network
+from model.nets.loaders import IMAGE_STAGE
+from model.train.augment import ImageAugmentConfig, augment_images
+from model.train.losses import batch_hard_triplet_loss
+from model.train.runner import OptimizerConfig, StageRun, adam_with_step_decay, fit
+from model.train.sampler import (
+    BatchExpansion,
+    PositivePairBatchSampler,
+    batch_masks,
+    epoch_non_zero_share,
+    training_positives,
+)
 
 
 @dataclass(frozen=True)
-class ImageTrainConfig:
+class ImageTrainConfig(OptimizerConfig):
     epochs: int = 100
     lr: float = 1e-5
-    weight_decay: float = 1e-6
-    lr_decay: float = 0.95
-    lr_decay_every: int = 2
     margin: float = 0.3
     batch: BatchExpansion = field(default_factory=BatchExpansion)
     augment: ImageAugmentConfig = field(default_factory=ImageAugmentConfig)
 
 
-def load_image_network(run_dir: Path) -> tuple[ImageNetwork, ImageNetworkConfig]:
-    """The trained stage-1 network of a run folder, frozen (eval mode, no gradients), and its config."""
-    saved = load_weights(Path(run_dir) / STAGE / "model.pt")
-    cfg = ImageNetworkConfig(**{**saved["config"], "pretrained": None})  # the weights come from the checkpoint
-    net = build_image_network(cfg)
-    net.load_state_dict(saved["state_dict"])
-    net.requires_grad_(False)
-    return net.eval(), cfg
-
-
 def train_image(
     run_dir: Path, dataset: PlaceDataset, net_cfg: ImageNetworkConfig, cfg: ImageTrainConfig, seed: int, progress: bool = True
 ) -> Path:
-    run = StageRun(run_dir, STAGE, ["batch_size", "non_zero_share", "lr"])
+    run = StageRun(run_dir, IMAGE_STAGE, ["batch_size", "non_zero_share", "lr"])
     if run.finished:
         return run.model_path
     train_idx, _ = train_test_split(dataset)
@@ -57,7 +49,7 @@ def train_image(
     torch.manual_seed(seed)
     # Channels-last: the CPU convolutions (depthwise ones above all) run ~1.6x faster in it (benchmarks/training.md).
     net = build_image_network(net_cfg).to(memory_format=torch.channels_last)
-    optimizer, scheduler = adam_with_step_decay(net.parameters(), cfg.lr, cfg.weight_decay, cfg.lr_decay, cfg.lr_decay_every)
+    optimizer, scheduler = adam_with_step_decay(net.parameters(), cfg)
     epoch_stats = []
 
     def batches(epoch: int):

@@ -7,37 +7,20 @@ projected voxel (inverse-depth-weighted Smooth L1).
 
 from __future__ import annotations
 
-import dataclasses
 from pathlib import Path
 
 import numpy as np
 import torch
 
-from model.cloud_network import CloudNetwork, CloudNetworkConfig
-from model.config import from_dict, to_dict
-from model.data.format import Calibration, PlaceDataset
+from model.data.format import PlaceDataset
 from model.data.geometry import train_test_split
-from model.losses import local_loss
-from model.place_data import ImageCache, cloud_tensor
-from model.run_config import LocalTrainConfig
-from model.image_network import ImageNetwork
-from model.train_image import load_image_network
-from model.training import StageRun, adam_with_step_decay, autocast, fit, load_weights, shuffled_batches
-
-STAGE = "local"
-
-
-def cloud_checkpoint(net: CloudNetwork, cfg: CloudNetworkConfig, calibration: Calibration) -> dict:
-    """What a trained cloud network is saved as: weights plus what rebuilds it (config and camera)."""
-    return {"state_dict": net.state_dict(), "config": to_dict(cfg), "calibration": dataclasses.asdict(calibration)}
-
-
-def load_cloud_network(path: Path) -> CloudNetwork:
-    """A cloud network saved by stage 2 or 3 (`cloud_checkpoint`), in eval mode."""
-    saved = load_weights(path)
-    net = CloudNetwork(from_dict(Calibration, saved["calibration"]), from_dict(CloudNetworkConfig, saved["config"]))
-    net.load_state_dict(saved["state_dict"])
-    return net.eval()
+from model.data.loading import ImageCache, cloud_tensor
+from model.nets.cloud_network import CloudNetwork, CloudNetworkConfig
+from model.nets.image_network import ImageNetwork
+from model.nets.loaders import LOCAL_STAGE, cloud_checkpoint, load_image_network
+from model.train.losses import local_loss
+from model.train.run_config import LocalTrainConfig
+from model.train.runner import StageRun, adam_with_step_decay, autocast, fit, shuffled_batches
 
 
 def teacher_and_images(run_dir: Path, dataset: PlaceDataset, progress: bool) -> tuple[ImageNetwork, ImageCache, np.ndarray]:
@@ -51,14 +34,14 @@ def teacher_and_images(run_dir: Path, dataset: PlaceDataset, progress: bool) -> 
 def train_local(
     run_dir: Path, dataset: PlaceDataset, cloud_cfg: CloudNetworkConfig, cfg: LocalTrainConfig, seed: int, progress: bool = True
 ) -> Path:
-    run = StageRun(run_dir, STAGE, ["voxels", "lr"])
+    run = StageRun(run_dir, LOCAL_STAGE, ["voxels", "lr"])
     if run.finished:
         return run.model_path
     teacher, images, train_idx = teacher_and_images(run_dir, dataset, progress)
     calibration = dataset.header.calibration
     torch.manual_seed(seed)
     net = CloudNetwork(calibration, cloud_cfg)
-    optimizer, scheduler = adam_with_step_decay(net.parameters(), cfg.lr, cfg.weight_decay, cfg.lr_decay, cfg.lr_decay_every)
+    optimizer, scheduler = adam_with_step_decay(net.parameters(), cfg)
 
     def step(batch: np.ndarray, rng: torch.Generator):
         with torch.no_grad():

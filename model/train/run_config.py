@@ -13,49 +13,39 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal
 
-from model.augment import CloudAugmentConfig
-from model.cloud_network import CloudNetworkConfig
 from model.config import config_from_file, load_config, parse_overrides, save_config
 from model.errors import VxpError
-from model.image_network import ImageNetworkConfig
-from model.train_image import ImageTrainConfig
-from model.training import check_precision
+from model.nets.cloud_network import CloudNetworkConfig
+from model.nets.image_network import ImageNetworkConfig
+from model.train.augment import CloudAugmentConfig
+from model.train.image_stage import ImageTrainConfig
+from model.train.runner import OptimizerConfig, check_precision
 
 CONFIG_NAME = "config.yaml"
 
 
 @dataclass(frozen=True)
-class LocalTrainConfig:
+class LocalTrainConfig(OptimizerConfig):
     """Stage 2 (reference: Adam lr 1e-4, weight decay 1e-6, batch 8, 30 epochs, x0.95 every 2 epochs)."""
 
-    epochs: int = 30
-    lr: float = 1e-4
-    weight_decay: float = 1e-6
-    lr_decay: float = 0.95
-    lr_decay_every: int = 2
     batch_size: int = 8
-    precision: str = "fp32"  # "bf16": the cloud encoder under bfloat16 autocast (model/training.py)
+    precision: str = "fp32"  # "bf16": the cloud encoder under bfloat16 autocast (model/train/runner.py)
 
     def __post_init__(self) -> None:
         check_precision(self.precision, "train_local")
 
 
 @dataclass(frozen=True)
-class GlobalTrainConfig:
+class GlobalTrainConfig(OptimizerConfig):
     """Stage 3. The reference gives no optimiser values for this stage; stage 2's are used.
     init: "local" starts from the stage-2 weights (VXP); "scratch" is the paper's global-only ablation.
     head: how the Linear head (new in stage 3) starts: "random" (PyTorch's default; the reference says
     nothing) or "least_squares", fitted in closed form to the teacher's descriptors on the encoder's pooled
-    features before fine-tuning (model/train_global.py says why).
+    features before fine-tuning (model/train/global_stage.py says why).
     recalibrate_bias: after the last epoch, shift the head's bias by the mean residual (teacher minus cloud
     descriptor) of the training samples as evaluation computes them (eval mode, no augmentation), the
-    least-squares bias for the trained weights. Not in the reference; model/train_global.py says why."""
+    least-squares bias for the trained weights. Not in the reference; model/train/global_stage.py says why."""
 
-    epochs: int = 30
-    lr: float = 1e-4
-    weight_decay: float = 1e-6
-    lr_decay: float = 0.95
-    lr_decay_every: int = 2
     batch_size: int = 8
     init: Literal["local", "scratch"] = "local"
     head: Literal["random", "least_squares"] = "random"
@@ -83,8 +73,8 @@ class RunConfig:
         object.__setattr__(self, "cloud", dataclasses.replace(self.cloud, feature_map=self.image.grid, network=network))
 
 
-# A relative `image.pretrained` in a preset names package data of `model` (model/weights/).
-MODEL_PACKAGE = Path(__file__).resolve().parent
+# A relative `image.pretrained` in a preset names package data of `model` (model/nets/weights/).
+MODEL_PACKAGE = Path(__file__).resolve().parents[1]
 
 
 def new_run_config(dataset: Path | str, preset: str = "cpu", overrides: list[str] | None = None) -> RunConfig:

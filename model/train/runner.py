@@ -16,6 +16,7 @@ import csv
 import json
 import random
 import time
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable, Iterable
 
@@ -24,8 +25,8 @@ import torch
 from tqdm import tqdm
 
 from model.errors import VxpError
-from service.fsio import FolderInUse, FolderLock, atomic_file, remove_temporaries
-
+from model.nets.loaders import CHECKPOINT_NAME
+from vxp.fsio import FolderInUse, FolderLock, atomic_file, remove_temporaries
 
 PRECISIONS = ("fp32", "bf16")
 
@@ -66,7 +67,7 @@ def seed_everything(seed: int) -> torch.Generator:
 
 
 def atomic_torch_save(obj: Any, path: Path) -> None:
-    """A crash leaves the old checkpoint or the new, never half of one (service/fsio.py's atomic_file)."""
+    """A crash leaves the old checkpoint or the new, never half of one (vxp/fsio.py's atomic_file)."""
     with atomic_file(Path(path)) as fh:
         torch.save(obj, fh)
 
@@ -81,26 +82,29 @@ def lock_run(run_dir: Path) -> FolderLock:
                        " wait for it to finish or train in another run folder") from None
 
 
-def adam_with_step_decay(
-    params, lr: float, weight_decay: float, decay: float, every: int
-) -> tuple[torch.optim.Adam, torch.optim.lr_scheduler.LambdaLR]:
-    """The reference's optimiser for every stage: Adam, and a LambdaLR factor decay ** (epoch // every) that
-    never takes the learning rate below 1e-6."""
-    optimizer = torch.optim.Adam(params, lr=lr, weight_decay=weight_decay)
-    scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lambda epoch: max(decay ** (epoch // every), 1e-6 / lr))
-    return optimizer, scheduler
+@dataclass(frozen=True)
+class OptimizerConfig:
+    """Every stage's schedule and optimiser; each stage's config extends it (defaults: the reference's stage 2)."""
+
+    epochs: int = 30
+    lr: float = 1e-4
+    weight_decay: float = 1e-6
+    lr_decay: float = 0.95  # the learning rate is multiplied by this every `lr_decay_every` epochs
+    lr_decay_every: int = 2
+
+
+def adam_with_step_decay(params, cfg: OptimizerConfig) -> tuple[torch.optim.Adam, torch.optim.lr_scheduler.LambdaLR]:
+    """The reference's optimiser for every stage: Adam, and a LambdaLR factor lr_decay ** (epoch // lr_decay_every)
+    that never takes the learning rate below 1e-6."""
+    optimizer = torch.optim.Adam(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
+    factor = lambda epoch: max(cfg.lr_decay ** (epoch // cfg.lr_decay_every), 1e-6 / cfg.lr)  # noqa: E731
+    return optimizer, torch.optim.lr_scheduler.LambdaLR(optimizer, factor)
 
 
 def shuffled_batches(indices: np.ndarray, batch_size: int, seed: int, epoch: int) -> list[np.ndarray]:
     """One epoch of batches over `indices`, in an order fixed by (seed, epoch) so a resumed run repeats it."""
     order = np.random.default_rng([seed, epoch]).permutation(np.asarray(indices))
     return [order[i : i + batch_size] for i in range(0, len(order), batch_size)]
-
-
-def load_weights(path: Path) -> dict[str, Any]:
-    if not Path(path).is_file():
-        raise VxpError(f"{path}: no trained weights here (did the previous stage finish?)")
-    return torch.load(path, map_location="cpu", weights_only=False)
 
 
 class StageRun:
@@ -114,7 +118,7 @@ class StageRun:
         self.columns = ["epoch", "step", "loss", *columns]
         self.csv_path = self.dir / "losses.csv"
         self.last_path = self.dir / "last.pt"
-        self.model_path = self.dir / "model.pt"
+        self.model_path = self.dir / CHECKPOINT_NAME
         self.started = time.time()
         self.elapsed_before = 0.0
 
@@ -162,7 +166,7 @@ class StageRun:
         atomic_torch_save({**state, "elapsed_s": self.elapsed()}, self.last_path)
 
     def finish(self, weights: dict[str, Any], summary: dict[str, Any]) -> None:
-        from model.plots import plot_loss_curve
+        from model.train.loss_curve import plot_loss_curve
 
         atomic_torch_save(weights, self.model_path)
         if self.csv_path.exists():

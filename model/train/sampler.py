@@ -19,7 +19,7 @@ from torch.utils.data import Sampler
 from model.data.format import PlaceDataset, Thresholds
 from model.data.geometry import non_negatives, positives
 from model.errors import VxpError
-from model.losses import TripletStats
+from model.train.losses import TripletStats
 
 
 @dataclass(frozen=True)

@@ -7,13 +7,13 @@ from pathlib import Path
 
 import pytest
 
-from export import bench
 from export.artifacts import IMAGE_FILE, ImageEncoder
 from model.data.format import read_dataset
 from model.errors import VxpError
-from model.run_config import read_run_config
-from model.train_image import load_image_network
+from model.nets.loaders import load_image_network
+from model.train.run_config import read_run_config
 from tests.paths import KITTI_OBJECT
+from vxp.bench import encoders as bench
 
 
 def test_latency_reports_median_and_p95() -> None:

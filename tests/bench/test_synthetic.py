@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from model.bench_synthetic import descriptor_fit
+from vxp.bench.synthetic import descriptor_fit
 
 
 def test_descriptor_fit_of_a_copy_the_mean_and_a_shrunk_copy() -> None:
@@ -24,13 +24,13 @@ def test_descriptor_fit_of_a_copy_the_mean_and_a_shrunk_copy() -> None:
 
 
 def _evaluation(r1: float, r1p: float):
-    from model.metrics import Evaluation, MeanRecall
+    from model.eval.recall import Evaluation, MeanRecall
 
     return Evaluation(MeanRecall(np.array([r1, min(100.0, r1 + 10)]), r1p, 12, 537, 0), {})
 
 
 def test_report_lists_each_cloud_seed_and_their_mean(tmp_path) -> None:
-    from model.bench_synthetic import MODES, _runs_of, write_report
+    from vxp.bench.synthetic import MODES, _runs_of, write_report
 
     assert _runs_of("vit-image", 0, [1, 2]) == [("vit-image", 0)]  # an image-only variant has no cloud stages
     seeds = {v: _runs_of(v, 0, [1]) for v in ("vxp", "global-only", "ortho-vxp", "vit-image")}
@@ -50,7 +50,7 @@ def test_report_lists_each_cloud_seed_and_their_mean(tmp_path) -> None:
 
 
 def test_report_only_trains_nothing(town, tmp_path) -> None:
-    from model.cli import main
+    from vxp.cli import main
 
     out, runs = tmp_path / "synthetic.md", tmp_path / "runs"
     args = ["bench", "synthetic", "--data", str(town), "--runs", str(runs), "--out", str(out), "--cloud-seeds", "1"]
@@ -60,7 +60,7 @@ def test_report_only_trains_nothing(town, tmp_path) -> None:
 
 
 def test_report_names_a_non_default_preset_and_rejects_an_unknown_one(town, tmp_path) -> None:
-    from model.cli import main
+    from vxp.cli import main
 
     out = tmp_path / "synthetic.md"
     args = ["bench", "synthetic", "--data", str(town), "--runs", str(tmp_path / "runs"), "--out", str(out), "--quiet"]
@@ -71,8 +71,8 @@ def test_report_names_a_non_default_preset_and_rejects_an_unknown_one(town, tmp_
 
 
 def test_pictures_compare_the_variants_and_copy_the_vxp_run(tmp_path, monkeypatch) -> None:
-    import model.bench_synthetic as bench
-    from model.bench_synthetic import MODES, _runs_of, write_pictures, write_report
+    import vxp.bench.synthetic as bench
+    from vxp.bench.synthetic import MODES, _runs_of, write_pictures, write_report
 
     drawn = {}
     draw = bench.plot_recall_panels

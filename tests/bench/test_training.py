@@ -1,6 +1,6 @@
 from pathlib import Path
 
-from model.cli import main
+from vxp.cli import main
 
 
 def test_writes_a_row_per_variant_and_the_bf16_error(town: Path, tmp_path: Path) -> None:

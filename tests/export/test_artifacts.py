@@ -17,11 +17,10 @@ import torch
 from export import artifacts as art
 from export import cli
 from model.data.format import read_dataset
+from model.data.loading import ImageCache, cloud_tensor
 from model.errors import VxpError
-from model.place_data import ImageCache, cloud_tensor
-from model.run_config import read_run_config
-from model.train_image import load_image_network
-from model.train_local import load_cloud_network
+from model.nets.loaders import load_cloud_network, load_image_network
+from model.train.run_config import read_run_config
 
 
 def test_manifest_follows_the_contract_and_the_service_accepts_it(artifacts: Path, trained: Path) -> None:

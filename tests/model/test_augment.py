@@ -6,7 +6,7 @@ import math
 
 import torch
 
-from model.augment import (
+from model.train.augment import (
     CloudAugmentConfig,
     ImageAugmentConfig,
     _hsv_to_rgb,
@@ -16,6 +16,7 @@ from model.augment import (
     random_affine,
     random_rigid,
 )
+
 
 def pdist(points: torch.Tensor) -> torch.Tensor:
     return (points[:, None, :3] - points[None, :, :3]).norm(dim=-1)

@@ -2,13 +2,13 @@
 import pytest
 import torch
 
-from model.cloud_network import CloudNetwork, CloudNetworkConfig
 from model.data.format import Calibration, load_cloud
 from model.errors import VxpError
-from model.run_config import GlobalTrainConfig, LocalTrainConfig
-from model.training import autocast
-from model.voxel_network import VoxelNetworkConfig
-from model.voxelize import VoxelConfig
+from model.nets.cloud_network import CloudNetwork, CloudNetworkConfig
+from model.nets.voxel_network import VoxelNetworkConfig
+from model.nets.voxelize import VoxelConfig
+from model.train.run_config import GlobalTrainConfig, LocalTrainConfig
+from model.train.runner import autocast
 from tests.paths import KITTI_OBJECT
 
 FORWARD = ((0.0, -1.0, 0.0, 0.0), (0.0, 0.0, -1.0, 0.0), (1.0, 0.0, 0.0, 0.0), (0.0, 0.0, 0.0, 1.0))
@@ -115,7 +115,7 @@ def test_paper_network_on_a_real_kitti_scan_scripted_equals_eager():
 
 def test_paper_student_parameter_count():
     """The paper's 5.9M: VFE + sparse stack (5,792,896) + GeM p (1) + Linear(384, 256) (98,560)."""
-    from model.voxel_network import parameter_count
+    from model.nets.voxel_network import parameter_count
 
     count = parameter_count(CloudNetwork(CAMERA))
     print(f"\nVXP point-cloud network (stage 3 student): {count:,} parameters")

@@ -92,7 +92,7 @@ def test_bad_extends_is_named(tmp_path: Path, files: dict[str, str], message: st
 
 
 def test_cpu_wide_is_cpu_with_the_wider_cloud_network(tmp_path: Path) -> None:
-    from model.run_config import new_run_config  # the real presets (model/presets)
+    from model.train.run_config import new_run_config  # the real presets (model/presets)
 
     cpu, wide = (new_run_config(tmp_path, name) for name in ("cpu", "cpu-wide"))
     assert wide.cloud.network.encoder3 == (64, 64, 64) and cpu.cloud.network.encoder3 == (32, 32)
@@ -102,8 +102,8 @@ def test_cpu_wide_is_cpu_with_the_wider_cloud_network(tmp_path: Path) -> None:
 def test_a_relative_pretrained_path_is_the_package_s_in_a_preset_and_the_working_folder_s_on_the_command_line(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    from model.mobilenet import IMAGENET_WEIGHTS
-    from model.run_config import new_run_config
+    from model.nets.mobilenet import IMAGENET_WEIGHTS
+    from model.train.run_config import new_run_config
 
     assert Path(new_run_config(tmp_path, "cpu").image.pretrained) == IMAGENET_WEIGHTS.resolve()
     (tmp_path / "mine.pt").write_bytes(IMAGENET_WEIGHTS.read_bytes())

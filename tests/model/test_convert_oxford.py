@@ -9,14 +9,7 @@ import numpy as np
 import pytest
 
 from model.convert import cli
-from model.convert.oxford import (
-    EVAL,
-    REGION_CENTRES,
-    convert_oxford,
-    demosaic_gbrg,
-    read_camera_model,
-    read_ins,
-)
+from model.convert.oxford import EVAL, REGION_CENTRES, convert_oxford, demosaic_gbrg, read_camera_model, read_ins
 from model.data.format import load_cloud, load_image, read_dataset
 from model.data.geometry import positives, train_test_split
 from model.errors import DatasetError

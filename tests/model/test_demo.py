@@ -11,8 +11,8 @@ from pathlib import Path
 import numpy as np
 
 from model.data.format import load_cloud, read_dataset
-from model.demo import DEMO_CACHE, MAP_RUN, _seed_archive, demo_store
 from model.synth.town import generate, preset
+from vxp.demo import DEMO_CACHE, MAP_RUN, _seed_archive, demo_store
 
 
 def test_seed_archive_holds_every_scan_of_the_map_run_with_its_pose(tmp_path: Path) -> None:

@@ -10,10 +10,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from model.cli import main
 from model.data.format import read_dataset
-from model.evaluate import evaluate_run, run_descriptors
+from model.eval.evaluate import evaluate_run, run_descriptors
 from model.synth.town import generate, preset
+from vxp.cli import main
 
 
 @pytest.fixture(scope="module")

@@ -2,7 +2,7 @@ import pytest
 import torch
 from torch import Tensor, nn
 
-from model.gem import GeM
+from model.nets.gem import GeM
 
 
 def _positive(*shape: int, seed: int = 0) -> Tensor:

@@ -6,15 +6,18 @@ import pytest
 import torch
 
 from model.errors import VxpError
-from model.image_network import (
-    IMAGENET_MEAN,
-    IMAGENET_STD,
-    ImageNetwork,
-    ImageNetworkConfig,
-    build_image_network,
-    image_network_preset,
-)
-from model.mobilenet import IMAGENET_WEIGHTS, MobileNetV2Features
+from model.nets.image_network import IMAGENET_MEAN, IMAGENET_STD, ImageNetwork, ImageNetworkConfig, build_image_network
+from model.nets.mobilenet import IMAGENET_WEIGHTS, MobileNetV2Features
+from model.train.run_config import new_run_config
+
+# The from-scratch small ViT of the synthetic benchmark's `vit-image` variant, at the cpu preset's image size.
+SMALL_VIT = ImageNetworkConfig(image_height=128, image_width=160, vit_patch_size=16, vit_embed_dim=192, vit_depth=6,
+                               vit_num_heads=3)
+
+
+def preset_image_network(name: str) -> ImageNetworkConfig:
+    """The image network of a YAML preset (model/presets/NAME.yaml)."""
+    return new_run_config("unused-dataset", name).image
 
 
 def _tiny_cfg(**overrides) -> ImageNetworkConfig:
@@ -25,11 +28,12 @@ def _tiny_cfg(**overrides) -> ImageNetworkConfig:
 
 @pytest.fixture(scope="module")
 def paper_net() -> ImageNetwork:
-    return build_image_network(image_network_preset("paper")).eval()
+    return build_image_network(preset_image_network("paper")).eval()
 
 
 def test_paper_preset_is_vit_s8_at_224(paper_net):
-    cfg = image_network_preset("paper")
+    cfg = preset_image_network("paper")
+    assert cfg == ImageNetworkConfig()  # the config's defaults are the paper's
     assert (cfg.backbone, cfg.image_height, cfg.image_width) == ("vit", 224, 224)
     assert (cfg.vit_patch_size, cfg.vit_embed_dim, cfg.vit_depth, cfg.vit_num_heads) == (8, 384, 12, 6)
     assert cfg.descriptor_dim == 256 and cfg.grid == (28, 28) and cfg.feature_dim == 384
@@ -42,11 +46,9 @@ def test_paper_preset_is_vit_s8_at_224(paper_net):
 
 
 @pytest.mark.parametrize(
-    "name, channels, grid",
-    [("cpu-vit", 192, (8, 10)), ("cpu-mobilenet", 32, (16, 20))],
+    "cfg, channels, grid", [(SMALL_VIT, 192, (8, 10)), (preset_image_network("cpu"), 96, (8, 10))], ids=["vit", "cpu"]
 )
-def test_cpu_preset_shapes(name, channels, grid):
-    cfg = image_network_preset(name)
+def test_cpu_sized_image_networks(cfg, channels, grid):
     assert cfg.feature_dim == channels and cfg.grid == grid
     net = build_image_network(cfg).eval()
     with torch.no_grad():
@@ -55,7 +57,7 @@ def test_cpu_preset_shapes(name, channels, grid):
 
 
 def test_mobilenet_preset_loads_the_imagenet_weights():
-    net = build_image_network(image_network_preset("cpu-mobilenet"))
+    net = build_image_network(preset_image_network("cpu"))
     state = torch.load(IMAGENET_WEIGHTS, map_location="cpu", weights_only=False)
     assert torch.equal(net.backbone.features[0][0].weight, state["features.0.0.weight"])
 
@@ -114,11 +116,9 @@ def test_paper_preset_accepts_a_dino_checkpoint(tmp_path, paper_net):
     state = {k: v + 0.5 for k, v in paper_net.backbone.state_dict().items()}  # DINO layout, distinct values
     path = tmp_path / "dino_deitsmall8_pretrain.pth"
     torch.save(state, path)
-    cfg = image_network_preset("paper")
-    cfg.pretrained = str(path)
-    net = build_image_network(cfg)
+    net = build_image_network(new_run_config("unused-dataset", "paper", [f"image.pretrained={path}"]).image)
     assert all(torch.equal(v, state[k]) for k, v in net.backbone.state_dict().items())
-    assert image_network_preset("paper").pretrained is None  # presets are copied, not shared
+    assert preset_image_network("paper").pretrained is None
 
 
 def test_bad_configs_are_clear_errors():
@@ -128,8 +128,6 @@ def test_bad_configs_are_clear_errors():
         ImageNetworkConfig(image_height=100)
     with pytest.raises(VxpError, match="mobilenet_stride must be one of"):
         ImageNetworkConfig(backbone="mobilenet", mobilenet_stride=4)
-    with pytest.raises(VxpError, match="unknown image network preset"):
-        image_network_preset("huge")
     with pytest.raises(VxpError, match="not found"):
         build_image_network(_tiny_cfg(pretrained="/nonexistent/dino.pth"))
 
@@ -140,8 +138,7 @@ def test_wrong_input_shape_is_rejected():
 
 
 def test_config_round_trips_through_a_dict():
-    cfg = image_network_preset("cpu-vit")
-    assert ImageNetworkConfig(**cfg.to_dict()) == cfg
+    assert ImageNetworkConfig(**SMALL_VIT.to_dict()) == SMALL_VIT
 
 
 class _Descriptor(torch.nn.Module):

@@ -3,7 +3,7 @@ import math
 import pytest
 import torch
 
-from model.losses import batch_hard_triplet_loss, global_loss, local_loss
+from model.train.losses import batch_hard_triplet_loss, global_loss, local_loss
 
 
 def _masks(pos_pairs, neg_pairs, b):

@@ -6,7 +6,7 @@ import pytest
 
 from model.data.format import Calibration, Header, PlaceDataset, Region, Sample, Thresholds
 from model.errors import VxpError
-from model.metrics import (
+from model.eval.recall import (
     RunSamples,
     evaluate_retrieval,
     evaluate_run_pairs,

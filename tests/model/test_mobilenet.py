@@ -5,7 +5,7 @@ import torch.nn.functional as F
 
 from model.data.format import load_image
 from model.errors import VxpError
-from model.mobilenet import IMAGENET_WEIGHTS, MobileNetV2Features, load_imagenet_weights
+from model.nets.mobilenet import IMAGENET_WEIGHTS, MobileNetV2Features, load_imagenet_weights
 from tests.paths import KITTI_OBJECT
 
 KITTI_IMAGES = sorted((KITTI_OBJECT / "image_2").glob("*.png"))

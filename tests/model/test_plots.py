@@ -6,15 +6,14 @@ from PIL import Image
 
 from model.data.format import Thresholds
 from model.errors import VxpError
-from model.metrics import RunSamples, evaluate_run_pairs
-from model.plots import (
-    plot_loss_curve,
+from model.eval.plots import (
     plot_pair_on_trajectory,
     plot_recall_curves,
     plot_recall_panels,
     plot_retrievals_on_trajectory,
-    smooth,
 )
+from model.eval.recall import RunSamples, evaluate_run_pairs
+from model.train.loss_curve import plot_loss_curve, smooth
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 

@@ -5,9 +5,9 @@ import torch
 
 from model.data.format import Calibration
 from model.errors import VxpError
-from model.projection import OrthoProjection, VoxelPixelProjection, output_voxel_size
-from model.sparse_conv import SparseTensor
-from model.voxelize import VoxelConfig
+from model.nets.projection import OrthoProjection, VoxelPixelProjection, output_voxel_size
+from model.nets.sparse_conv import SparseTensor
+from model.nets.voxelize import VoxelConfig
 from tests.paths import KITTI_OBJECT
 
 KITTI_CALIB = KITTI_OBJECT / "calib/000000.txt"

@@ -7,8 +7,8 @@ import torch
 from model.data.format import Calibration, Header, PlaceDataset, Sample, Thresholds
 from model.data.geometry import positives
 from model.errors import VxpError
-from model.losses import TripletStats
-from model.sampler import (
+from model.train.losses import TripletStats
+from model.train.sampler import (
     BatchExpansion,
     PositivePairBatchSampler,
     batch_masks,

@@ -3,10 +3,10 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from model import sparse_conv
 from model.data.format import load_cloud
 from model.errors import VxpError
-from model.sparse_conv import (
+from model.nets import sparse_conv
+from model.nets.sparse_conv import (
     SparseConv3d,
     SparseTensor,
     SubMConv3d,
@@ -15,7 +15,7 @@ from model.sparse_conv import (
     sparse_conv_output_shape,
     submanifold_rulebook,
 )
-from model.voxelize import VoxelConfig, Voxelizer
+from model.nets.voxelize import VoxelConfig, Voxelizer
 from tests.paths import KITTI_OBJECT
 
 KITTI_SCAN = KITTI_OBJECT / "velodyne/000000.bin"

@@ -12,7 +12,6 @@ import numpy as np
 import pytest
 import yaml
 
-from model.cli import main
 from model.data.format import load_image, read_dataset
 from model.data.geometry import in_test_regions
 from model.errors import VxpError
@@ -20,6 +19,7 @@ from model.synth.cli import add_arguments, config_from_args
 from model.synth.lidar import scan
 from model.synth.route import vehicle_to_world
 from model.synth.town import build_town, calibration, generate, preset, setup_run
+from vxp.cli import main
 
 
 @pytest.fixture(scope="module")

@@ -10,15 +10,16 @@ import numpy as np
 import pytest
 import torch
 
-from model.cli import main
 from model.data.format import read_dataset
 from model.errors import VxpError
-from model.evaluate import evaluate_run
-from model.run_config import new_run_config, read_run_config
-from model.train_image import train_image
-from model.train_local import load_cloud_network
-from model.training import lock_run
+from model.eval.evaluate import evaluate_run
+from model.nets.loaders import load_cloud_network
+from model.train.image_stage import train_image
+from model.train.run_config import new_run_config, read_run_config
+from model.train.runner import lock_run
 from tests.conftest import TINY
+from vxp.cli import main
+
 
 def test_each_stage_writes_weights_losses_and_a_curve(trained: Path) -> None:
     for stage in ("image", "local", "global"):
@@ -99,8 +100,8 @@ def test_a_second_training_process_on_a_run_folder_is_refused(trained: Path, cap
 
 def test_stages_two_and_three_train_in_bf16(trained: Path, town: Path, tmp_path: Path) -> None:
     """precision bf16: the encoder under autocast, everything saved in fp32, losses close to the fp32 run's."""
-    from model.train_global import train_global
-    from model.train_local import train_local
+    from model.train.global_stage import train_global
+    from model.train.local_stage import train_local
 
     ds = read_dataset(town)
     cfg = new_run_config(town, "cpu", [*TINY, "train_local.precision=bf16", "train_global.precision=bf16"])
@@ -125,9 +126,9 @@ def test_least_squares_head_minimises_the_squared_error(trained: Path, town: Pat
     """The stage-3 head init: fitted to train-mode features (what the first steps see), with BatchNorm's running
     statistics left as they were; no small change of the fitted head lowers its squared error on the samples
     it was fitted to, and it beats predicting the teachers' mean."""
-    from model.place_data import ImageCache, cloud_tensor
-    from model.train_global import least_squares_head
-    from model.train_image import load_image_network
+    from model.data.loading import ImageCache, cloud_tensor
+    from model.nets.loaders import load_image_network
+    from model.train.global_stage import least_squares_head
 
     ds = read_dataset(town)
     teacher, image_cfg = load_image_network(trained)
@@ -166,7 +167,7 @@ def test_stage_three_recalibrates_the_bias_to_zero_mean_residual(trained: Path, 
     evaluation computes them have the teacher's mean; only the head's bias differs from the last epoch's
     weights, by the recorded shift."""
     from model.data.geometry import train_test_split
-    from model.evaluate import run_descriptors
+    from model.eval.evaluate import run_descriptors
 
     ds = read_dataset(town)
     assert read_run_config(trained).train_global.recalibrate_bias

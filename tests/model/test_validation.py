@@ -7,10 +7,10 @@ from pathlib import Path
 
 import numpy as np
 
-from model.cli import main
 from model.data.format import read_dataset
 from model.data.geometry import in_test_regions, train_test_split
 from model.data.validation import _overlaps, validation_regions, write_validation_dataset
+from vxp.cli import main
 
 
 def test_validation_dataset_drops_the_test_places_and_validates_inside_the_training_area(town: Path, tmp_path: Path):

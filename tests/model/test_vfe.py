@@ -2,8 +2,8 @@ import pytest
 import torch
 
 from model.errors import VxpError
-from model.vfe import VFE
-from model.voxelize import VoxelConfig, Voxelizer
+from model.nets.vfe import VFE
+from model.nets.voxelize import VoxelConfig, Voxelizer
 
 SMALL = VoxelConfig(range_min=(0.0, -2.0, -1.0), range_max=(4.0, 2.0, 1.0), voxel_size=(1.0, 1.0, 0.5), max_points=5, max_voxels=100)
 

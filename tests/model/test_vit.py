@@ -7,7 +7,7 @@ import torch
 from torch import Tensor, nn
 
 from model.errors import VxpError
-from model.vit import VisionTransformer, interpolate_pos_embed, load_dino_checkpoint, vit_small
+from model.nets.vit import VisionTransformer, interpolate_pos_embed, load_dino_checkpoint, vit_small
 
 
 def official_dino_vits8_shapes() -> dict[str, tuple[int, ...]]:

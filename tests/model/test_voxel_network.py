@@ -2,9 +2,9 @@ import pytest
 import torch
 
 from model.errors import VxpError
-from model.sparse_conv import SparseConv3d, SubMConv3d
-from model.voxel_network import VoxelNetwork, VoxelNetworkConfig, parameter_count
-from model.voxelize import VoxelConfig, Voxelizer
+from model.nets.sparse_conv import SparseConv3d, SubMConv3d
+from model.nets.voxel_network import VoxelNetwork, VoxelNetworkConfig, parameter_count
+from model.nets.voxelize import VoxelConfig, Voxelizer
 
 # A 22^3 grid (22 -> 11 -> 11 -> 6) and narrow widths keep these tests fast; the paper preset is checked by size.
 SMALL_GRID = VoxelConfig(range_min=(0.0, -4.4, -2.2), range_max=(8.8, 4.4, 2.2), voxel_size=(0.4, 0.4, 0.2), max_points=8, max_voxels=2000)

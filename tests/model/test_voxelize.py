@@ -6,7 +6,7 @@ import torch
 
 from model.data.format import load_cloud
 from model.errors import VxpError
-from model.voxelize import VoxelConfig, Voxelizer
+from model.nets.voxelize import VoxelConfig, Voxelizer
 from tests.paths import KITTI_OBJECT
 
 KITTI_SCAN = KITTI_OBJECT / "velodyne/000000.bin"

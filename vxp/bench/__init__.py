@@ -1,7 +1,7 @@
 """`vxp bench synthetic|training|encoders|service`: the benchmarks, each a script that writes a report under benchmarks/.
 
-Each benchmark lives with the package it measures; its module is imported only when chosen, so
-`vxp bench service` never loads the training code.
+The drivers sit outside the runtime packages (they import whatever they measure); a driver's module is imported only
+when it is chosen, so `vxp bench service` never loads the training code.
 """
 
 from __future__ import annotations
@@ -12,10 +12,10 @@ import os
 import platform
 
 BENCHMARKS: dict[str, tuple[str, str]] = {
-    "synthetic": ("model.bench_synthetic", "train and evaluate VXP and its ablations on the small synthetic town"),
-    "training": ("model.bench_training", "one stage-2/3 step of the cloud network: fp32 vs bf16 autocast, 1 vs 2 threads"),
-    "encoders": ("export.bench", "CPU speed of the exported encoders: eager vs ONNX Runtime / TorchScript, int8, threads"),
-    "service": ("service.bench", "FAISS search and HTTP query latency of the retrieval service"),
+    "synthetic": ("vxp.bench.synthetic", "train and evaluate VXP and its ablations on the small synthetic town"),
+    "training": ("vxp.bench.training", "one stage-2/3 step of the cloud network: fp32 vs bf16 autocast, 1 vs 2 threads"),
+    "encoders": ("vxp.bench.encoders", "CPU speed of the exported encoders: eager vs ONNX Runtime / TorchScript, int8, threads"),
+    "service": ("vxp.bench.service", "FAISS search and HTTP query latency of the retrieval service"),
 }
 
 

@@ -29,17 +29,23 @@ import torch
 from tqdm import tqdm
 
 from export.artifacts import (
-    CLOUD_FILE, IMAGE_FILE, IMAGE_INPUT, IMAGE_OUTPUT, CloudEncoder, ImageEncoder, cosine, export_image_encoder, onnx_session,
+    CLOUD_FILE,
+    IMAGE_FILE,
+    IMAGE_INPUT,
+    IMAGE_OUTPUT,
+    CloudEncoder,
+    ImageEncoder,
+    cosine,
+    export_image_encoder,
+    onnx_session,
 )
-from model.bench import machine
-from model.cloud_network import CloudNetwork
 from model.data.format import Calibration, PlaceDataset, load_cloud, read_dataset
+from model.data.loading import ImageCache, cloud_tensor, resize_image
 from model.errors import VxpError
-from model.image_network import ImageNetwork, build_image_network, image_network_preset
-from model.place_data import ImageCache, cloud_tensor, resize_image
-from model.run_config import read_run_config
-from model.train_image import load_image_network
-from model.train_local import load_cloud_network
+from model.nets.cloud_network import CloudNetwork
+from model.nets.image_network import ImageNetwork, ImageNetworkConfig, build_image_network
+from model.nets.loaders import GLOBAL_STAGE, checkpoint_path, load_cloud_network, load_image_network, run_dataset
+from vxp.bench import machine
 
 VIT_S8_GFLOP = 45.0  # per 224 x 224 image (the issue's figure)
 PAPER_IMAGE = "image, paper ViT-S/8 224"
@@ -146,8 +152,8 @@ def time_clouds(eager: CloudNetwork, scripted: torch.jit.ScriptModule, scan: tor
 
 def recall_changes(run_dir: Path, dataset: PlaceDataset, variants: list[ImageVariant], width: int, height: int, progress: bool) -> dict[str, tuple[float, float]]:
     """Per variant, (2D-3D R@1, 3D-2D R@1) with its image descriptors against the run's stage-3 cloud descriptors."""
-    from model.evaluate import run_descriptors
-    from model.metrics import RunSamples, evaluate_run_pairs
+    from model.eval.evaluate import run_descriptors
+    from model.eval.recall import RunSamples, evaluate_run_pairs
 
     clouds = run_descriptors(run_dir, dataset, "cloud", progress)  # cached in RUN/eval like `vxp eval`'s
     runs = {run: RunSamples.from_dataset(dataset, run) for run in dataset.runs}
@@ -214,7 +220,7 @@ def run(args: argparse.Namespace) -> int:
     if args.run is None and "path" not in manifest.get("source", {}):
         raise VxpError("bench encoders: the manifest does not say which run it came from; pass --run RUN_DIR")
     run_dir = args.run if args.run is not None else Path(manifest["source"]["path"])
-    dataset = read_dataset(read_run_config(run_dir).dataset)
+    dataset = read_dataset(run_dataset(run_dir))
     started, load = time.time(), os.getloadavg()[0]
     fp32, bf16 = matmul_gflops(torch.float32), matmul_gflops(torch.bfloat16)
     # bf16 is only worth timing where the CPU has bf16 matrix units (it is emulated, ~40x slower, otherwise).
@@ -242,7 +248,7 @@ def _cpu_preset_sections(
     images = sample_images(dataset, args.agreement_images, image_cfg.image_width, image_cfg.image_height)
     sections = {"image, CPU preset": time_images(variants, images, args.warmup, args.repeats, progress)}
     recall = recall_changes(run_dir, dataset, variants, image_cfg.image_width, image_cfg.image_height, progress) if args.recall else {}
-    cloud_net = load_cloud_network(run_dir / "global" / "model.pt")
+    cloud_net = load_cloud_network(checkpoint_path(run_dir, GLOBAL_STAGE))
     scripted = torch.jit.load(str(args.artifacts / CLOUD_FILE)).eval()
     for name, scan in scans.items():
         sections[f"cloud, CPU preset, {name}"] = time_clouds(cloud_net, scripted, scan, args.warmup, args.repeats)
@@ -255,7 +261,7 @@ def _paper_sections(
 ) -> dict[str, list[Timing]]:
     """Paper size, random weights: ViT-S/8 at 224 and the full voxel stack with KITTI's camera."""
     torch.manual_seed(0)
-    cfg = image_network_preset("paper")
+    cfg = ImageNetworkConfig()  # the paper's: DINO ViT-S/8 at 224 x 224
     net: ImageNetwork = build_image_network(cfg).eval()
     export_image_encoder(net, cfg.image_height, cfg.image_width, work / "paper.onnx")
     variants = image_variants(ImageEncoder(net).eval(), work / "paper.onnx", work, args.threads, with_bf16)

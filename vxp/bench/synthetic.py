@@ -23,16 +23,16 @@ from typing import Sequence
 
 import numpy as np
 
-from model.bench import machine
 from model.config import read_preset
 from model.data.format import HEADER_NAME, PlaceDataset, read_dataset
 from model.data.geometry import train_test_split
-from model.evaluate import MODES, evaluate_run, run_descriptors
-from model.metrics import Evaluation
-from model.plots import plot_recall_panels
-from model.run_config import CONFIG_NAME, new_run_config, read_run_config, save_run_config
-from model.train import reuse_image_network, train_stage
-from model.training import lock_run
+from model.eval.evaluate import MODES, evaluate_run, run_descriptors
+from model.eval.plots import plot_recall_panels
+from model.eval.recall import Evaluation
+from model.train.cli import reuse_image_network, train_stage
+from model.train.run_config import CONFIG_NAME, new_run_config, read_run_config, save_run_config
+from model.train.runner import lock_run
+from vxp.bench import machine
 
 # variant -> (overrides of the preset, stages trained, run whose image network it reuses)
 VARIANTS: dict[str, tuple[list[str], tuple[str, ...], str | None]] = {
@@ -184,7 +184,7 @@ def write_report(
         f"Command: `{command}`",
         f"Machine: {machine()}.",
         "Protocol: queries are the query run's samples inside the 4 test regions, the database is the whole other run;"
-        " every ordered pair of different runs, averaged (model/metrics.py). Positives within 20 m and 0.5 rad.",
+        " every ordered pair of different runs, averaged (model/eval/recall.py). Positives within 20 m and 0.5 rad.",
         "",
         "## Mean over run pairs (R@1 / R@1%, percent)",
         "",

@@ -25,13 +25,13 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from model.bench import machine
-from model.cloud_network import CloudNetwork
 from model.data.format import HEADER_NAME, read_dataset
-from model.image_network import ImageNetwork, build_image_network
-from model.place_data import ImageCache, cloud_tensor
-from model.run_config import new_run_config
-from model.training import autocast
+from model.data.loading import ImageCache, cloud_tensor
+from model.nets.cloud_network import CloudNetwork
+from model.nets.image_network import ImageNetwork, build_image_network
+from model.train.run_config import new_run_config
+from model.train.runner import autocast
+from vxp.bench import machine
 
 VARIANTS = [("fp32", 1), ("bf16", 1), ("fp32", 2), ("bf16", 2)]
 IMAGE_VARIANTS = [("contiguous", 1), ("channels_last", 1), ("contiguous", 2), ("channels_last", 2)]

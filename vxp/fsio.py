@@ -1,8 +1,7 @@
-"""File-system safety shared by the service and training: atomic, durable writes (write a temporary file, fsync
-it, rename it over the target, fsync the folder) and exclusive folder locks.
+"""File-system safety shared by the service and the training side: atomic, durable writes (write a temporary
+file, fsync it, rename it over the target, fsync the folder) and exclusive folder locks.
 
-Training (model/) imports this module too; it imports nothing of the project, so the service stays free of the
-training code.
+It imports nothing of the project, so `service` and `model` may both import it without importing each other.
 """
 
 from __future__ import annotations

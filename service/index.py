@@ -26,10 +26,10 @@ from service.store import MapRecord, Store
 INDEX_KINDS = ("exact", "hnsw", "ivf")
 HNSW_M = 32  # neighbours per node
 HNSW_EF_CONSTRUCTION = 80
-HNSW_EF_SEARCH = 512  # search breadth: recall@1 vs exact 0.990 at 1M places in 2.0-3.2 ms (256: 0.987; benchmarks/service.md)
-IVF_MIN_PLACES = 10_000  # below this an IVF map is searched exactly (exact is already sub-millisecond there)
-IVF_NPROBE = 32  # lists probed, whatever nlist (4 sqrt(n)): 3.3-3.7 ms and recall@1 1.000 at 1M places (64: 6.9-7.7 ms)
-IVF_TRAIN_POINTS_PER_LIST = 64  # k-means sample (FAISS's default is 256): a 1M-place IVF builds in ~4 minutes
+HNSW_EF_SEARCH = 512  # search breadth: the smallest of the sweep that meets the 1M-place target (benchmarks/service.md)
+IVF_MIN_PLACES = 10_000  # below this an IVF map is searched exactly (exact search is already fast there)
+IVF_NPROBE = 32  # lists probed, whatever nlist (4 sqrt(n)): meets the 1M-place target (benchmarks/service.md)
+IVF_TRAIN_POINTS_PER_LIST = 64  # k-means sample, below FAISS's default 256 to keep a 1M-place build short
 SAVE_DUTY_FACTOR = 20  # periodic saves take at most ~1/20 of the time
 
 log = logging.getLogger("vxp.service")

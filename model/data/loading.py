@@ -2,7 +2,7 @@
 
 Images are decoded and resized once and kept in memory as uint8 (a 1,200-sample town at 160 x 120 is ~70 MB),
 because PNG decoding would otherwise dominate CPU training time. Clouds are read from disk on demand
-(a float32 .bin read is ~1 ms).
+(a float32 .bin is read without decoding, cheaply: benchmarks/training.md).
 """
 
 from __future__ import annotations

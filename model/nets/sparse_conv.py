@@ -5,8 +5,8 @@ that gives, for every output site and kernel offset, the input row it reads (or 
 is inactive); then
     out = gather(in, table).reshape(K_out, k^3 * C_in) @ W.reshape(k^3 * C_in, C_out)      (gather, then GEMM)
 which is the cross-correlation of torch.nn.Conv3d evaluated at the output sites, as spconv computes it. One
-GEMM over all offsets instead of a gather-matmul-scatter per offset is what makes this usable on a CPU:
-measured 6.6x faster forward and 3.6x faster backward than 27 index_add_ calls (40k sites, 64 channels).
+GEMM over all offsets instead of a gather-matmul-scatter per offset is what makes this usable on a CPU (against
+27 index_add_ calls: benchmarks/training.md).
 The gather and GEMM run in blocks of output rows, so that a block's gathered rows are still in cache when the
 GEMM reads them (one K_out x k^3 C_in gather is hundreds of MB at 30k sites), and training has its own backward
 (GatherMatmul): the input gradient is the same gather-GEMM over the transposed rulebook (input row, offset ->
@@ -71,9 +71,9 @@ def submanifold_rulebook(indices: Tensor, spatial_shape: List[int], kernel_size:
     """Neighbour table of a submanifold convolution (output sites = input sites), all offsets at once.
 
     Rows are looked up in a dense grid of the batch (site -> row, -1 where inactive): one random read per
-    neighbour instead of a binary search (searchsorted was ~100 ns a query, 5x the whole lookup here). The grid
-    is padded by k // 2 on every side, so a site's neighbour at offset d is at cell(site) + cell(d) and one
-    outside the grid lands in the padding. Batches whose grid would exceed `lookup_cells` (int32: 64 MB) go in
+    neighbour instead of a binary search (searchsorted costs more than the whole lookup: benchmarks/training.md).
+    The grid is padded by k // 2 on every side, so a site's neighbour at offset d is at cell(site) + cell(d) and
+    one outside the grid lands in the padding. Batches whose grid would exceed `lookup_cells` (int32: 64 MB) go in
     chunks of whole batch elements.
     """
     n = indices.size(0)
@@ -137,8 +137,8 @@ def sparse_conv_rulebook(indices: Tensor, spatial_shape: List[int], kernel_size:
     return Rulebook(table, sites_from_keys(out_keys, out_shape), out_shape, False)
 
 
-# A block's gather (1024 x 27 x 64 floats: 7 MB) is still in cache for its GEMM: 2.2x faster than one gather and
-# GEMM over 32k sites here (128 to 1024 rows measured alike; larger blocks keep both threads' GEMMs wide).
+# A block's gather (1024 x 27 x 64 floats: 7 MB) is still in cache for its GEMM, which one gather over all output
+# rows is not; larger blocks keep both threads' GEMMs wide (block sizes compared: benchmarks/training.md).
 ROWS_PER_BLOCK = 1024
 
 
@@ -175,7 +175,7 @@ def with_zero_row(features: Tensor) -> Tensor:
 
 class GatherMatmul(torch.autograd.Function):
     """gather_matmul with a backward of the same form. Autograd's would multiply into a K_out x k^3 C_in gradient
-    (a GEMM with inner size C_out, memory-bound: 40 GFLOP/s against the forward's 91 on one thread here) and
+    (a GEMM with inner size C_out, memory-bound and much slower than the forward's: benchmarks/training.md) and
     scatter-add it, and would keep the whole gathered matrix for the weight gradient."""
 
     @staticmethod

@@ -5,21 +5,18 @@ the frozen image network's descriptor of the same place: GeM over the projected 
 Augmentation: a random rigid transform of the cloud, and image and cloud mirrored together with p = 0.5.
 
 The head is new in this stage. With a random head the first steps' gradients are large and mostly noise, and
-fine-tuning through them undoes what stage 2 taught the encoder: on the CPU preset's town, 8 epochs from a random
-head left the training samples' cloud descriptors copying their image descriptors with R^2 0.15, while a linear
-fit on the stage-2 features alone reached 0.45 (0.40 on samples it was not fitted to). `head: least_squares`
-therefore starts the head at the ridge regression on the encoder's pooled features, the "linear probe, then
-fine-tune" recipe.
+fine-tuning through them undoes what stage 2 taught the encoder: a linear fit on the stage-2 features alone copies
+the teacher's descriptors better than that fine-tuning ends with (benchmarks/synthetic.md). `head: least_squares`
+therefore starts the head at the ridge regression on the encoder's pooled features, where the teacher's
+descriptors are: the "linear probe, then fine-tune" recipe.
 
 The trained network is used in eval mode on unaugmented clouds, while it was fitted in train mode (BatchNorm on
 batch statistics) on augmented ones with an L1-type loss; its cloud descriptors then sit off the image
-descriptors by a common offset. On the validation split (benchmarks/validation.md) the training samples' mean
-residual had norm 0.21 after stage 3 (0.65 with the least-squares head alone), against a residual of ~1 per
-sample, and in cross-modal retrieval with Euclidean distance a common offset favours the database entries that
-lie along it. `recalibrate_bias` removes it after the last epoch: the head's bias is shifted by the training
-samples' mean residual as evaluation computes it (the least-squares bias for the trained weights), which
-raised 2D-3D R@1 there from 21.7 to 26.6 and 3D-2D from 17.0 to 21.9. Same-modality retrieval is unchanged
-(a common shift cancels in the distance).
+descriptors by a common offset, and in cross-modal retrieval with Euclidean distance a common offset favours the
+database entries that lie along it. `recalibrate_bias` removes it after the last epoch: the head's bias is shifted
+by the training samples' mean residual as evaluation computes it (the least-squares bias for the trained weights).
+Same-modality retrieval is unchanged (a common shift cancels in the distance). The offset and what removing it
+does to recall: benchmarks/validation.md.
 """
 
 from __future__ import annotations
@@ -102,8 +99,8 @@ def least_squares_head(
 
     The features are computed as the training steps will compute them, in train mode (BatchNorm on batch
     statistics): a network from scratch has running statistics that describe nothing yet, and a head fitted to
-    eval-mode features would start the global-only ablation with a loss ~1e5 times its mean-prediction loss. The
-    running statistics those passes update are put back."""
+    eval-mode features would start the global-only ablation with a loss far above its mean-prediction loss
+    (benchmarks/synthetic.md). The running statistics those passes update are put back."""
     buffers = {name: buffer.clone() for name, buffer in net.named_buffers()}
     was_training = net.training
     net.train()

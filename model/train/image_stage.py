@@ -47,7 +47,7 @@ def train_image(
     sampler = PositivePairBatchSampler(training_positives(dataset, train_idx), cfg.batch, seed=seed, indices=train_idx)
     images = ImageCache(dataset, train_idx, net_cfg.image_width, net_cfg.image_height, progress)
     torch.manual_seed(seed)
-    # Channels-last: the CPU convolutions (depthwise ones above all) run ~1.6x faster in it (benchmarks/training.md).
+    # Channels-last: the CPU convolutions (depthwise ones above all) run faster in it (benchmarks/training.md).
     net = build_image_network(net_cfg).to(memory_format=torch.channels_last)
     optimizer, scheduler = adam_with_step_decay(net.parameters(), cfg)
     epoch_stats = []

@@ -82,7 +82,7 @@ def matmul_gflops(dtype: torch.dtype, size: int = 1024, repeats: int = 10) -> fl
 
 def quantized(source: Path, out: Path, weight_type: str) -> Path:
     """ONNX Runtime dynamic int8 quantisation of the MatMul / Gemm weights (activations uint8 per call). Conv is
-    left in fp32: per-tensor ConvInteger wrecks MobileNet's depthwise layers (cosine ~0.6 measured)."""
+    left in fp32: per-tensor ConvInteger wrecks MobileNet's depthwise layers (benchmarks/encoders.md)."""
     from onnxruntime.quantization import QuantType, quantize_dynamic
 
     weights = QuantType.QUInt8 if weight_type == "uint8" else QuantType.QInt8
@@ -223,7 +223,7 @@ def run(args: argparse.Namespace) -> int:
     dataset = read_dataset(run_dataset(run_dir))
     started, load = time.time(), os.getloadavg()[0]
     fp32, bf16 = matmul_gflops(torch.float32), matmul_gflops(torch.bfloat16)
-    # bf16 is only worth timing where the CPU has bf16 matrix units (it is emulated, ~40x slower, otherwise).
+    # bf16 is only worth timing where the CPU has bf16 matrix units (it is emulated, far slower, otherwise).
     with_bf16 = bf16 > fp32
     with tempfile.TemporaryDirectory() as tmp:
         work = Path(tmp)

@@ -42,8 +42,8 @@ VARIANTS: dict[str, tuple[list[str], tuple[str, ...], str | None]] = {
     "vit-image": (
         ["image.backbone=vit", "image.pretrained=null", "image.vit_patch_size=16", "image.vit_embed_dim=192",
          "image.vit_depth=6", "image.vit_num_heads=3",
-         # the reference's ViT learning rate: the preset's 10x-raised 1e-4 collapsed the from-scratch ViT
-         # (every descriptor equal, loss stuck at the margin) in an earlier study
+         # the reference's ViT learning rate: the preset's raised one collapsed the from-scratch ViT in an earlier
+         # study (benchmarks/synthetic.md)
          "train_image.lr=1e-5"],
         ("image",),
         None,

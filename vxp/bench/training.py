@@ -3,7 +3,7 @@
 
 An image step is stage 1's work for one batch at the preset's resolution: forward and backward of the image
 network (the loss, a stand-in with the same backward, is the descriptors' mean square; augmentation and the
-triplet mining are left out, ~5% of a step).
+triplet mining, a small share of a step, are left out).
 
 A step is what stages 2 and 3 spend on the cloud network for one batch of scans: voxelise, forward (VFE, sparse
 convolutions, projection) and backward. The loss is the mean square of the projected features, a stand-in with

@@ -9,9 +9,11 @@ from __future__ import annotations
 import argparse
 import os
 import sys
+from collections.abc import Mapping
 from pathlib import Path
 
 from service.errors import ConfigError
+from service.settings import ENV_PREFIX, Settings
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -29,42 +31,60 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="write the OpenAPI spec (JSON) to FILE and exit, for client generators; needs no artifacts")
 
 
+# The settings that have a command-line option; the others come from VXP_* environment variables only.
+OPTIONS = ("artifacts", "store", "seed_archive", "seed_map", "seed_modality")
+
+
+def build_settings(options: Mapping[str, object], environ: Mapping[str, str] | None = None) -> Settings:
+    """The settings of the VXP_* environment variables (os.environ unless given), where each of OPTIONS given in
+    `options` (not None) takes the place of its variable. A bad value raises ConfigError naming the variable."""
+    environ = os.environ if environ is None else environ
+    given = {ENV_PREFIX + name.upper(): str(options[name]) for name in OPTIONS if options.get(name) is not None}
+    return Settings.from_env({**environ, **given})
+
+
 def run(args: argparse.Namespace) -> int:
+    if args.openapi is not None:
+        return write_openapi(args.openapi)
+    try:
+        settings = build_settings(vars(args))
+    except ConfigError as err:
+        return fail(str(err))
+    return serve(settings, args)
+
+
+def serve(settings: Settings, args: argparse.Namespace) -> int:
+    """Check the settings' folders, then run the service with them on args.host, args.port."""
     import uvicorn
 
     from service.encoders import check_artifacts
     from service.main import create_app
-    from service.settings import Settings
     from service.store import StoreLock
 
-    if args.openapi is not None:
-        return write_openapi(args.openapi)
-
-    for name in ("artifacts", "store", "seed_archive", "seed_map", "seed_modality"):
-        if getattr(args, name) is not None:
-            os.environ[f"VXP_{name.upper()}"] = str(getattr(args, name))
     try:
-        settings = Settings.from_env()
         check_artifacts(settings.artifacts)  # the common mistakes as one line here, not a trace from the lifespan
         if settings.seed_archive is not None and not settings.seed_archive.is_file():
             raise ConfigError(f"the seed archive {settings.seed_archive} does not exist")
         StoreLock(settings.store).release()  # a store in use as one line here; the service takes it for good
     except ConfigError as err:
-        print(f"vxp serve: error: {err}", file=sys.stderr)
-        return 2
+        return fail(str(err))
     except OSError as err:
-        print(f"vxp serve: error: cannot use the store {settings.store}: {err.strerror}", file=sys.stderr)
-        return 2
+        return fail(f"cannot use the store {settings.store}: {err.strerror}")
     if not settings.admin_token:
         print("vxp serve: no admin token (VXP_ADMIN_TOKEN): the service is read-only", file=sys.stderr)
     uvicorn.run(create_app(settings), host=args.host, port=args.port, log_level=args.log_level)
     return 0
 
 
+def fail(message: str) -> int:
+    """A refused start: one line on stderr and exit status 2."""
+    print(f"vxp serve: error: {message}", file=sys.stderr)
+    return 2
+
+
 def openapi_spec() -> dict:
     """The app's OpenAPI document; the routes do not depend on the settings, so none are needed."""
     from service.main import create_app
-    from service.settings import Settings
 
     return create_app(Settings(artifacts=Path("."), store=Path("."))).openapi()
 
@@ -75,8 +95,7 @@ def write_openapi(path: Path) -> int:
     try:
         path.write_text(json.dumps(openapi_spec(), indent=2, sort_keys=True) + "\n", encoding="utf-8")
     except OSError as err:
-        print(f"vxp serve: error: cannot write {path}: {err.strerror}", file=sys.stderr)
-        return 2
+        return fail(f"cannot write {path}: {err.strerror}")
     print(f"wrote {path}")
     return 0
 

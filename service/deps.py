@@ -18,19 +18,19 @@ bearer = HTTPBearer(auto_error=False, description="`Authorization: Bearer <token
 Credentials = Annotated[HTTPAuthorizationCredentials | None, Depends(bearer)]
 
 
-def settings(request: Request) -> Settings:
+def get_settings(request: Request) -> Settings:
     return request.app.state.settings
 
 
-def retrieval(request: Request) -> Retrieval:
-    service: Retrieval | None = getattr(request.app.state, "retrieval", None)
-    if service is None or not service.ready.is_set():
+def get_retrieval(request: Request) -> Retrieval:
+    retrieval: Retrieval | None = getattr(request.app.state, "retrieval", None)
+    if retrieval is None or not retrieval.ready.is_set():
         raise NotReady("the service is loading its indexes; retry in a moment (GET /v1/ready)")
-    return service
+    return retrieval
 
 
-def jobs(request: Request) -> JobRunner:
-    retrieval(request)
+def get_job_runner(request: Request) -> JobRunner:
+    get_retrieval(request)  # the same 503 while the indexes load
     return request.app.state.jobs
 
 
@@ -40,24 +40,24 @@ def _matches(given: str, token: str | None) -> bool:
 
 def require_admin(request: Request, credentials: Credentials) -> None:
     """Every write: the bearer token must be the admin token (compared in constant time)."""
-    config = settings(request)
-    if not config.admin_token:
+    settings = get_settings(request)
+    if not settings.admin_token:
         raise Forbidden(f"writes are disabled: no admin token is configured; set {ADMIN_TOKEN_ENV} and restart")
     if credentials is None:
         raise Unauthorized("this is an admin operation: send 'Authorization: Bearer <admin token>'")
-    if not _matches(credentials.credentials, config.admin_token):
+    if not _matches(credentials.credentials, settings.admin_token):
         raise Forbidden("the bearer token is not the admin token")
 
 
 def require_reader(request: Request, credentials: Credentials) -> None:
     """Reads and queries: free unless VXP_READ_TOKEN is set; then the read or the admin token is needed."""
-    config = settings(request)
-    if not config.read_token:
+    settings = get_settings(request)
+    if not settings.read_token:
         return
     if credentials is None:
         raise Unauthorized("queries need a token: send 'Authorization: Bearer <read token>'")
     given = credentials.credentials
-    if not (_matches(given, config.read_token) or _matches(given, config.admin_token)):
+    if not (_matches(given, settings.read_token) or _matches(given, settings.admin_token)):
         raise Forbidden("the bearer token is neither the read token nor the admin token")
 
 
@@ -69,8 +69,8 @@ def read_upload(upload: UploadFile, limit: int) -> bytes:
     return data
 
 
-ServiceDep = Annotated[Retrieval, Depends(retrieval)]
-JobsDep = Annotated[JobRunner, Depends(jobs)]
-SettingsDep = Annotated[Settings, Depends(settings)]
+RetrievalDep = Annotated[Retrieval, Depends(get_retrieval)]
+JobRunnerDep = Annotated[JobRunner, Depends(get_job_runner)]
+SettingsDep = Annotated[Settings, Depends(get_settings)]
 Admin = [Depends(require_admin)]
 Reader = [Depends(require_reader)]

@@ -1,4 +1,4 @@
-"""Service settings, read from `VXP_*` environment variables in one place (the CLI sets the same variables)."""
+"""Service settings, read from `VXP_*` environment variables in one place (`vxp serve` options override some)."""
 
 from __future__ import annotations
 

@@ -6,7 +6,7 @@ from typing import Annotated
 
 from fastapi import APIRouter, Path
 
-from service.deps import JobsDep, Reader
+from service.deps import JobRunnerDep, Reader
 from service.routes import OPTIONAL_AUTH, READ_ERRORS, errors
 from service.schemas import JobOut
 
@@ -15,6 +15,6 @@ router = APIRouter(prefix="/v1/jobs", tags=["places"])
 
 @router.get("/{job_id}", response_model=JobOut, dependencies=Reader, responses=errors(*READ_ERRORS),
             openapi_extra=OPTIONAL_AUTH, summary="Progress and outcome of a bulk upload job")
-def show_job(job_id: Annotated[str, Path(max_length=64)], jobs: JobsDep) -> JobOut:
-    job = jobs.store.get_job(job_id)
-    return JobOut.of(job, jobs.store.map_name(job.map_id))
+def show_job(job_id: Annotated[str, Path(max_length=64)], runner: JobRunnerDep) -> JobOut:
+    job = runner.store.get_job(job_id)
+    return JobOut.of(job, runner.store.map_name(job.map_id))

@@ -7,7 +7,7 @@ from typing import Annotated
 from fastapi import APIRouter, File, Form, Path, Query, Response, UploadFile
 from fastapi.responses import JSONResponse
 
-from service.deps import Admin, JobsDep, Reader, ServiceDep, SettingsDep, read_upload
+from service.deps import Admin, JobRunnerDep, Reader, RetrievalDep, SettingsDep, read_upload
 from service.jobs import parse_tags
 from service.routes import BODY_ERROR, OPTIONAL_AUTH, READ_ERRORS, WRITE_ERRORS, Absent, MapPath, OptionalForm, errors
 from service.schemas import JobOut, PlaceList, PlaceOut
@@ -27,7 +27,7 @@ UPLOAD_DOC = "An image (JPEG, PNG) or point cloud (LAS, LAZ, PLY, PCD, .npy, KIT
 )
 def add_place(
     name: MapPath,
-    service: ServiceDep,
+    retrieval: RetrievalDep,
     settings: SettingsDep,
     file: Annotated[UploadFile, File(description=UPLOAD_DOC)],
     northing: Annotated[float, Form(allow_inf_nan=False, description="Metres.")],
@@ -37,10 +37,10 @@ def add_place(
     timestamp: OptionalForm = None,
     tags: Annotated[str | Absent, Form(description='A JSON object of strings, e.g. {"run": "day-1"}.')] = None,
 ) -> JSONResponse:
-    record = service.get_map(name)
+    record = retrieval.get_map(name)
     data = read_upload(file, settings.max_body_bytes)
     pose = Pose(northing, easting, height, yaw, timestamp)
-    place, created = service.add_place(record, data, pose, parse_tags(tags, "tags"), name=file.filename or "file")
+    place, created = retrieval.add_place(record, data, pose, parse_tags(tags, "tags"), name=file.filename or "file")
     body = PlaceOut.of(place, record.name).model_dump(mode="json")
     return JSONResponse(body, status_code=201 if created else 200)
 
@@ -54,25 +54,25 @@ def add_place(
 )
 def add_places_bulk(
     name: MapPath,
-    service: ServiceDep,
-    jobs: JobsDep,
+    retrieval: RetrievalDep,
+    runner: JobRunnerDep,
     archive: Annotated[UploadFile, File(description="tar (optionally gzip/bzip2/xz) or zip archive.")],
 ) -> JobOut:
-    record = service.get_map(name)
-    service.check_model(record)
-    return JobOut.of(jobs.submit(record, archive.file), record.name)
+    record = retrieval.get_map(name)
+    retrieval.check_model(record)
+    return JobOut.of(runner.submit(record, archive.file), record.name)
 
 
 @router.get("", response_model=PlaceList, dependencies=Reader, responses=errors(*READ_ERRORS),
             openapi_extra=OPTIONAL_AUTH, summary="List a map's places in id order")
 def list_places(
     name: MapPath,
-    service: ServiceDep,
+    retrieval: RetrievalDep,
     offset: Annotated[int, Query(ge=0, le=2**62)] = 0,
     limit: Annotated[int, Query(ge=1, le=1000)] = 100,
 ) -> PlaceList:
-    record = service.get_map(name)
-    places = service.store.list_places(record.id, offset, limit)
+    record = retrieval.get_map(name)
+    places = retrieval.store.list_places(record.id, offset, limit)
     return PlaceList(places=[PlaceOut.of(p, record.name) for p in places], total=record.size, offset=offset,
                      limit=limit)
 
@@ -80,14 +80,14 @@ def list_places(
 # {place_id:int} routes only numbers here, so GET or DELETE /places/bulk is answered 405 (Allow: POST), not 422.
 @router.get("/{place_id:int}", response_model=PlaceOut, dependencies=Reader, responses=errors(*READ_ERRORS),
             openapi_extra=OPTIONAL_AUTH, summary="Show one place")
-def show_place(name: MapPath, place_id: PlaceId, service: ServiceDep) -> PlaceOut:
-    record = service.get_map(name)
-    return PlaceOut.of(service.store.get_place(record.id, place_id), record.name)
+def show_place(name: MapPath, place_id: PlaceId, retrieval: RetrievalDep) -> PlaceOut:
+    record = retrieval.get_map(name)
+    return PlaceOut.of(retrieval.store.get_place(record.id, place_id), record.name)
 
 
 @router.delete("/{place_id:int}", status_code=204, dependencies=Admin, responses=errors(*WRITE_ERRORS),
                summary="Delete one place (from the record, then from the index)")
-def delete_place(name: MapPath, place_id: PlaceId, service: ServiceDep) -> Response:
-    record = service.get_map(name)
-    service.delete_place(record, place_id)
+def delete_place(name: MapPath, place_id: PlaceId, retrieval: RetrievalDep) -> Response:
+    record = retrieval.get_map(name)
+    retrieval.delete_place(record, place_id)
     return Response(status_code=204)

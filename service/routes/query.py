@@ -7,7 +7,7 @@ from typing import Annotated
 from fastapi import APIRouter, File, Form, UploadFile
 from pydantic import Field
 
-from service.deps import Reader, ServiceDep, SettingsDep, read_upload
+from service.deps import Reader, RetrievalDep, SettingsDep, read_upload
 from service.errors import BadInput, Conflict
 from service.retrieval import MAX_K, Prior
 from service.routes import BODY_ERROR, OPTIONAL_AUTH, READ_ERRORS, Absent, MapPath, OptionalForm, errors
@@ -22,12 +22,12 @@ Radius = Annotated[float, Field(gt=0)]  # the bound inside the union, so the spe
 @router.post("/v1/encode", response_model=EncodeOut, dependencies=Reader, responses=FILE_ERRORS,
              openapi_extra=OPTIONAL_AUTH, summary="Encode an image or a point cloud to its descriptor")
 def encode(
-    service: ServiceDep, settings: SettingsDep, file: Annotated[UploadFile, File(description=UPLOAD_DOC)]
+    retrieval: RetrievalDep, settings: SettingsDep, file: Annotated[UploadFile, File(description=UPLOAD_DOC)]
 ) -> EncodeOut:
-    decoded = service.decode(read_upload(file, settings.max_body_bytes), file.filename or "file")
-    descriptor = service.encode(decoded)
+    decoded = retrieval.decode(read_upload(file, settings.max_body_bytes), file.filename or "file")
+    descriptor = retrieval.encode(decoded)
     return EncodeOut(modality=decoded.modality, format=decoded.format, dim=descriptor.shape[0],
-                     descriptor=descriptor.tolist(), model_hash=service.model_hash)
+                     descriptor=descriptor.tolist(), model_hash=retrieval.model_hash)
 
 
 @router.post(
@@ -39,7 +39,7 @@ def encode(
 )
 def query_file(
     name: MapPath,
-    service: ServiceDep,
+    retrieval: RetrievalDep,
     settings: SettingsDep,
     file: Annotated[UploadFile, File(description=UPLOAD_DOC)],
     k: Annotated[int, Form(ge=1, le=MAX_K)] = 5,
@@ -47,24 +47,24 @@ def query_file(
     prior_easting: OptionalForm = None,
     prior_radius: Annotated[Radius | Absent, Form(allow_inf_nan=False)] = None,
 ) -> QueryOut:
-    record = service.get_map(name)
-    service.check_model(record)
+    record = retrieval.get_map(name)
+    retrieval.check_model(record)
     prior = _prior(prior_northing, prior_easting, prior_radius)
-    decoded = service.decode(read_upload(file, settings.max_body_bytes), file.filename or "file")
-    hits = service.query(record, service.encode(decoded), k, prior)
+    decoded = retrieval.decode(read_upload(file, settings.max_body_bytes), file.filename or "file")
+    hits = retrieval.query(record, retrieval.encode(decoded), k, prior)
     return QueryOut.of(record.name, decoded.modality, decoded.format, k, hits)
 
 
 @router.post("/v1/maps/{name}/query/descriptor", response_model=QueryOut, dependencies=Reader,
              responses=errors(BODY_ERROR, *READ_ERRORS, 409), openapi_extra=OPTIONAL_AUTH,
              summary="Top-k places of a map for a descriptor")
-def query_descriptor(name: MapPath, body: DescriptorQuery, service: ServiceDep) -> QueryOut:
-    record = service.get_map(name)
-    if body.model_hash is not None and body.model_hash.removeprefix("sha256:") != service.model_hash:
-        raise Conflict(f"the descriptor comes from model {body.model_hash[:12]}; the loaded model is {service.model_hash[:12]}")
-    descriptor = service.check_descriptor(body.descriptor)
+def query_descriptor(name: MapPath, body: DescriptorQuery, retrieval: RetrievalDep) -> QueryOut:
+    record = retrieval.get_map(name)
+    if body.model_hash is not None and body.model_hash.removeprefix("sha256:") != retrieval.model_hash:
+        raise Conflict(f"the descriptor comes from model {body.model_hash[:12]}; the loaded model is {retrieval.model_hash[:12]}")
+    descriptor = retrieval.check_descriptor(body.descriptor)
     prior = Prior(body.prior.northing, body.prior.easting, body.prior.radius) if body.prior else None
-    hits = service.query(record, descriptor, body.k, prior)
+    hits = retrieval.query(record, descriptor, body.k, prior)
     return QueryOut.of(record.name, "descriptor", "json", body.k, hits)
 
 

@@ -21,13 +21,13 @@ def health() -> Health:
     responses={503: {"model": Ready, "description": "Still loading."}},
 )
 def ready(request: Request) -> JSONResponse:
-    service = getattr(request.app.state, "retrieval", None)
-    is_ready = service is not None and service.ready.is_set()
+    retrieval = getattr(request.app.state, "retrieval", None)
+    is_ready = retrieval is not None and retrieval.ready.is_set()
     body = Ready(
         ready=is_ready,
-        model_hash=service.model_hash if service else "",
-        descriptor_dim=service.dim if service else 0,
-        maps=len(service.store.list_maps()) if is_ready else 0,
+        model_hash=retrieval.model_hash if retrieval else "",
+        descriptor_dim=retrieval.dim if retrieval else 0,
+        maps=len(retrieval.store.list_maps()) if is_ready else 0,
     )
     return JSONResponse(body.model_dump(), status_code=200 if is_ready else 503)
 

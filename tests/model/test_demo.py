@@ -2,17 +2,20 @@
 
 from __future__ import annotations
 
+import argparse
 import csv
 import io
 import json
+import os
 import tarfile
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 from model.data.format import load_cloud, read_dataset
 from model.synth.town import generate, preset
-from vxp.demo import DEMO_CACHE, MAP_RUN, _seed_archive, demo_store
+from vxp.demo import DEMO_ARTIFACTS, DEMO_CACHE, MAP_RUN, _seed_archive, add_arguments, demo_settings, demo_store
 
 
 def test_seed_archive_holds_every_scan_of_the_map_run_with_its_pose(tmp_path: Path) -> None:
@@ -40,3 +43,24 @@ def test_each_demo_model_gets_its_own_store(tmp_path: Path) -> None:
     assert demo_store(tmp_path / "a") != demo_store(tmp_path / "b")
     assert demo_store(tmp_path / "a") == DEMO_CACHE / "store-111111111111"
     assert demo_store(tmp_path / "missing").name == "store-unknown"
+
+
+def test_the_demo_settings_take_the_place_of_the_environment_but_not_of_the_folder_options(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    parser = argparse.ArgumentParser()
+    add_arguments(parser)
+    for name in [name for name in os.environ if name.startswith("VXP_")]:
+        monkeypatch.delenv(name)
+    monkeypatch.setenv("VXP_ARTIFACTS", str(tmp_path / "env-artifacts"))  # the demo serves its own
+    monkeypatch.setenv("VXP_SEED_MODALITY", "image")  # the demo map holds scans
+    monkeypatch.setenv("VXP_MAX_POINTS", "10")  # not the demo's: the variable counts
+    before = dict(os.environ)
+    archive = tmp_path / "map.tar"
+    settings = demo_settings(parser.parse_args(["--demo", "--seed-map", "other"]), archive)
+    assert dict(os.environ) == before
+    assert (settings.artifacts, settings.store) == (DEMO_ARTIFACTS, demo_store(DEMO_ARTIFACTS))
+    assert (settings.seed_archive, settings.seed_map, settings.seed_modality) == (archive, "demo", "cloud")
+    assert settings.max_points == 10
+    chosen = demo_settings(parser.parse_args(["--demo", "--artifacts", "a", "--store", "s"]), archive)
+    assert (chosen.artifacts, chosen.store) == (Path("a"), Path("s"))

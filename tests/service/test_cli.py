@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import argparse
 import os
 import shutil
 import subprocess
@@ -9,7 +10,9 @@ import sys
 from pathlib import Path
 
 import pytest
+import uvicorn
 
+from service.cli import add_arguments, build_settings, main
 from service.errors import ConfigError
 from service.settings import Settings
 from service.store import Store
@@ -17,6 +20,14 @@ from service.store import Store
 
 def serve(*args: str) -> subprocess.CompletedProcess:
     return subprocess.run([sys.executable, "-m", "service", *args], capture_output=True, text=True, timeout=60, check=False)
+
+
+@pytest.fixture
+def environ(monkeypatch: pytest.MonkeyPatch) -> pytest.MonkeyPatch:
+    """No VXP_* variables but those a test sets."""
+    for name in [name for name in os.environ if name.startswith("VXP_")]:
+        monkeypatch.delenv(name)
+    return monkeypatch
 
 
 def test_missing_artifact_folder_is_one_line(tmp_path: Path) -> None:
@@ -64,3 +75,46 @@ def test_a_store_in_use_is_one_line(artifacts: Path, tmp_path: Path) -> None:
         store.close()
     assert result.returncode == 2
     assert result.stderr.strip().count("\n") == 0 and f"in use by another VXP service (pid {os.getpid()})" in result.stderr
+
+
+def test_options_reach_the_app_settings_without_touching_the_environment(
+    artifacts: Path, tmp_path: Path, environ: pytest.MonkeyPatch
+) -> None:
+    served: dict = {}
+    environ.setattr(uvicorn, "run", lambda app, **options: served.update(app=app, **options))
+    environ.setenv("VXP_STORE", str(tmp_path / "from-env"))  # --store wins
+    environ.setenv("VXP_MAX_POINTS", "10")  # no option: the variable counts
+    before = dict(os.environ)
+    assert main(["--artifacts", str(artifacts), "--store", str(tmp_path / "store"), "--port", "9000"]) == 0
+    assert dict(os.environ) == before
+    settings = served["app"].state.settings
+    assert (settings.artifacts, settings.store, settings.max_points) == (artifacts, tmp_path / "store", 10)
+    assert (served["host"], served["port"], served["log_level"]) == ("127.0.0.1", 9000, "info")
+
+
+def test_options_take_the_place_of_their_variables() -> None:
+    environ = {"VXP_ARTIFACTS": "env-a", "VXP_STORE": "env-s", "VXP_SEED_MAP": "env-map", "VXP_THREADS": "2"}
+    given = build_settings({"artifacts": Path("opt-a"), "store": None, "seed_map": "opt-map"}, environ)
+    assert (given.artifacts, given.store, given.seed_map, given.threads) == (Path("opt-a"), Path("env-s"), "opt-map", 2)
+    # `vxp serve` always gives --seed-map and --seed-modality (they have defaults), so VXP_SEED_MAP and
+    # VXP_SEED_MODALITY never count there
+    parser = argparse.ArgumentParser()
+    add_arguments(parser)
+    parsed = build_settings(vars(parser.parse_args([])), {**environ, "VXP_SEED_MODALITY": "image"})
+    assert (parsed.artifacts, parsed.seed_map, parsed.seed_modality) == (Path("env-a"), "demo", "cloud")
+
+
+@pytest.mark.parametrize(("variables", "message"), [
+    ({}, "vxp serve: error: VXP_ARTIFACTS is not set: give the artifacts folder (vxp serve --artifacts DIR)"),
+    ({"VXP_ARTIFACTS": "a", "VXP_MAX_POINTS": "many"}, "vxp serve: error: VXP_MAX_POINTS='many' is not a int"),
+])
+def test_a_bad_setting_is_one_line_naming_it(
+    variables: dict[str, str], message: str, tmp_path: Path, environ: pytest.MonkeyPatch,
+    capsys: pytest.CaptureFixture[str]
+) -> None:
+    for name, value in variables.items():
+        environ.setenv(name, value)
+    before = dict(os.environ)
+    assert main(["--store", str(tmp_path / "store")]) == 2
+    assert capsys.readouterr().err == message + "\n"
+    assert dict(os.environ) == before

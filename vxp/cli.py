@@ -1,7 +1,8 @@
 """The `vxp` command: one subcommand per job.
 
 Each subcommand lives in its own module exposing `add_arguments(parser)` and `run(args)`. Modules are imported
-only when their subcommand runs, so `vxp serve` never imports the training code and `vxp --help` is instant.
+only when their subcommand runs, so `vxp serve` never imports the training code and `vxp --help` is instant. On the
+base install (`pip install vxp`, the service alone) the other commands say in one line how to add what they need.
 """
 
 from __future__ import annotations
@@ -24,6 +25,10 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "convert": ("model.convert.cli", "convert a downloaded dataset (kitti, oxford, vivid) into a place dataset"),
 }
 
+# The import names of the `train` extra's distributions (pyproject.toml; tests/test_base_install.py keeps the two
+# in step). A missing one of these is an installation without the extra, never a bug of the project.
+TRAIN_IMPORTS = frozenset({"scipy", "yaml", "tqdm", "matplotlib", "open3d", "onnx", "rosbags", "httpx"})
+
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="vxp", description="VXP camera-LiDAR place recognition.")
@@ -40,10 +45,22 @@ def main(argv: list[str] | None = None) -> int:
     if not argv or argv[0] in ("-h", "--help") or argv[0] not in SUBCOMMANDS:
         parser.parse_args(argv)  # prints help or a usage error and exits
     name = argv[0]
+    try:
+        return _run(name, argv[1:])
+    except ModuleNotFoundError as err:
+        missing = (err.name or "").partition(".")[0]
+        if missing not in TRAIN_IMPORTS:
+            raise
+        print(f"vxp {name}: error: this command needs the training dependencies (missing {missing}); "
+              "install them with pip install 'vxp[train]'", file=sys.stderr)
+        return 2
+
+
+def _run(name: str, argv: list[str]) -> int:
     module = importlib.import_module(SUBCOMMANDS[name][0])
     sub_parser = argparse.ArgumentParser(prog=f"vxp {name}", description=SUBCOMMANDS[name][1])
     module.add_arguments(sub_parser)
-    args = sub_parser.parse_args(argv[1:])
+    args = sub_parser.parse_args(argv)
     from model.errors import VxpError
 
     try:

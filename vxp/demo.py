@@ -18,9 +18,14 @@ import io
 import json
 import tarfile
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-from model.data.format import Sample
 from model.errors import VxpError
+from service.errors import ConfigError
+from service.settings import Settings
+
+if TYPE_CHECKING:  # model.data needs the training dependencies, which plain `vxp serve` must not import
+    from model.data.format import Sample
 
 REPOSITORY = Path(__file__).resolve().parents[1]
 DEMO_ARTIFACTS = REPOSITORY / "demo" / "artifacts"
@@ -69,8 +74,9 @@ def demo_store(artifacts: Path) -> Path:
     return DEMO_CACHE / f"store-{model}"
 
 
-def prepare_demo(args: argparse.Namespace) -> Sample:
-    """Fill in the service arguments of the demo; returns a night sample whose image to query with."""
+def prepare_demo() -> tuple[Path, Sample]:
+    """Generate the demo's runs and seed archive (first start only); returns the archive and a night sample whose
+    image to query with."""
     from model.data.format import HEADER_NAME, read_dataset
     from model.synth.town import generate, preset
 
@@ -83,23 +89,37 @@ def prepare_demo(args: argparse.Namespace) -> Sample:
     archive = DEMO_CACHE / "map.tar"
     if not archive.is_file():
         _seed_archive(town, archive)
-    args.artifacts = args.artifacts or DEMO_ARTIFACTS
-    args.store = args.store or demo_store(Path(args.artifacts))
-    args.seed_archive, args.seed_map, args.seed_modality = archive, "demo", "cloud"
     ds = read_dataset(town)
-    return ds.samples[int(ds.run_indices(QUERY_RUN)[40])]
+    return archive, ds.samples[int(ds.run_indices(QUERY_RUN)[40])]
+
+
+def demo_settings(args: argparse.Namespace, archive: Path) -> Settings:
+    """The service settings of the demo: the VXP_* environment variables, with demo/artifacts, a store for its model
+    and the map 'demo' filled from `archive` in their place (--artifacts and --store still choose those folders)."""
+    from service.cli import build_settings
+
+    artifacts = args.artifacts or DEMO_ARTIFACTS
+    return build_settings({"artifacts": artifacts, "store": args.store or demo_store(artifacts),
+                           "seed_archive": archive, "seed_map": "demo", "seed_modality": "cloud"})
 
 
 def run(args: argparse.Namespace) -> int:
-    from service.cli import run as serve
+    from service import cli
 
-    if args.demo:
-        query = prepare_demo(args)
-        url = f"http://{args.host}:{args.port}"
-        print(
-            "vxp serve --demo: the map 'demo' fills with the day run's LiDAR scans in the background "
-            f"(progress: curl {url}/v1/maps/demo). Then ask where a night camera image was taken:\n"
-            f"  curl -s -F file=@{query.image} -F k=3 {url}/v1/maps/demo/query\n"
-            f"It was taken at northing {query.northing:.1f}, easting {query.easting:.1f}."
-        )
-    return serve(args)
+    if not args.demo:
+        return cli.run(args)
+    archive, query = prepare_demo()
+    url = f"http://{args.host}:{args.port}"
+    print(
+        "vxp serve --demo: the map 'demo' fills with the day run's LiDAR scans in the background "
+        f"(progress: curl {url}/v1/maps/demo). Then ask where a night camera image was taken:\n"
+        f"  curl -s -F file=@{query.image} -F k=3 {url}/v1/maps/demo/query\n"
+        f"It was taken at northing {query.northing:.1f}, easting {query.easting:.1f}."
+    )
+    if args.openapi is not None:  # the spec needs no settings
+        return cli.write_openapi(args.openapi)
+    try:
+        settings = demo_settings(args, archive)
+    except ConfigError as err:
+        return cli.fail(str(err))
+    return cli.serve(settings, args)

@@ -9,15 +9,18 @@ Every layer is conv (kernel 3, padding 1, no bias: BatchNorm follows) -> BatchNo
 ReLU on the active features, so V_out (paper eq. 2) is a sparse 28^3 grid of non-negative D-dim descriptors.
 Submanifold layers on the same sites share one rulebook. The widths are configurable so that a CPU preset can
 shrink the stack (and set D to its image network's channels); the defaults are the paper's.
+The sparse convolutions run on this project's plain-PyTorch layers (the default; they script for export) or on
+spconv (`sparse_backend`, model/nets/spconv_backend.py), with the same parameters.
 """
 
 from dataclasses import dataclass
-from typing import List
+from typing import List, NamedTuple
 
 import torch
 from torch import Tensor, nn
 
 from model.errors import VxpError
+from model.nets import spconv_backend
 from model.nets.sparse_conv import (
     Rulebook,
     SparseConv3d,
@@ -52,12 +55,45 @@ class VoxelNetworkConfig:
             raise VxpError("VoxelNetworkConfig: vfe_channels and every encoder need at least one width")
 
 
+class SubmanifoldRulebook(nn.Module):
+    """The rulebook a stage's submanifold layers share (a module, so that a backend can bring its own: spconv's
+    is an SpconvRulebook, which SubMBlock passes on as it is; TorchScript sees the torch backend only)."""
+
+    def __init__(self, kernel_size: int):
+        super().__init__()
+        self.kernel_size = kernel_size
+
+    def forward(self, x: SparseTensor) -> Rulebook:
+        return submanifold_rulebook(x.indices, x.spatial_shape, self.kernel_size)
+
+
+SPARSE_BACKENDS = ("torch", "spconv")
+
+
+class SparseLayers(NamedTuple):
+    """One backend's layer classes: the convolutions (same constructors and parameters) and the stage rulebook."""
+
+    subm: type
+    conv: type
+    rulebook: type
+
+
+def sparse_layers(backend: str) -> SparseLayers:
+    """torch: model/nets/sparse_conv.py (exports to TorchScript); spconv: model/nets/spconv_backend.py."""
+    if backend == "torch":
+        return SparseLayers(SubMConv3d, SparseConv3d, SubmanifoldRulebook)
+    if backend == "spconv":
+        spconv_backend.import_spconv()  # a missing package fails here, before any layer is built
+        return SparseLayers(spconv_backend.SubMConv3d, spconv_backend.SparseConv3d, spconv_backend.SubmanifoldRulebook)
+    raise VxpError(f"sparse_backend must be one of {', '.join(SPARSE_BACKENDS)}, got {backend!r}")
+
+
 class SubMBlock(nn.Module):
     """Submanifold conv -> BN -> ReLU."""
 
-    def __init__(self, in_channels: int, out_channels: int):
+    def __init__(self, in_channels: int, out_channels: int, layers: SparseLayers):
         super().__init__()
-        self.conv = SubMConv3d(in_channels, out_channels, KERNEL, bias=False)
+        self.conv = layers.subm(in_channels, out_channels, KERNEL, bias=False)
         self.norm = nn.BatchNorm1d(out_channels, eps=BN_EPS, momentum=BN_MOMENTUM)
 
     def forward(self, x: SparseTensor, rulebook: Rulebook) -> SparseTensor:
@@ -68,9 +104,9 @@ class SubMBlock(nn.Module):
 class SparseConvBlock(nn.Module):
     """Regular sparse conv (stride s, padding 1) -> BN -> ReLU."""
 
-    def __init__(self, in_channels: int, out_channels: int, stride: int):
+    def __init__(self, in_channels: int, out_channels: int, stride: int, layers: SparseLayers):
         super().__init__()
-        self.conv = SparseConv3d(in_channels, out_channels, KERNEL, stride=stride, padding=1, bias=False)
+        self.conv = layers.conv(in_channels, out_channels, KERNEL, stride=stride, padding=1, bias=False)
         self.norm = nn.BatchNorm1d(out_channels, eps=BN_EPS, momentum=BN_MOMENTUM)
 
     def forward(self, x: SparseTensor) -> SparseTensor:
@@ -81,14 +117,14 @@ class SparseConvBlock(nn.Module):
 class SubMStage(nn.Module):
     """Submanifold blocks on one set of sites, sharing the rulebook."""
 
-    def __init__(self, in_channels: int, channels: tuple[int, ...]):
+    def __init__(self, in_channels: int, channels: tuple[int, ...], layers: SparseLayers):
         super().__init__()
         widths = (in_channels, *channels)
-        self.kernel_size = KERNEL
-        self.blocks = nn.ModuleList([SubMBlock(a, b) for a, b in zip(widths[:-1], widths[1:])])
+        self.rulebook = layers.rulebook(KERNEL)
+        self.blocks = nn.ModuleList([SubMBlock(a, b, layers) for a, b in zip(widths[:-1], widths[1:])])
 
     def forward(self, x: SparseTensor) -> SparseTensor:
-        rulebook = submanifold_rulebook(x.indices, x.spatial_shape, self.kernel_size)
+        rulebook = self.rulebook(x)
         for block in self.blocks:
             x = block(x, rulebook)
         return x
@@ -97,17 +133,21 @@ class SubMStage(nn.Module):
 class VoxelNetwork(nn.Module):
     """Voxels (from the Voxelizer, coords T x 4 with a batch column) -> V_out: sparse 28^3 grid, D channels."""
 
-    def __init__(self, voxel: VoxelConfig = VoxelConfig(), config: VoxelNetworkConfig = VoxelNetworkConfig()):
+    def __init__(self, voxel: VoxelConfig = VoxelConfig(), config: VoxelNetworkConfig = VoxelNetworkConfig(),
+                 sparse_backend: str = "torch"):
+        """sparse_backend: who runs the sparse convolutions (SPARSE_BACKENDS); the parameters are the same."""
         super().__init__()
+        layers = sparse_layers(sparse_backend)
+        self.sparse_backend = sparse_backend
         self.input_shape: List[int] = voxel.spatial_shape
         self.vfe = VFE(voxel, config.vfe_channels)
-        self.conv_input = SubMStage(config.vfe_channels[-1], (config.conv_input,))
-        self.encoder1 = SubMStage(config.conv_input, config.encoder1)
-        self.encoder2_down = SparseConvBlock(config.encoder1[-1], config.encoder2[0], stride=2)
-        self.encoder2 = SubMStage(config.encoder2[0], config.encoder2[1:])
-        self.encoder3_down = SparseConvBlock(config.encoder2[-1], config.encoder3[0], stride=1)
-        self.encoder3 = SubMStage(config.encoder3[0], config.encoder3[1:])
-        self.conv_out = SparseConvBlock(config.encoder3[-1], config.out_channels, stride=2)
+        self.conv_input = SubMStage(config.vfe_channels[-1], (config.conv_input,), layers)
+        self.encoder1 = SubMStage(config.conv_input, config.encoder1, layers)
+        self.encoder2_down = SparseConvBlock(config.encoder1[-1], config.encoder2[0], stride=2, layers=layers)
+        self.encoder2 = SubMStage(config.encoder2[0], config.encoder2[1:], layers)
+        self.encoder3_down = SparseConvBlock(config.encoder2[-1], config.encoder3[0], stride=1, layers=layers)
+        self.encoder3 = SubMStage(config.encoder3[0], config.encoder3[1:], layers)
+        self.conv_out = SparseConvBlock(config.encoder3[-1], config.out_channels, stride=2, layers=layers)
         self.out_channels = config.out_channels
         self.output_shape: List[int] = self._output_shape(self.input_shape)
 

@@ -170,19 +170,21 @@ def parity_samples(dataset: PlaceDataset, count: int) -> np.ndarray:
 
 def check_parity(
     image_net: ImageNetwork, image_cfg: ImageNetworkConfig, cloud_net: CloudNetwork, folder: Path,
-    dataset: PlaceDataset, indices: np.ndarray, progress: bool = True,
+    dataset: PlaceDataset, indices: np.ndarray, progress: bool = True, device: torch.device | str = "cpu",
 ) -> Parity:
-    """Exported (the files in `folder`, loaded as the service loads them) vs eager descriptors on `indices`."""
+    """Exported (the files in `folder`, loaded on the CPU as the service loads them) vs eager descriptors on
+    `indices`, the eager networks on `device` (they are moved there)."""
+    image_net, cloud_net = image_net.to(device), cloud_net.to(device)
     images = ImageCache(dataset, indices, image_cfg.image_width, image_cfg.image_height, progress=False)
     session = onnx_session(folder / IMAGE_FILE)
     scripted = torch.jit.load(str(folder / CLOUD_FILE)).eval()
     eager_img, onnx_img, eager_cloud, script_cloud = [], [], [], []
     with torch.no_grad():
         for k, i in enumerate(tqdm(indices, desc="parity", unit="sample", disable=not progress, leave=False)):
-            eager_img.append(image_net(images.batch([i]))[1][0].numpy())
+            eager_img.append(image_net(images.batch([i]).to(device))[1][0].cpu().numpy())
             onnx_img.append(session.run([IMAGE_OUTPUT], {IMAGE_INPUT: images.images[k : k + 1]})[0][0])
             cloud = cloud_tensor(dataset, i)
-            eager_cloud.append(cloud_net(cloud)[0].numpy())
+            eager_cloud.append(cloud_net(cloud.to(device))[0].cpu().numpy())
             script_cloud.append(scripted(cloud).numpy())
     exported = {"2D": np.stack(onnx_img), "3D": np.stack(script_cloud)}
     eager = {"2D": np.stack(eager_img), "3D": np.stack(eager_cloud)}
@@ -235,8 +237,12 @@ def checkpoints(run_dir: Path) -> tuple[Path, Path]:
     return checkpoint_path(run_dir, IMAGE_STAGE), checkpoint_path(run_dir, GLOBAL_STAGE)
 
 
-def export_run(run_dir: Path, out: Path, samples: int = 16, overwrite: bool = False, progress: bool = True) -> dict[str, object]:
-    """Write the artifact folder of a trained run to `out` once parity holds; returns the manifest."""
+def export_run(
+    run_dir: Path, out: Path, samples: int = 16, overwrite: bool = False, progress: bool = True,
+    device: torch.device | str = "cpu",
+) -> dict[str, object]:
+    """Write the artifact folder of a trained run to `out` once parity holds; returns the manifest. The encoders are
+    exported from the CPU, so the artifacts load on a CPU; `device` runs the eager side of the parity check."""
     run_dir, out = Path(run_dir), Path(out)
     if out.exists() and not overwrite:
         raise VxpError(f"export: {out} already exists; remove it or pass --force to replace it")
@@ -255,7 +261,7 @@ def export_run(run_dir: Path, out: Path, samples: int = 16, overwrite: bool = Fa
     try:
         export_image_encoder(image_net, image_cfg.image_height, image_cfg.image_width, staging / IMAGE_FILE)
         export_cloud_encoder(cloud_net, staging / CLOUD_FILE)
-        parity = check_parity(image_net, image_cfg, cloud_net, staging, dataset, indices, progress)
+        parity = check_parity(image_net, image_cfg, cloud_net, staging, dataset, indices, progress, device)
         failures = parity.failures()
         if failures:
             shown = "; ".join(failures[:5]) + (f"; and {len(failures) - 5} more" if len(failures) > 5 else "")

@@ -22,6 +22,7 @@ from tqdm import tqdm
 
 from model.data.format import PlaceDataset
 from model.data.loading import ImageCache, cloud_tensor
+from model.device import DEVICE_HELP, resolve_device
 from model.errors import VxpError
 from model.eval.plots import plot_pair_on_trajectory, plot_recall_curves
 from model.eval.recall import Evaluation, RunSamples, evaluate_run_pairs, write_results_json, write_results_markdown
@@ -60,35 +61,42 @@ def _dataset_key(dataset: PlaceDataset) -> str:
     return digest.hexdigest()[:16]
 
 
-def _image_encoder(run_dir: Path, dataset: PlaceDataset, batch_size: int = 32) -> Callable[[np.ndarray], np.ndarray]:
+def _image_encoder(
+    run_dir: Path, dataset: PlaceDataset, device: torch.device, batch_size: int = 32
+) -> Callable[[np.ndarray], np.ndarray]:
     net, cfg = load_image_network(run_dir)
+    net.to(device)
 
     def encode(indices: np.ndarray) -> np.ndarray:
         cache = ImageCache(dataset, indices, cfg.image_width, cfg.image_height, progress=False)
         out = []
         with torch.no_grad():
             for start in range(0, len(indices), batch_size):
-                out.append(net(cache.batch(indices[start : start + batch_size]))[1].numpy())
+                batch = cache.batch(indices[start : start + batch_size]).to(device, non_blocking=True)
+                out.append(net(batch)[1].cpu().numpy())
         return np.concatenate(out)
 
     return encode
 
 
-def _cloud_encoder(run_dir: Path, dataset: PlaceDataset, batch_size: int = 8) -> Callable[[np.ndarray], np.ndarray]:
-    net = load_cloud_network(checkpoint_path(run_dir, GLOBAL_STAGE))
+def _cloud_encoder(
+    run_dir: Path, dataset: PlaceDataset, device: torch.device, batch_size: int = 8
+) -> Callable[[np.ndarray], np.ndarray]:
+    net = load_cloud_network(checkpoint_path(run_dir, GLOBAL_STAGE)).to(device)
 
     def encode(indices: np.ndarray) -> np.ndarray:
         out = []
         with torch.no_grad():
             for start in range(0, len(indices), batch_size):
-                out.append(net([cloud_tensor(dataset, i) for i in indices[start : start + batch_size]]).numpy())
+                clouds = [cloud_tensor(dataset, i).to(device, non_blocking=True) for i in indices[start : start + batch_size]]
+                out.append(net(clouds).cpu().numpy())
         return np.concatenate(out)
 
     return encode
 
 
 def run_descriptors(
-    run_dir: Path, dataset: PlaceDataset, modality: str, progress: bool = True
+    run_dir: Path, dataset: PlaceDataset, modality: str, progress: bool = True, device: torch.device | str = "cpu"
 ) -> dict[str, np.ndarray]:
     """Per run of the dataset, one descriptor row per sample (in the run's sample order), cached on disk."""
     stage = STAGES[modality]
@@ -104,7 +112,7 @@ def run_descriptors(
         path = cache_dir / f"{run}.{modality}.{key}.npy"
         if not path.is_file():
             if encoder is None:
-                encoder = (_image_encoder if modality == "image" else _cloud_encoder)(run_dir, dataset)
+                encoder = (_image_encoder if modality == "image" else _cloud_encoder)(run_dir, dataset, torch.device(device))
             descriptors = encoder(dataset.run_indices(run)).astype(np.float32)
             with atomic_file(path) as fh:  # an interrupted eval leaves no truncated .npy to be read later
                 np.save(fh, descriptors)
@@ -113,7 +121,8 @@ def run_descriptors(
 
 
 def evaluate_run(
-    run_dir: Path, dataset: PlaceDataset, modes: list[str] | None = None, out_dir: Path | None = None, progress: bool = True
+    run_dir: Path, dataset: PlaceDataset, modes: list[str] | None = None, out_dir: Path | None = None,
+    progress: bool = True, device: torch.device | str = "cpu",
 ) -> dict[str, Evaluation]:
     """Evaluate the given modes (default: all four) and write the JSON, markdown and plots."""
     modes = list(MODES) if modes is None else modes
@@ -123,7 +132,8 @@ def evaluate_run(
     out_dir = Path(run_dir) / "eval" if out_dir is None else Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     runs = {run: RunSamples.from_dataset(dataset, run) for run in dataset.runs}
-    descriptors = {m: run_descriptors(run_dir, dataset, m, progress) for m in sorted({x for mode in modes for x in MODES[mode]})}
+    modalities = sorted({x for mode in modes for x in MODES[mode]})
+    descriptors = {m: run_descriptors(run_dir, dataset, m, progress, device) for m in modalities}
     results = {}
     for mode in modes:
         query, database = MODES[mode]
@@ -145,6 +155,7 @@ def add_arguments(parser) -> None:
     parser.add_argument("--dataset", type=Path, help="place dataset to evaluate on (default: the run's own)")
     parser.add_argument("--modes", nargs="+", default=list(MODES), choices=list(MODES), help="retrieval modes")
     parser.add_argument("--out", type=Path, help="output folder (default RUN/eval)")
+    parser.add_argument("--device", default="auto", help=f"where to compute the descriptors: {DEVICE_HELP}")
     parser.add_argument("--quiet", action="store_true", help="no progress bars")
 
 
@@ -153,6 +164,7 @@ def run(args) -> int:
     from model.eval.recall import markdown_tables
 
     dataset = read_dataset(args.dataset if args.dataset is not None else run_dataset(args.run))
-    results = evaluate_run(args.run, dataset, args.modes, args.out, progress=not args.quiet)
+    device = resolve_device(args.device)
+    results = evaluate_run(args.run, dataset, args.modes, args.out, progress=not args.quiet, device=device)
     print(markdown_tables(results))
     return 0

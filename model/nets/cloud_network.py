@@ -11,7 +11,7 @@ A cloud with no voxel inside the image pools to zeros and gets the head's bias a
 """
 
 from dataclasses import dataclass, field
-from typing import List, Optional, Union
+from typing import List, Optional, Tuple, Union
 
 import torch
 from torch import Tensor, nn
@@ -46,10 +46,14 @@ class CloudNetworkConfig:
 
 
 class CloudNetwork(nn.Module):
-    def __init__(self, calibration: Calibration, config: CloudNetworkConfig = CloudNetworkConfig()):
+    def __init__(self, calibration: Calibration, config: CloudNetworkConfig = CloudNetworkConfig(),
+                 sparse_backend: str = "torch"):
+        """sparse_backend "spconv" trains with spconv (model/nets/voxel_network.py SPARSE_BACKENDS); its state_dict
+        loads into a "torch" network, the one that scripts for export. It is no part of the config, so a
+        checkpoint's config is the same whichever backend trained it."""
         super().__init__()
         self.voxelizer = Voxelizer(config.voxel)
-        self.voxel_network = VoxelNetwork(config.voxel, config.network)
+        self.voxel_network = VoxelNetwork(config.voxel, config.network, sparse_backend)
         output_shape = self.voxel_network.output_shape
         if config.projection == "perspective":
             self.projection = VoxelPixelProjection(calibration, config.voxel, output_shape)
@@ -96,12 +100,21 @@ class CloudNetwork(nn.Module):
         batch = _as_list(clouds)
         return self.describe(self.project(self._encode(batch), lidar_to_camera, intrinsics), len(batch))
 
+    def voxelize(self, clouds: List[Tensor]) -> Tuple[Tensor, Tensor, Tensor]:
+        """The voxeliser alone (voxels, num_points, coords with the batch column), on the clouds' device: the
+        training input pipeline runs it on the CPU ahead of the step (model/data/pipeline.py)."""
+        return self.voxelizer.batch(_as_list(clouds))
+
+    def encode_voxels(self, voxels: Tensor, num_points: Tensor, coords: Tensor, batch_size: int) -> SparseTensor:
+        """V_out from the voxeliser's output, which must be on the network's device."""
+        x = self.voxel_network(voxels, num_points, coords, batch_size)
+        # Under a training stage's low-precision autocast the features come out bf16 / fp16; what follows them is
+        # fp32 (a no-op in fp32).
+        return with_features(x, x.features.float())
+
     def _encode(self, batch: List[Tensor]) -> SparseTensor:
         voxels, num_points, coords = self.voxelizer.batch(batch)
-        x = self.voxel_network(voxels, num_points, coords, len(batch))
-        # Under a training stage's bf16 autocast the features come out bf16; what follows them is fp32 (a no-op
-        # in fp32).
-        return with_features(x, x.features.float())
+        return self.encode_voxels(voxels, num_points, coords, len(batch))
 
 
 def _as_list(clouds: Union[Tensor, List[Tensor]]) -> List[Tensor]:

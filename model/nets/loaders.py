@@ -67,14 +67,17 @@ def cloud_checkpoint(net: CloudNetwork, cfg: CloudNetworkConfig, calibration: Ca
     return {"state_dict": net.state_dict(), "config": to_dict(cfg), "calibration": dataclasses.asdict(calibration)}
 
 
-def load_cloud_checkpoint(path: Path) -> tuple[CloudNetwork, CloudNetworkConfig, Calibration]:
-    """A cloud network saved by stage 2 or 3 (`cloud_checkpoint`), in eval mode, with its config and camera."""
+def load_cloud_checkpoint(
+    path: Path, sparse_backend: str = "torch"
+) -> tuple[CloudNetwork, CloudNetworkConfig, Calibration]:
+    """A cloud network saved by stage 2 or 3 (`cloud_checkpoint`), in eval mode, with its config and camera. The
+    weights are the same whichever sparse backend trained them, so any backend loads them."""
     saved = load_weights(path)
     cfg, calibration = from_dict(CloudNetworkConfig, saved["config"]), from_dict(Calibration, saved["calibration"])
-    net = CloudNetwork(calibration, cfg)
+    net = CloudNetwork(calibration, cfg, sparse_backend)
     net.load_state_dict(saved["state_dict"])
     return net.eval(), cfg, calibration
 
 
-def load_cloud_network(path: Path) -> CloudNetwork:
-    return load_cloud_checkpoint(path)[0]
+def load_cloud_network(path: Path, sparse_backend: str = "torch") -> CloudNetwork:
+    return load_cloud_checkpoint(path, sparse_backend)[0]

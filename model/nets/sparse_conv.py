@@ -179,17 +179,25 @@ class GatherMatmul(torch.autograd.Function):
     scatter-add it, and would keep the whole gathered matrix for the weight gradient."""
 
     @staticmethod
-    @torch.amp.custom_fwd(device_type="cpu")
     def forward(ctx, features: Tensor, weight: Tensor, table: Tensor, symmetric: bool) -> Tensor:  # weight: k^3 C_in x C_out
         source = with_zero_row(features)
         ctx.save_for_backward(source, weight, table)  # the weight gradient gathers from the same padded rows
         ctx.symmetric = symmetric
+        # The backward runs under the forward's autocast, on whichever device the features are (what
+        # torch.amp.custom_fwd / custom_bwd do for one fixed device type).
+        ctx.device_type = features.device.type
+        ctx.autocast = torch.is_autocast_enabled(ctx.device_type), torch.get_autocast_dtype(ctx.device_type)
         # ROWS_PER_BLOCK read at call time (not gather_matmul's default, bound at import) so tests can vary it
         return gather_matmul(source, table, weight, ROWS_PER_BLOCK)
 
     @staticmethod
-    @torch.amp.custom_bwd(device_type="cpu")  # under a bf16 autocast the backward's GEMMs run in bf16 too
     def backward(ctx, grad: Tensor):
+        enabled, dtype = ctx.autocast
+        with torch.autocast(ctx.device_type, dtype=dtype, enabled=enabled):  # under autocast, the GEMMs in low precision
+            return GatherMatmul._backward(ctx, grad)
+
+    @staticmethod
+    def _backward(ctx, grad: Tensor):
         source, weight, table = ctx.saved_tensors
         offsets, c_in, c_out = table.size(1), source.size(1), weight.size(1)
         grad_features = grad_weight = None

@@ -12,7 +12,10 @@ import argparse
 import shutil
 from pathlib import Path
 
+import torch
+
 from model.data.format import PlaceDataset, read_dataset
+from model.device import DEVICE_HELP, resolve_device
 from model.errors import VxpError
 from model.nets.loaders import CHECKPOINT_NAME, IMAGE_STAGE
 from model.train.global_stage import train_global
@@ -32,6 +35,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                         help="override a config value, e.g. train_image.epochs=5 (new runs only; repeatable)")
     parser.add_argument("--image-from", type=Path, help="reuse the trained image network of another run folder")
+    parser.add_argument("--device", default="auto", help=f"where to train: {DEVICE_HELP}; a run may resume on another")
+    parser.add_argument("--workers", type=int, default=0, metavar="N",
+                        help="input-pipeline processes preparing the batches ahead of each step (default 0: in the"
+                             " training process; the batches are the same whatever N)")
     parser.add_argument("--quiet", action="store_true", help="no progress bars")
 
 
@@ -60,21 +67,28 @@ def reuse_image_network(run_dir: Path, source: Path, cfg: RunConfig) -> None:
         shutil.copytree(src, dst, dirs_exist_ok=True)
 
 
-def train_stage(run_dir: Path, dataset: PlaceDataset, cfg: RunConfig, stage: str, progress: bool = True) -> Path:
-    """Train (or resume, or skip when finished) one stage of a run; returns its model.pt."""
+def train_stage(
+    run_dir: Path, dataset: PlaceDataset, cfg: RunConfig, stage: str, progress: bool = True,
+    device: torch.device | str = "cpu", workers: int = 0,
+) -> Path:
+    """Train (or resume, or skip when finished) one stage of a run on a device, its batches prepared by `workers`
+    input-pipeline processes; returns its model.pt."""
     if stage == "image":
-        return train_image(run_dir, dataset, cfg.image, cfg.train_image, cfg.seed, progress)
+        return train_image(run_dir, dataset, cfg.image, cfg.train_image, cfg.seed, progress, device, workers)
     if stage == "local":
-        return train_local(run_dir, dataset, cfg.cloud, cfg.train_local, cfg.seed, progress)
-    return train_global(run_dir, dataset, cfg.cloud, cfg.train_global, cfg.seed, progress)
+        return train_local(run_dir, dataset, cfg.cloud, cfg.train_local, cfg.seed, progress, device, workers)
+    return train_global(run_dir, dataset, cfg.cloud, cfg.train_global, cfg.seed, progress, device, workers)
 
 
 def run(args: argparse.Namespace) -> int:
+    device = resolve_device(args.device)
+    if args.workers < 0:
+        raise VxpError(f"--workers {args.workers}: must be 0 or more")
     cfg = prepare_run(args.run, args.dataset, args.preset, args.overrides)
     with lock_run(args.run):
         if args.image_from is not None:
             reuse_image_network(args.run, args.image_from, cfg)
         dataset = read_dataset(cfg.dataset)
         for stage in STAGES if args.stage == "all" else (args.stage,):
-            print(f"stage {stage}: {train_stage(args.run, dataset, cfg, stage, not args.quiet)}")
+            print(f"stage {stage}: {train_stage(args.run, dataset, cfg, stage, not args.quiet, device, args.workers)}")
     return 0

@@ -21,6 +21,7 @@ does to recall: benchmarks/validation.md.
 
 from __future__ import annotations
 
+from functools import partial
 from pathlib import Path
 
 import numpy as np
@@ -29,6 +30,7 @@ from tqdm import tqdm
 
 from model.data.format import PlaceDataset
 from model.data.loading import ImageCache, cloud_tensor
+from model.data.pipeline import batch_generator, prepared
 from model.nets.cloud_network import CloudNetwork, CloudNetworkConfig
 from model.nets.image_network import ImageNetwork
 from model.nets.loaders import GLOBAL_STAGE, LOCAL_STAGE, checkpoint_path, cloud_checkpoint, load_cloud_network
@@ -36,45 +38,55 @@ from model.train.augment import joint_mirror, random_rigid
 from model.train.local_stage import teacher_and_images
 from model.train.losses import global_loss
 from model.train.run_config import GlobalTrainConfig
-from model.train.runner import StageRun, adam_with_step_decay, autocast, fit, shuffled_batches
+from model.train.runner import StageRun, adam_with_step_decay, autocast, fit, shuffled_batches, use_sparse_backend
 
 
 def train_global(
-    run_dir: Path, dataset: PlaceDataset, cloud_cfg: CloudNetworkConfig, cfg: GlobalTrainConfig, seed: int, progress: bool = True
+    run_dir: Path, dataset: PlaceDataset, cloud_cfg: CloudNetworkConfig, cfg: GlobalTrainConfig, seed: int,
+    progress: bool = True, device: torch.device | str = "cpu", workers: int = 0,
 ) -> Path:
-    run = StageRun(run_dir, GLOBAL_STAGE, ["lr"])
+    run = StageRun(run_dir, GLOBAL_STAGE, ["lr"], device)
     if run.finished:
         return run.model_path
-    teacher, images, train_idx = teacher_and_images(run_dir, dataset, progress)
+    teacher, images, train_idx = teacher_and_images(run_dir, dataset, progress, device)
     calibration = dataset.header.calibration
     torch.manual_seed(seed)
+    use_sparse_backend(cfg.sparse_backend, device)
     if cfg.init == "local":
-        net = load_cloud_network(checkpoint_path(run_dir, LOCAL_STAGE)).train()
+        net = load_cloud_network(checkpoint_path(run_dir, LOCAL_STAGE), cfg.sparse_backend).train()
     else:
-        net = CloudNetwork(calibration, cloud_cfg)
+        net = CloudNetwork(calibration, cloud_cfg, cfg.sparse_backend)
+    net.to(device)
     if cfg.head == "least_squares" and not run.resumable:
         # epoch 0's batches: the batch statistics the first steps will see
         least_squares_head(net, dataset, teacher, images, shuffled_batches(train_idx, cfg.batch_size, seed, 0), progress)
     optimizer, scheduler = adam_with_step_decay(net.parameters(), cfg)
 
-    def step(batch: np.ndarray, rng: torch.Generator):
+    def load(epoch: int, position: int, batch: np.ndarray) -> tuple[torch.Tensor, tuple[torch.Tensor, ...], int]:
+        """In the input pipeline, on the CPU: each pair jointly augmented (rigid motion, mirror), the images
+        stacked and the clouds voxelised."""
+        rng = batch_generator(seed, epoch, position)
         pairs = []
         for i in batch:
             image, cloud = images.tensor(i), random_rigid(cloud_tensor(dataset, i), cfg.augment, rng)
             if float(torch.rand((), generator=rng)) < cfg.augment.mirror_p:
                 image, cloud = joint_mirror(image, cloud)
             pairs.append((image, cloud))
+        return torch.stack([image for image, _ in pairs]), net.voxelize([cloud for _, cloud in pairs]), len(pairs)
+
+    def step(batch: tuple[torch.Tensor, tuple[torch.Tensor, ...], int]):
+        image_batch, voxelized, size = batch
         with torch.no_grad():
-            _, target = teacher(torch.stack([image for image, _ in pairs]))
-        with autocast(cfg.precision):
-            encoded = net.encode([cloud for _, cloud in pairs])
-        loss = global_loss(net.describe(net.project(encoded), len(pairs)), target)
+            _, target = teacher(image_batch.to(device, non_blocking=True))
+        with autocast(cfg.precision, device):
+            encoded = net.encode_voxels(*(t.to(device, non_blocking=True) for t in voxelized), size)
+        loss = global_loss(net.describe(net.project(encoded), size), target)
         return loss, {"loss": float(loss.detach())}
 
     steps = fit(
         run, net, optimizer, scheduler, cfg.epochs,
-        lambda epoch: shuffled_batches(train_idx, cfg.batch_size, seed, epoch),
-        step, seed, "stage 3 global", progress,
+        lambda epoch: prepared(shuffled_batches(train_idx, cfg.batch_size, seed, epoch), partial(load, epoch), workers, device),
+        step, "stage 3 global", progress, precision=cfg.precision,
     )
     summary = {"epochs": cfg.epochs, "steps": steps, "train_samples": len(train_idx), "init": cfg.init}
     if cfg.recalibrate_bias:
@@ -101,15 +113,16 @@ def least_squares_head(
     statistics): a network from scratch has running statistics that describe nothing yet, and a head fitted to
     eval-mode features would start the global-only ablation with a loss far above its mean-prediction loss
     (benchmarks/synthetic.md). The running statistics those passes update are put back."""
+    device = net.head.weight.device
     buffers = {name: buffer.clone() for name, buffer in net.named_buffers()}
     was_training = net.training
     net.train()
     pooled, targets = [], []
     with torch.no_grad():
         for batch in tqdm(batches, desc="stage 3 least-squares head", disable=not progress, leave=False):
-            projected = net.local_features([cloud_tensor(dataset, i) for i in batch])
+            projected = net.local_features([cloud_tensor(dataset, i).to(device) for i in batch])
             pooled.append(net.gem.pool_segments(projected.features, projected.batch, len(batch)).double())
-            targets.append(teacher(images.batch(batch))[1].double())
+            targets.append(teacher(images.batch(batch).to(device))[1].double())
         for name, buffer in net.named_buffers():
             buffer.copy_(buffers[name])
     x, y = torch.cat(pooled), torch.cat(targets)
@@ -117,7 +130,8 @@ def least_squares_head(
     xc = x - x_mean
     gram = xc.T @ xc
     penalty = ridge * float(gram.diagonal().mean()) + 1e-12
-    weight = torch.linalg.solve(gram + penalty * torch.eye(gram.shape[0], dtype=gram.dtype), xc.T @ (y - y_mean)).T
+    identity = torch.eye(gram.shape[0], dtype=gram.dtype, device=gram.device)
+    weight = torch.linalg.solve(gram + penalty * identity, xc.T @ (y - y_mean)).T
     with torch.no_grad():
         net.head.weight.copy_(weight.float())
         net.head.bias.copy_((y_mean - weight @ x_mean).float())
@@ -138,12 +152,13 @@ def recalibrate_bias(
     those samples is zero: for the trained weights this bias has the least squared error. Leaves net in eval
     mode."""
     net.eval()
-    residual = torch.zeros(net.head.bias.shape, dtype=torch.float64)
+    device = net.head.bias.device
+    residual = torch.zeros(net.head.bias.shape, dtype=torch.float64, device=device)
     with torch.no_grad():
         for start in tqdm(range(0, len(indices), batch_size), desc="stage 3 bias recalibration", disable=not progress, leave=False):
             batch = indices[start : start + batch_size]
-            predicted = net([cloud_tensor(dataset, i) for i in batch])
-            residual += (teacher(images.batch(batch))[1] - predicted).double().sum(0)
+            predicted = net([cloud_tensor(dataset, i).to(device) for i in batch])
+            residual += (teacher(images.batch(batch).to(device))[1] - predicted).double().sum(0)
         shift = (residual / len(indices)).float()
         net.head.bias.add_(shift)
     return shift

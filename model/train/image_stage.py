@@ -7,6 +7,7 @@ LambdaLR factor max(decay ** (epoch // every), 1e-6 / lr) as in the reference.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from functools import partial
 from pathlib import Path
 
 import torch
@@ -14,11 +15,12 @@ import torch
 from model.data.format import PlaceDataset
 from model.data.geometry import train_test_split
 from model.data.loading import ImageCache
+from model.data.pipeline import batch_generator, prepared
 from model.nets.image_network import ImageNetworkConfig, build_image_network
 from model.nets.loaders import IMAGE_STAGE
 from model.train.augment import ImageAugmentConfig, augment_images
 from model.train.losses import batch_hard_triplet_loss
-from model.train.runner import OptimizerConfig, StageRun, adam_with_step_decay, fit
+from model.train.runner import OptimizerConfig, StageRun, adam_with_step_decay, autocast, check_precision, fit
 from model.train.sampler import (
     BatchExpansion,
     PositivePairBatchSampler,
@@ -35,12 +37,17 @@ class ImageTrainConfig(OptimizerConfig):
     margin: float = 0.3
     batch: BatchExpansion = field(default_factory=BatchExpansion)
     augment: ImageAugmentConfig = field(default_factory=ImageAugmentConfig)
+    precision: str = "fp32"  # autocast of the image network's forward: fp32 | bf16 | fp16 (model/train/runner.py)
+
+    def __post_init__(self) -> None:
+        check_precision(self.precision, "train_image")
 
 
 def train_image(
-    run_dir: Path, dataset: PlaceDataset, net_cfg: ImageNetworkConfig, cfg: ImageTrainConfig, seed: int, progress: bool = True
+    run_dir: Path, dataset: PlaceDataset, net_cfg: ImageNetworkConfig, cfg: ImageTrainConfig, seed: int,
+    progress: bool = True, device: torch.device | str = "cpu", workers: int = 0,
 ) -> Path:
-    run = StageRun(run_dir, IMAGE_STAGE, ["batch_size", "non_zero_share", "lr"])
+    run = StageRun(run_dir, IMAGE_STAGE, ["batch_size", "non_zero_share", "lr"], device)
     if run.finished:
         return run.model_path
     train_idx, _ = train_test_split(dataset)
@@ -48,32 +55,37 @@ def train_image(
     images = ImageCache(dataset, train_idx, net_cfg.image_width, net_cfg.image_height, progress)
     torch.manual_seed(seed)
     # Channels-last: the CPU convolutions (depthwise ones above all) run faster in it (benchmarks/training.md).
-    net = build_image_network(net_cfg).to(memory_format=torch.channels_last)
+    net = build_image_network(net_cfg).to(device, memory_format=torch.channels_last)
     optimizer, scheduler = adam_with_step_decay(net.parameters(), cfg)
     epoch_stats = []
+
+    def load(epoch: int, position: int, batch: list[int]) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """In the input pipeline, on the CPU: the augmented images and the batch's positive and negative masks."""
+        x = augment_images(images.batch(batch), cfg.augment, batch_generator(seed, epoch, position))
+        return (x, *batch_masks(dataset, batch))
 
     def batches(epoch: int):
         sampler.set_epoch(epoch)
         epoch_stats.clear()
-        return list(sampler)
+        return prepared(list(sampler), partial(load, epoch), workers, device)
 
-    def step(batch: list[int], rng: torch.Generator):
-        x = augment_images(images.batch(batch), cfg.augment, rng).contiguous(memory_format=torch.channels_last)
-        positive, negative = batch_masks(dataset, batch)
-        _, descriptors = net(x)
-        loss, stats = batch_hard_triplet_loss(descriptors, positive, negative, cfg.margin)
+    def step(batch: tuple[torch.Tensor, torch.Tensor, torch.Tensor]):
+        x, positive, negative = (t.to(device, non_blocking=True) for t in batch)
+        with autocast(cfg.precision, device):
+            _, descriptors = net(x.contiguous(memory_format=torch.channels_last))
+        loss, stats = batch_hard_triplet_loss(descriptors.float(), positive, negative, cfg.margin)
         epoch_stats.append(stats)
-        row = {"loss": stats.loss, "batch_size": len(batch), "non_zero_share": stats.non_zero_share}
+        row = {"loss": stats.loss, "batch_size": len(x), "non_zero_share": stats.non_zero_share}
         return (loss if stats.num_non_zero_triplets else None), row
 
     def restore(state: dict) -> None:
         sampler.batch_size = state["batch_size"]
 
     steps = fit(
-        run, net, optimizer, scheduler, cfg.epochs, batches, step, seed, "stage 1 image", progress,
+        run, net, optimizer, scheduler, cfg.epochs, batches, step, "stage 1 image", progress,
         end_epoch=lambda rows: sampler.expand(epoch_non_zero_share(epoch_stats)),
         extra_state=lambda: {"batch_size": sampler.batch_size},
-        restore=restore,
+        restore=restore, precision=cfg.precision,
     )
     run.finish(
         {"state_dict": net.state_dict(), "config": net_cfg.to_dict()},

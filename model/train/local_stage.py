@@ -15,47 +15,58 @@ import torch
 from model.data.format import PlaceDataset
 from model.data.geometry import train_test_split
 from model.data.loading import ImageCache, cloud_tensor
+from model.data.pipeline import prepared
 from model.nets.cloud_network import CloudNetwork, CloudNetworkConfig
 from model.nets.image_network import ImageNetwork
 from model.nets.loaders import LOCAL_STAGE, cloud_checkpoint, load_image_network
 from model.train.losses import local_loss
 from model.train.run_config import LocalTrainConfig
-from model.train.runner import StageRun, adam_with_step_decay, autocast, fit, shuffled_batches
+from model.train.runner import StageRun, adam_with_step_decay, autocast, fit, shuffled_batches, use_sparse_backend
 
 
-def teacher_and_images(run_dir: Path, dataset: PlaceDataset, progress: bool) -> tuple[ImageNetwork, ImageCache, np.ndarray]:
-    """What stages 2 and 3 share: the frozen stage-1 network, the training split and its images at that
-    network's resolution."""
+def teacher_and_images(
+    run_dir: Path, dataset: PlaceDataset, progress: bool, device: torch.device | str = "cpu"
+) -> tuple[ImageNetwork, ImageCache, np.ndarray]:
+    """What stages 2 and 3 share: the frozen stage-1 network (on the device), the training split and its images
+    at that network's resolution."""
     teacher, image_cfg = load_image_network(run_dir)
+    teacher.to(device)
     train_idx, _ = train_test_split(dataset)
     return teacher, ImageCache(dataset, train_idx, image_cfg.image_width, image_cfg.image_height, progress), train_idx
 
 
 def train_local(
-    run_dir: Path, dataset: PlaceDataset, cloud_cfg: CloudNetworkConfig, cfg: LocalTrainConfig, seed: int, progress: bool = True
+    run_dir: Path, dataset: PlaceDataset, cloud_cfg: CloudNetworkConfig, cfg: LocalTrainConfig, seed: int,
+    progress: bool = True, device: torch.device | str = "cpu", workers: int = 0,
 ) -> Path:
-    run = StageRun(run_dir, LOCAL_STAGE, ["voxels", "lr"])
+    run = StageRun(run_dir, LOCAL_STAGE, ["voxels", "lr"], device)
     if run.finished:
         return run.model_path
-    teacher, images, train_idx = teacher_and_images(run_dir, dataset, progress)
+    teacher, images, train_idx = teacher_and_images(run_dir, dataset, progress, device)
     calibration = dataset.header.calibration
     torch.manual_seed(seed)
-    net = CloudNetwork(calibration, cloud_cfg)
+    use_sparse_backend(cfg.sparse_backend, device)
+    net = CloudNetwork(calibration, cloud_cfg, cfg.sparse_backend).to(device)
     optimizer, scheduler = adam_with_step_decay(net.parameters(), cfg)
 
-    def step(batch: np.ndarray, rng: torch.Generator):
+    def load(position: int, batch: np.ndarray) -> tuple[torch.Tensor, tuple[torch.Tensor, ...], int]:
+        """In the input pipeline, on the CPU: the batch's images and its voxelised clouds."""
+        return images.batch(batch), net.voxelize([cloud_tensor(dataset, i) for i in batch]), len(batch)
+
+    def step(batch: tuple[torch.Tensor, tuple[torch.Tensor, ...], int]):
+        image_batch, voxelized, size = batch
         with torch.no_grad():
-            image_map, _ = teacher(images.batch(batch))
-        with autocast(cfg.precision):
-            encoded = net.encode([cloud_tensor(dataset, i) for i in batch])
+            image_map, _ = teacher(image_batch.to(device, non_blocking=True))
+        with autocast(cfg.precision, device):
+            encoded = net.encode_voxels(*(t.to(device, non_blocking=True) for t in voxelized), size)
         projected = net.project(encoded)
         loss = local_loss(projected.features, image_map, projected.batch, projected.v, projected.u, projected.depth)
         return loss, {"loss": float(loss.detach()), "voxels": int(projected.features.shape[0])}
 
     steps = fit(
         run, net, optimizer, scheduler, cfg.epochs,
-        lambda epoch: shuffled_batches(train_idx, cfg.batch_size, seed, epoch),
-        step, seed, "stage 2 local", progress,
+        lambda epoch: prepared(shuffled_batches(train_idx, cfg.batch_size, seed, epoch), load, workers, device),
+        step, "stage 2 local", progress, precision=cfg.precision,
     )
     run.finish(cloud_checkpoint(net, cloud_cfg, calibration), {"epochs": cfg.epochs, "steps": steps, "train_samples": len(train_idx)})
     return run.model_path

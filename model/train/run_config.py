@@ -24,15 +24,25 @@ from model.train.runner import OptimizerConfig, check_precision
 CONFIG_NAME = "config.yaml"
 
 
+SPARSE_BACKENDS = ("torch", "spconv")
+
+
+def check_sparse_backend(backend: str, section: str) -> None:
+    if backend not in SPARSE_BACKENDS:
+        raise VxpError(f"{section}.sparse_backend must be one of {', '.join(SPARSE_BACKENDS)}, got {backend!r}")
+
+
 @dataclass(frozen=True)
 class LocalTrainConfig(OptimizerConfig):
     """Stage 2 (reference: Adam lr 1e-4, weight decay 1e-6, batch 8, 30 epochs, x0.95 every 2 epochs)."""
 
     batch_size: int = 8
-    precision: str = "fp32"  # "bf16": the cloud encoder under bfloat16 autocast (model/train/runner.py)
+    precision: str = "fp32"  # fp32 | bf16 | fp16: the cloud encoder under autocast (model/train/runner.py)
+    sparse_backend: str = "torch"  # torch (this project's, exports to TorchScript) | spconv (where installed)
 
     def __post_init__(self) -> None:
         check_precision(self.precision, "train_local")
+        check_sparse_backend(self.sparse_backend, "train_local")
 
 
 @dataclass(frozen=True)
@@ -52,9 +62,11 @@ class GlobalTrainConfig(OptimizerConfig):
     recalibrate_bias: bool = False
     augment: CloudAugmentConfig = field(default_factory=CloudAugmentConfig)
     precision: str = "fp32"  # as in LocalTrainConfig
+    sparse_backend: str = "torch"  # as in LocalTrainConfig; the weights are the same whichever trained them
 
     def __post_init__(self) -> None:
         check_precision(self.precision, "train_global")
+        check_sparse_backend(self.sparse_backend, "train_global")
 
 
 @dataclass(frozen=True)

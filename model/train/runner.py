@@ -28,7 +28,8 @@ from model.errors import VxpError
 from model.nets.loaders import CHECKPOINT_NAME
 from vxp.fsio import FolderInUse, FolderLock, atomic_file, remove_temporaries
 
-PRECISIONS = ("fp32", "bf16")
+PRECISIONS = ("fp32", "bf16", "fp16")
+LOW_PRECISION = {"bf16": torch.bfloat16, "fp16": torch.float16}
 
 
 def check_precision(precision: str, section: str) -> None:
@@ -36,18 +37,30 @@ def check_precision(precision: str, section: str) -> None:
         raise VxpError(f"{section}.precision must be one of {', '.join(PRECISIONS)}, got {precision!r}")
 
 
-def autocast(precision: str) -> torch.autocast:
-    """The context stages 2 and 3 run the cloud network's encoder (VFE and sparse convolutions) in; the projection,
-    GeM, head and losses run after it in fp32, and the backward outside it, as AMP does.
+def autocast(precision: str, device: torch.device | str = "cpu") -> torch.autocast:
+    """The context a stage runs its network's forward in (stages 2 and 3: the cloud encoder, VFE and sparse
+    convolutions; the projection, GeM, head and losses run after it in fp32, and the backward outside it, as AMP
+    does).
 
-    "bf16": bfloat16 autocast, so the encoder's GEMMs run in bf16 (AMX / AVX512-BF16 on CPUs that have them); the
-    head is cheap and stays fp32. Its speed and its distance from fp32 are measured by `vxp bench training`
-    (benchmarks/training.md); the presets keep fp32 (model/presets/cpu.yaml says why).
+    "bf16" / "fp16": autocast to bfloat16 / float16 on the device, so the GEMMs run in low precision (on CPUs only
+    those with AMX / AVX512-BF16 run bf16 natively; fp16 trains with a gradient scaler, `fit`). `vxp bench
+    training` measures speed and distance from fp32 (benchmarks/training.md); the presets keep fp32.
     """
-    if precision == "bf16" and not torch.cpu._is_avx512_bf16_supported():
+    device_type = torch.device(device).type
+    if precision == "bf16" and device_type == "cpu" and not torch.cpu._is_avx512_bf16_supported():
         warn_once("bf16 autocast on a CPU without native bf16 (AVX512-BF16/AMX) is emulated and slower than fp32;"
                   " use precision fp32")
-    return torch.autocast("cpu", dtype=torch.bfloat16, enabled=precision == "bf16")
+    if precision == "fp16" and device_type == "cpu":
+        warn_once("fp16 autocast on a CPU is emulated and slower than fp32; use precision fp32 (or fp16 on CUDA)")
+    return torch.autocast(device_type, dtype=LOW_PRECISION.get(precision, torch.bfloat16), enabled=precision != "fp32")
+
+
+def use_sparse_backend(backend: str, device: torch.device | str) -> None:
+    """spconv's CPU kernels are only right on one thread (model/nets/spconv_backend.py): a CPU stage that trains
+    with it runs on one."""
+    if backend == "spconv" and torch.device(device).type == "cpu" and torch.get_num_threads() != 1:
+        warn_once("sparse_backend spconv on the CPU: training on one thread (its CPU kernels race on several)")
+        torch.set_num_threads(1)
 
 
 _WARNED: set[str] = set()
@@ -64,6 +77,17 @@ def seed_everything(seed: int) -> torch.Generator:
     np.random.seed(seed)
     torch.manual_seed(seed)
     return torch.Generator().manual_seed(seed)
+
+
+def on_cpu(obj: Any) -> Any:
+    """The same nested dicts and lists with every tensor copied to the CPU."""
+    if isinstance(obj, torch.Tensor):
+        return obj.detach().cpu()
+    if isinstance(obj, dict):
+        return {k: on_cpu(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return type(obj)(on_cpu(v) for v in obj)
+    return obj
 
 
 def atomic_torch_save(obj: Any, path: Path) -> None:
@@ -110,8 +134,9 @@ def shuffled_batches(indices: np.ndarray, batch_size: int, seed: int, epoch: int
 class StageRun:
     """One stage's folder: appends loss rows, saves and restores checkpoints."""
 
-    def __init__(self, run_dir: Path, stage: str, columns: list[str]):
+    def __init__(self, run_dir: Path, stage: str, columns: list[str], device: torch.device | str = "cpu"):
         self.dir = Path(run_dir) / stage
+        self.device = str(device)  # recorded in each checkpoint and the summary: a run may resume on another
         self.dir.mkdir(parents=True, exist_ok=True)
         remove_temporaries(self.dir)  # what a writer killed mid-checkpoint left (lock_run keeps live writers out)
         self.stage = stage
@@ -163,15 +188,15 @@ class StageRun:
         return self.elapsed_before + time.time() - self.started
 
     def checkpoint(self, state: dict[str, Any]) -> None:
-        atomic_torch_save({**state, "elapsed_s": self.elapsed()}, self.last_path)
+        atomic_torch_save({**state, "elapsed_s": self.elapsed(), "device": self.device}, self.last_path)
 
     def finish(self, weights: dict[str, Any], summary: dict[str, Any]) -> None:
         from model.train.loss_curve import plot_loss_curve
 
-        atomic_torch_save(weights, self.model_path)
+        atomic_torch_save(on_cpu(weights), self.model_path)  # trained weights load anywhere, GPU or not
         if self.csv_path.exists():
             plot_loss_curve(self.csv_path, self.dir / "loss_curve.png")
-        summary = {"stage": self.stage, "wall_time_s": round(self.elapsed(), 1), **summary}
+        summary = {"stage": self.stage, "device": self.device, "wall_time_s": round(self.elapsed(), 1), **summary}
         (self.dir / "summary.json").write_text(json.dumps(summary, indent=2))
 
 
@@ -182,40 +207,46 @@ def fit(
     scheduler: torch.optim.lr_scheduler.LRScheduler,
     epochs: int,
     batches: Callable[[int], Iterable[Any]],
-    step: Callable[[Any, torch.Generator], tuple[torch.Tensor | None, dict[str, Any]]],
-    seed: int,
+    step: Callable[[Any], tuple[torch.Tensor | None, dict[str, Any]]],
     desc: str,
     progress: bool = True,
     end_epoch: Callable[[list[dict[str, Any]]], None] | None = None,
     extra_state: Callable[[], dict[str, Any]] | None = None,
     restore: Callable[[dict[str, Any]], None] | None = None,
+    precision: str = "fp32",
 ) -> int:
     """The epoch loop every stage shares; returns the number of optimiser steps.
 
-    batches(epoch) gives the epoch's batches; step(batch, rng) returns (loss to back-propagate or None to skip
-    the update, row for losses.csv with at least "loss"). The augmentation rng is seeded per epoch and the state
-    is checkpointed after each epoch (with `extra_state()`), so a resumed run repeats an uninterrupted one.
+    batches(epoch) gives the epoch's batches (prepared ahead by model/data/pipeline.py, each with its own random
+    generator); step(batch) returns (loss to back-propagate or None to skip the update, row for losses.csv with at
+    least "loss"). The state is checkpointed after each epoch (with `extra_state()`), so a resumed run repeats an
+    uninterrupted one. The
+    checkpoint's tensors load onto whichever device the model is on now. fp16 scales the loss (a gradient scaler,
+    as AMP does: fp16 gradients underflow otherwise).
     """
     start_epoch, steps = 0, 0
+    scaler = torch.amp.GradScaler(run.device.split(":")[0], enabled=precision == "fp16")
     state = run.resume()
     if state is not None:
         model.load_state_dict(state["model"])
-        optimizer.load_state_dict(state["optimizer"])
+        optimizer.load_state_dict(state["optimizer"])  # moves the optimiser state to the parameters' device
         scheduler.load_state_dict(state["scheduler"])
+        if state.get("scaler"):
+            scaler.load_state_dict(state["scaler"])
         if restore is not None:
             restore(state)
         start_epoch, steps = state["epoch"], state["step"]
     model.train()
     for epoch in range(start_epoch, epochs):
-        rng = torch.Generator().manual_seed(seed * 100_003 + epoch)
         rows = []
         bar = tqdm(batches(epoch), desc=f"{desc} epoch {epoch + 1}/{epochs}", disable=not progress, leave=False)
         for batch in bar:
-            loss, row = step(batch, rng)
+            loss, row = step(batch)
             optimizer.zero_grad(set_to_none=True)
             if loss is not None:
-                loss.backward()
-                optimizer.step()
+                scaler.scale(loss).backward()
+                scaler.step(optimizer)
+                scaler.update()
             row = {"epoch": epoch, "step": steps, **row, "lr": optimizer.param_groups[0]["lr"]}
             run.log(row)
             rows.append(row)
@@ -231,6 +262,7 @@ def fit(
                 "scheduler": scheduler.state_dict(),
                 "epoch": epoch + 1,
                 "step": steps,
+                "scaler": scaler.state_dict(),
                 **(extra_state() if extra_state is not None else {}),
             }
         )

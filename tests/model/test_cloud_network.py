@@ -141,7 +141,9 @@ def test_bf16_autocast_keeps_the_projection_exact_and_hands_on_fp32_features():
 
 
 def test_stage_precision_is_checked():
-    with pytest.raises(VxpError, match="train_local.precision must be one of fp32, bf16"):
-        LocalTrainConfig(precision="fp16")
+    with pytest.raises(VxpError, match="train_local.precision must be one of fp32, bf16, fp16"):
+        LocalTrainConfig(precision="fp8")
     with pytest.raises(VxpError, match="train_global.precision"):
         GlobalTrainConfig(precision="half")
+    with pytest.raises(VxpError, match="train_global.sparse_backend must be one of torch, spconv"):
+        GlobalTrainConfig(sparse_backend="minkowski")

@@ -27,11 +27,26 @@ def _old_run(trained: Path, town: Path, dest: Path) -> Path:
     return dest
 
 
-def test_an_old_config_reads_and_writes_back_unchanged(tmp_path: Path) -> None:
+# Settings added since, each with the default that keeps an old run's behaviour: (section, line written).
+ADDED = {("train_image", "precision: fp32"), ("train_local", "sparse_backend: torch"),
+         ("train_global", "sparse_backend: torch")}
+
+
+def _lines_by_section(text: str) -> set[tuple[str, str]]:
+    section, out = "", set()
+    for line in text.splitlines():
+        section = line.rstrip(":") if not line.startswith(" ") else section
+        out.add((section, line.strip()))
+    return out
+
+
+def test_an_old_config_reads_and_writes_back_with_only_the_new_defaults_added(tmp_path: Path) -> None:
     cfg = read_run_config(OLD_RUN_CONFIG.parent)
     assert cfg.train_image.lr == 1e-4 and cfg.train_global.head == "least_squares" and cfg.cloud.feature_map == (3, 4)
+    assert cfg.train_image.precision == "fp32" and cfg.train_local.sparse_backend == "torch"
     save_config(cfg, tmp_path / "config.yaml")
-    assert (tmp_path / "config.yaml").read_text() == OLD_RUN_CONFIG.read_text()  # same hash, so resume accepts it
+    old, new = _lines_by_section(OLD_RUN_CONFIG.read_text()), _lines_by_section((tmp_path / "config.yaml").read_text())
+    assert old <= new and new - old == ADDED
 
 
 def test_an_old_run_resumes_evaluates_and_exports(trained: Path, town: Path, tmp_path: Path, capsys) -> None:

@@ -22,10 +22,12 @@ from pathlib import Path
 from typing import Sequence
 
 import numpy as np
+import torch
 
 from model.config import read_preset
 from model.data.format import HEADER_NAME, PlaceDataset, read_dataset
 from model.data.geometry import train_test_split
+from model.device import DEVICE_HELP, resolve_device
 from model.eval.evaluate import MODES, evaluate_run, run_descriptors
 from model.eval.plots import plot_recall_panels
 from model.eval.recall import Evaluation
@@ -64,11 +66,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="variants to train now (several processes can share the work); the report covers every "
                         "variant whose training has finished")
     parser.add_argument("--report-only", action="store_true", help="train nothing: evaluate the finished runs and write the report")
+    parser.add_argument("--device", default="auto", help=f"where to train and evaluate: {DEVICE_HELP}")
     parser.add_argument("--quiet", action="store_true", help="no progress bars")
 
 
 def _train(run_dir: Path, dataset, preset: str, overrides: list[str], stages: tuple[str, ...], image_from: Path | None,
-           data: Path, seed: int, progress: bool) -> None:
+           data: Path, seed: int, progress: bool, device: torch.device) -> None:
     if (run_dir / CONFIG_NAME).is_file():
         cfg = read_run_config(run_dir)
     else:
@@ -78,7 +81,7 @@ def _train(run_dir: Path, dataset, preset: str, overrides: list[str], stages: tu
         if image_from is not None:
             reuse_image_network(run_dir, image_from, cfg)
         for stage in stages:
-            train_stage(run_dir, dataset, cfg, stage, progress)
+            train_stage(run_dir, dataset, cfg, stage, progress, device)
 
 
 def descriptor_fit(image: np.ndarray, cloud: np.ndarray) -> tuple[float, float]:
@@ -245,6 +248,7 @@ def write_report(
 
 def run(args: argparse.Namespace) -> int:
     progress = not args.quiet
+    device = resolve_device(args.device)
     read_preset(args.preset)  # an unknown preset fails here, not after the town is generated
     synth_s = None
     if not (args.data / HEADER_NAME).is_file():
@@ -260,10 +264,11 @@ def run(args: argparse.Namespace) -> int:
         for name, seed in seeds[variant]:
             if name == variant:
                 source = None if image_from is None else args.runs / image_from
-                _train(args.runs / name, dataset, args.preset, overrides, stages, source, args.data, seed, progress)
+                _train(args.runs / name, dataset, args.preset, overrides, stages, source, args.data, seed, progress, device)
             else:  # another seed of the cloud stages, on the study's image network
                 cloud_stages = tuple(stage for stage in stages if stage != "image")
-                _train(args.runs / name, dataset, args.preset, overrides, cloud_stages, args.runs / "vxp", args.data, seed, progress)
+                _train(args.runs / name, dataset, args.preset, overrides, cloud_stages, args.runs / "vxp", args.data, seed, progress,
+                       device)
     results: dict[str, dict[str, Evaluation]] = {}
     fits: dict[str, dict[str, tuple[float, float]]] = {}
     for variant, (_, stages, _) in VARIANTS.items():
@@ -271,7 +276,7 @@ def run(args: argparse.Namespace) -> int:
             run_dir = args.runs / name
             if all((run_dir / stage / "model.pt").is_file() for stage in stages):
                 modes = ["2D-2D"] if stages == ("image",) else list(MODES)
-                results[name] = evaluate_run(run_dir, dataset, modes, progress=progress)
+                results[name] = evaluate_run(run_dir, dataset, modes, progress=progress, device=device)
                 if stages != ("image",):
                     fits[name] = _fit_by_split(run_dir, dataset)
     options = [("data", args.data), ("runs", args.runs), ("out", args.out), ("seed", args.seed)]

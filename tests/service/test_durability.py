@@ -22,7 +22,7 @@ from tests.service.conftest import ADMIN, npy_bytes
 from tests.service.test_jobs import tar_archive
 
 HEADERS = {"Authorization": f"Bearer {ADMIN}"}
-BULK_ROWS = 150  # enough rows that the kill right after the upload lands mid-job
+BULK_ROWS = 400  # enough rows that the kill, once the job has made progress, lands mid-job
 BULK_NORTHING = 100_000.0
 UPLOADS_BEFORE_KILL = 6  # per single-upload cycle, so that the record checked after the kills is not trivially small  # bulk rows are told apart from single uploads by their northing
 
@@ -91,6 +91,16 @@ class Uploader(threading.Thread):
                 self.next += 1
 
 
+def wait_until_running(url: str, job_id: str) -> None:
+    """Returns once the job has recorded progress; fails if it finished first (then BULK_ROWS is too few)."""
+    deadline = time.monotonic() + 60
+    with httpx.Client(base_url=url, headers=HEADERS, timeout=10) as client:
+        while (job := client.get(f"/v1/jobs/{job_id}").json())["processed"] == 0:
+            assert job["status"] in ("queued", "running") and time.monotonic() < deadline, job
+            time.sleep(0.005)
+    assert job["status"] == "running", f"the bulk job ended before the kill: {job}"
+
+
 def all_places(client: httpx.Client) -> list[dict]:
     places, offset = [], 0
     while True:
@@ -156,8 +166,9 @@ def test_sigkill_during_uploads_loses_nothing(artifacts: Path, tmp_path: Path) -
             uploader = Uploader(server.url, next_upload, acknowledged)
             before = len(acknowledged)
             uploader.start()
-            if cycle == 1:
-                time.sleep(rng.uniform(0.05, 0.2))
+            if cycle == 1:  # once the job is under way (its first progress write), and before it ends
+                wait_until_running(server.url, bulk_jobs[-1])
+                time.sleep(rng.uniform(0.0, 0.02))
             else:  # a random moment after a few uploads: a slow machine's first encodes must not decide the timing
                 deadline = time.monotonic() + 60
                 while len(acknowledged) < before + UPLOADS_BEFORE_KILL:

@@ -16,7 +16,10 @@ ABSENT_ON_GPU_MACHINES = ("open3d", "faiss", "spconv", "laspy")  # installed her
 
 # Test-only shrink: the suite's tiny image size and voxel stack (tests/conftest.py) and a 2-block ViT instead of the
 # paper's networks, which take minutes per step on one CPU thread; the command's default stays the paper preset.
-SHRINK = [item for item in TINY if item.startswith(("image.", "cloud."))] + ["image.vit_depth=2"]
+# Its voxels are coarser than TINY's (fewer per scan): bf16 and fp16 are emulated on a CPU.
+VOXEL_SIZE = "cloud.voxel.voxel_size="
+SHRINK = ([item for item in TINY if item.startswith(("image.", "cloud.")) and not item.startswith(VOXEL_SIZE)]
+          + ["image.vit_depth=2", f"{VOXEL_SIZE}[1.2, 1.2, 0.6]"])
 
 # In the child: import the command and list what it loaded; then make the four unimportable, as on a GPU machine
 # (`import x` fails, importlib.util.find_spec says absent), run it, and list again.
@@ -38,16 +41,18 @@ rc = main(sys.argv[1:])
 print(json.dumps({{"on_import": on_import, "rc": rc, "after_run": loaded()}}))
 """
 
-SECTIONS = ["## Training steps", "## Eval encoders", "## TorchScript cloud encoder", "## ViT-S/8 image encoder",
-            "## Against the paper"]
+SECTIONS = ["## Training steps", "## Precision parity", "## Eval encoders", "## TorchScript cloud encoder",
+            "## ViT-S/8 image encoder", "## Against the paper"]
 HEADERS = ("| stage ", "| encoder ", "| cloud encoder ", "| precision ", "| inference ", "|---")
 NUMBER = r"\d+(\.\d+)?"
+SCIENTIFIC = r"\d\.\d+e[-+]\d+"
 
 
 def test_cpu_run_writes_every_section_and_imports_nothing_gpu_machines_lack(town: Path, tmp_path: Path) -> None:
     out = tmp_path / "gpu.md"
-    options = ["bench", "gpu", "--data", str(town), "--device", "cpu", "--small", "--steps", "1", "--warmup", "1",
-               "--bf16", "on", "--quiet", "--out", str(out)]
+    # No warm-up call (and coarser voxels, SHRINK): bf16 and fp16 steps and parity passes are emulated on a CPU.
+    options = ["bench", "gpu", "--data", str(town), "--device", "cpu", "--small", "--steps", "1", "--warmup", "0",
+               "--bf16", "on", "--fp16", "on", "--quiet", "--out", str(out)]
     for item in SHRINK:
         options += ["--set", item]
     env = {**os.environ, "PYTHONPATH": str(REPOSITORY), "PYTHONUNBUFFERED": "1"}
@@ -61,6 +66,7 @@ def test_cpu_run_writes_every_section_and_imports_nothing_gpu_machines_lack(town
     assert "failed" not in report.lower()
     assert "Machine: CPU " in report and f"torch {__import__('torch').__version__}" in report
     assert "spconv: not installed" in report and "Shrunk" in report
+    assert "fp16 autocast: emulated on a CPU, timed (training steps)" in report
     assert [line for line in report.splitlines() if line.startswith("## ")] == SECTIONS
     for heading, body in zip(SECTIONS, report.split("\n## ")[1:]):
         rows = [line for line in body.splitlines() if line.startswith("| ") and not line.startswith(HEADERS)]
@@ -69,9 +75,22 @@ def test_cpu_run_writes_every_section_and_imports_nothing_gpu_machines_lack(town
             assert re.search(rf"\| {NUMBER} \|", row), row  # a measured figure in every row
     steps = report.split("## Training steps")[1].split("\n## ")[0]
     for stage in ("1 image", "2 local", "3 global"):
-        for precision in ("fp32", "bf16"):
+        for precision in ("fp32", "bf16", "fp16"):
             row = rf"\| {stage} \| {precision} \| \d+ \| {NUMBER} \| {NUMBER} \| {NUMBER} (images|scans) \| n/a \|"
             assert re.search(row, steps), (stage, precision)
+    parity = report.split("## Precision parity")[1].split("\n## ")[0]
+    assert "GradScaler" in parity
+    for stage, output in (("1 image", "image descriptors"), ("2 local", "projected features"),
+                          ("3 global", "cloud descriptors")):
+        for precision, scale in (("bf16", "-"), ("fp16", "65536")):
+            row = (rf"\| {stage} \| {precision} \| {output} \| (?P<error>{SCIENTIFIC}) \| (?P<cosine>-?{NUMBER}) \| "
+                   rf"(?P<compared>\d+) of (?P<parameters>\d+) \| {scale} \|")
+            found = re.search(row, parity)
+            assert found, (stage, precision)
+            error, cosine = float(found["error"]), float(found["cosine"])
+            compared, parameters = int(found["compared"]), int(found["parameters"])
+            assert 0 < error < 0.1 and 0.9 < cosine <= 1, (stage, precision, error, cosine)  # plausible, finite
+            assert 0 < compared <= parameters, (stage, precision)
     assert re.search(rf"\| image, eager bf16, 1 per call \| {NUMBER} \| 7 \| {NUMBER}x \|", report)
     assert re.search(rf"\| scan, TorchScript fp32, 1 per call \| {NUMBER} \| 18 \| {NUMBER}x \|", report)
 

@@ -6,7 +6,12 @@ It times, on one device (a CUDA GPU, or the CPU):
   cloud reads, voxelisation), and its step on a prepared batch (copies to the device, forward under
   `model.train.runner.autocast`, loss, backward, Adam update); stage 1 is the image network on a positive-pair
   batch, stages 2 and 3 the cloud network (torch sparse backend) with the frozen image network as teacher; fp32,
-  and bf16 autocast where the device runs bf16 natively;
+  bf16 autocast where the device runs bf16 natively, and fp16 autocast on CUDA (--fp16; through fit's gradient
+  scaler, torch.amp.GradScaler);
+- (not timed) the precision parity of each timed low precision (bf16, fp16) against fp32, per stage, on one
+  prepared batch with the same weights: the relative L2 error of the stage's output (image descriptors; the cloud
+  network's projected features; its descriptors) and the lowest cosine between a parameter's two gradients of the
+  stage's loss (vxp/bench/training.py `parity`), fp16's computed with a scaled loss and unscaled as GradScaler does;
 - the eval encoders: eager image and cloud networks in eval mode at evaluation's batch sizes;
 - the exported cloud encoder: written by export/artifacts.py's `export_cloud_encoder` (TorchScript), loaded onto
   the device, one scan per call as the service calls it;
@@ -16,8 +21,8 @@ and compares the one-sample latencies with the paper's 7 ms per image and 18 ms 
 Weights are random (no DINO checkpoint: image.pretrained stays null); speed does not depend on them. Each figure
 is the median of --steps calls after --warmup calls, with torch.cuda.synchronize before and after each call; peak
 memory is torch.cuda.max_memory_allocated over the timed calls (weights, gradients and optimiser state included).
-A measurement that fails (out of memory, a kernel missing on this GPU) is reported as failed and the command
-exits 1 after writing the rest.
+A measurement or parity that fails (out of memory, a kernel missing on this GPU) is reported as failed and the
+command exits 1 after writing the rest.
 
 Nothing is imported that the GPU machines lack: they have no open3d, faiss, spconv or laspy (tests/bench/test_gpu.py
 checks this), so neither model.synth nor service is imported here, and spconv is only looked for.
@@ -33,7 +38,7 @@ import sys
 import tempfile
 import time
 import traceback
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, replace
 from pathlib import Path
 
@@ -54,6 +59,7 @@ from model.train.run_config import RunConfig, new_run_config
 from model.train.runner import adam_with_step_decay, autocast, shuffled_batches
 from model.train.sampler import PositivePairBatchSampler, batch_masks, training_positives
 from vxp.bench import machine
+from vxp.bench.training import NEGLIGIBLE, output_and_gradients, parity
 
 PAPER_MS = {"image": 7.0, "scan": 18.0}  # the paper's inference time per image / per scan, on an RTX 3080
 
@@ -73,6 +79,8 @@ EVAL_IMAGES, EVAL_CLOUDS = 32, 8  # model/eval/evaluate.py's encoder batch sizes
 # input shape, and every scan has its own point count: its warm-up is this many times --warmup.
 SCRIPT_WARMUP = 5
 SMALL = Batches(stage1=4, stage23=2, eval_images=2, eval_clouds=2)  # --small: a CPU check, not the paper's batches
+LOSS_SCALE = 2.0**16  # fp16 parity's first loss scale: torch.amp.GradScaler's initial scale
+PARITY_BATCHES = 8  # parity looks this far (or over the timed batches) for a batch whose loss has a gradient
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -83,6 +91,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--warmup", type=int, default=2, help="untimed calls before them")
     parser.add_argument("--bf16", choices=("auto", "on", "off"), default="auto",
                         help="time bf16 autocast too: auto = where the device runs bf16 natively")
+    parser.add_argument("--fp16", choices=("auto", "on", "off"), default="auto",
+                        help="time fp16 autocast training steps too: auto = on CUDA (a CPU emulates fp16)")
     parser.add_argument("--small", action="store_true",
                         help=f"small batches ({SMALL.stage1} images, {SMALL.stage23} scans per step), for a CPU check")
     parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
@@ -160,20 +170,105 @@ class StageTiming:
     step: Result  # the step on a prepared batch: copies to the device, forward, loss, backward, Adam update
 
 
+@dataclass(frozen=True)
+class Parity:
+    """A low precision against fp32 on one batch with the same weights (vxp/bench/training.py `parity`)."""
+
+    relative_error: float | None = None  # of the stage's output
+    cosine: float | None = None  # lowest over parameters, between the two gradients
+    compared: int | None = None  # parameters the cosine is over
+    parameters: int | None = None  # the network's
+    loss_scale: float | None = None  # fp16: the scale its gradients were computed with
+    error: str | None = None
+    note: str | None = None  # why there is no figure, when nothing failed
+
+
 def time_stage(
-    timer: Timer, name: str, batches: list, load: Callable, step: Callable, precisions: list[str]
-) -> dict[str, StageTiming]:
+    timer: Timer, name: str, batches: list, load: Callable, step: Callable, precisions: list[str],
+    net: torch.nn.Module, forward: Callable,
+) -> tuple[dict[str, StageTiming], dict[str, Parity]]:
     """precision -> timings of load(position, batch), and of step(prepared batch, precision) on batches prepared
-    ahead (pinned on CUDA, as the pipeline's DataLoader pins them)."""
+    ahead (pinned on CUDA, as the pipeline's DataLoader pins them); and low precision -> its parity against fp32
+    on a prepared batch, before the timed steps (stage_parity; forward(batch, precision) -> (output, loss))."""
+    low = [precision for precision in precisions if precision != "fp32"]
     prepare = timer.measure(f"stage {name} input", lambda k: load(k, batches[k % len(batches)]))
     if prepare.error is not None:  # no batch to step on
-        return {precision: StageTiming(prepare, prepare) for precision in precisions}
+        return ({precision: StageTiming(prepare, prepare) for precision in precisions},
+                {p: Parity(error=f"stage {name} {p} parity: no batch (the stage's input failed)") for p in low})
     ready = [pin(load(k, batch), timer.device) for k, batch in enumerate(batches[: timer.warmup + timer.steps])]
+    candidates = (ready[k] if k < len(ready) else pin(load(k, batches[k]), timer.device)
+                  for k in range(min(len(batches), max(len(ready), PARITY_BATCHES))))
+    parities = stage_parity(timer, name, net, forward, candidates, low)
     return {
         precision: StageTiming(prepare, timer.measure(f"stage {name} {precision}",
                                                       lambda k, p=precision: step(ready[k % len(ready)], p)))
         for precision in precisions
-    }
+    }, parities
+
+
+def stage_parity(
+    timer: Timer, name: str, net: torch.nn.Module, forward: Callable, batches: Iterable, precisions: list[str]
+) -> dict[str, Parity]:
+    """precision -> its output and gradients against fp32's (forward(batch, precision) -> (output, loss)) on the
+    first of `batches` (prepared) whose fp32 loss has a gradient (stage 1's triplet loss has none on a batch without a
+    triplet). fp16's loss is scaled as torch.amp.GradScaler scales it (LOSS_SCALE, halved while a gradient is not
+    finite) and its gradients unscaled."""
+    if not precisions:
+        return {}
+    if not timer.quiet:
+        print(f"parity stage {name}", file=sys.stderr, flush=True)
+    scales: dict[str, float] = {}
+
+    def forward_backward(batch, precision: str) -> torch.Tensor:
+        scale = LOSS_SCALE if precision == "fp16" else 1.0
+        while True:
+            net.zero_grad(set_to_none=True)
+            output, loss = forward(batch, precision)
+            (loss * scale).backward()
+            grads = [p.grad for p in net.parameters() if p.grad is not None]
+            if scale <= 1.0 or not bool(torch.isfinite(loss)) or all(bool(torch.isfinite(g).all()) for g in grads):
+                break  # finite, or no smaller scale can help
+            scale /= 2  # GradScaler's backoff: the step is skipped and the scale halved
+        if precision == "fp16":
+            for g in grads:
+                g.div_(scale)
+            scales[precision] = scale
+        return output
+
+    def attempt(call: Callable[[], object]) -> tuple[object, str | None]:
+        try:
+            return call(), None
+        except Exception as err:  # noqa: BLE001 - reported like a failed measurement
+            traceback.print_exc()
+            timer.failed = True
+            net.zero_grad(set_to_none=True)
+            release(timer.device)
+            return None, error_text(err)
+
+    chosen, reference, failure, tried = None, None, None, 0
+    for tried, batch in enumerate(batches, 1):
+        reference, failure = attempt(
+            lambda b=batch: output_and_gradients(net, lambda p: forward_backward(b, p), "fp32"))
+        if failure is not None or any(g is not None and bool(g.any()) for g in reference[1]):
+            chosen = batch
+            break
+    if chosen is None:
+        note = f"stage {name}: the fp32 loss has no gradient on any of the first {tried} batches"
+        return {precision: Parity(note=note) for precision in precisions}
+    results = {}
+    for precision in precisions:
+        if failure is None:
+            measured, error = attempt(lambda p=precision: parity(
+                reference, output_and_gradients(net, lambda q: forward_backward(chosen, q), p)))
+        else:
+            measured, error = None, failure
+        if measured is None:
+            results[precision] = Parity(error=f"stage {name} {precision} parity: {error}")
+        else:
+            relative_error, cosine, compared = measured
+            results[precision] = Parity(relative_error, cosine, compared, len(list(net.parameters())),
+                                        scales.get(precision))
+    return results
 
 
 def image_stage_steps(
@@ -190,24 +285,29 @@ def image_stage_steps(
     torch.manual_seed(cfg.seed)
     net = build_image_network(cfg.image).to(device, memory_format=torch.channels_last).train()
     optimizer, _ = adam_with_step_decay(net.parameters(), cfg.train_image)
+    scalers = grad_scalers(device)
 
     def load(position: int, batch: list[int]) -> tuple[torch.Tensor, ...]:
         x = augment_images(images.batch(batch), cfg.train_image.augment, batch_generator(cfg.seed, 0, position))
         return (x, *batch_masks(dataset, batch))
 
-    def step(batch: tuple[torch.Tensor, ...], precision: str) -> None:
+    def forward(batch: tuple[torch.Tensor, ...], precision: str) -> tuple[torch.Tensor, torch.Tensor]:
         x, positive, negative = (t.to(device, non_blocking=True) for t in batch)
         with autocast(precision, device):
             _, descriptors = net(x.contiguous(memory_format=torch.channels_last))
-        loss, _ = batch_hard_triplet_loss(descriptors.float(), positive, negative, cfg.train_image.margin)
-        update(optimizer, loss)
+        descriptors = descriptors.float()
+        loss, _ = batch_hard_triplet_loss(descriptors, positive, negative, cfg.train_image.margin)
+        return descriptors, loss
 
-    return time_stage(timer, "1", batches, load, step, precisions)
+    def step(batch: tuple[torch.Tensor, ...], precision: str) -> None:
+        update(optimizer, forward(batch, precision)[1], scalers[precision])
+
+    return time_stage(timer, "1", batches, load, step, precisions, net, forward)
 
 
 def cloud_stage_steps(
     timer: Timer, cfg: RunConfig, dataset: PlaceDataset, images: ImageCache, batch_size: int, precisions: list[str]
-) -> tuple[dict[str, StageTiming], dict[str, StageTiming]]:
+) -> tuple[tuple[dict[str, StageTiming], dict[str, Parity]], tuple[dict[str, StageTiming], dict[str, Parity]]]:
     """Stages 2 and 3 (model/train/local_stage.py, global_stage.py) on one cloud network (torch sparse backend),
     the frozen image network as teacher."""
     device = timer.device
@@ -219,22 +319,27 @@ def cloud_stage_steps(
 
     # Stage 2: images and voxelised clouds; the teacher's local map, the encoder under autocast, the local loss.
     local_optimizer, _ = adam_with_step_decay(net.parameters(), cfg.train_local)
+    local_scalers = grad_scalers(device)
 
     def local_load(position: int, batch: np.ndarray) -> tuple:
         return images.batch(batch), net.voxelize([cloud_tensor(dataset, i) for i in batch]), len(batch)
 
-    def local_step(batch: tuple, precision: str) -> None:
+    def local_forward(batch: tuple, precision: str) -> tuple[torch.Tensor, torch.Tensor]:
         image_batch, voxelized, size = batch
         with torch.no_grad():
             image_map, _ = teacher(image_batch.to(device, non_blocking=True))
         with autocast(precision, device):
             encoded = net.encode_voxels(*(t.to(device, non_blocking=True) for t in voxelized), size)
         p = net.project(encoded)
-        update(local_optimizer, local_loss(p.features, image_map, p.batch, p.v, p.u, p.depth))
+        return p.features, local_loss(p.features, image_map, p.batch, p.v, p.u, p.depth)
+
+    def local_step(batch: tuple, precision: str) -> None:
+        update(local_optimizer, local_forward(batch, precision)[1], local_scalers[precision])
 
     # Stage 3: pairs jointly augmented (rigid motion, mirror) and voxelised; the teacher's descriptor, the encoder
     # under autocast, GeM + head, the global loss.
     global_optimizer, _ = adam_with_step_decay(net.parameters(), cfg.train_global)
+    global_scalers = grad_scalers(device)
     augment = cfg.train_global.augment
 
     def global_load(position: int, batch: np.ndarray) -> tuple:
@@ -247,16 +352,20 @@ def cloud_stage_steps(
             pairs.append((image, cloud))
         return torch.stack([image for image, _ in pairs]), net.voxelize([cloud for _, cloud in pairs]), len(pairs)
 
-    def global_step(batch: tuple, precision: str) -> None:
+    def global_forward(batch: tuple, precision: str) -> tuple[torch.Tensor, torch.Tensor]:
         image_batch, voxelized, size = batch
         with torch.no_grad():
             _, target = teacher(image_batch.to(device, non_blocking=True))
         with autocast(precision, device):
             encoded = net.encode_voxels(*(t.to(device, non_blocking=True) for t in voxelized), size)
-        update(global_optimizer, global_loss(net.describe(net.project(encoded), size), target))
+        descriptors = net.describe(net.project(encoded), size)
+        return descriptors, global_loss(descriptors, target)
 
-    return (time_stage(timer, "2", batches, local_load, local_step, precisions),
-            time_stage(timer, "3", batches, global_load, global_step, precisions))
+    def global_step(batch: tuple, precision: str) -> None:
+        update(global_optimizer, global_forward(batch, precision)[1], global_scalers[precision])
+
+    return (time_stage(timer, "2", batches, local_load, local_step, precisions, net, local_forward),
+            time_stage(timer, "3", batches, global_load, global_step, precisions, net, global_forward))
 
 
 def full(batches: list, size: int) -> list:
@@ -264,11 +373,19 @@ def full(batches: list, size: int) -> list:
     return [b for b in batches if len(b) == size] or list(batches)
 
 
-def update(optimizer: torch.optim.Optimizer, loss: torch.Tensor) -> None:
-    """fit's update (model/train/runner.py), always taken here (a zero loss still back-propagates)."""
+def grad_scalers(device: torch.device) -> dict[str, torch.amp.GradScaler]:
+    """precision -> fit's gradient scaler for it (model/train/runner.py): enabled for fp16 only."""
+    return {precision: torch.amp.GradScaler(device.type, enabled=precision == "fp16")
+            for precision in ("fp32", "bf16", "fp16")}
+
+
+def update(optimizer: torch.optim.Optimizer, loss: torch.Tensor, scaler: torch.amp.GradScaler) -> None:
+    """fit's update (model/train/runner.py), always taken here (a zero loss still back-propagates); the scaler
+    passes fp32's and bf16's loss and step through unchanged."""
     optimizer.zero_grad(set_to_none=True)
-    loss.backward()
-    optimizer.step()
+    scaler.scale(loss).backward()
+    scaler.step(optimizer)
+    scaler.update()
 
 
 def pin(batch, device: torch.device):
@@ -403,6 +520,15 @@ def paper_row(label: str, result: Result, paper_ms: float) -> str:
     return f"| {label} | {ms(result)} | {paper_ms:.0f} | {1000 * result.seconds / paper_ms:.2f}x |"
 
 
+def parity_row(stage: str, output: str, precision: str, result: Parity) -> str:
+    if result.error is not None or result.note is not None:
+        text = "failed" if result.error is not None else "n/a"
+        return f"| {stage} | {precision} | {output} | {text} | {text} | - | - |"
+    scale = "-" if result.loss_scale is None else f"{result.loss_scale:.0f}"
+    return (f"| {stage} | {precision} | {output} | {result.relative_error:.2e} | {result.cosine:.6f} | "
+            f"{result.compared} of {result.parameters} | {scale} |")
+
+
 def run(args: argparse.Namespace) -> int:
     if not (args.data / HEADER_NAME).is_file():
         print(f"vxp bench gpu: error: {args.data} is not a place dataset (no {HEADER_NAME}); "
@@ -418,7 +544,9 @@ def run(args: argparse.Namespace) -> int:
     sizes = SMALL if args.small else paper_batches
     native_bf16 = bf16_supported(device)
     with_bf16 = args.bf16 == "on" or (args.bf16 == "auto" and native_bf16)
-    precisions = ["fp32", "bf16"] if with_bf16 else ["fp32"]
+    with_fp16 = args.fp16 == "on" or (args.fp16 == "auto" and device.type == "cuda")
+    encoder_precisions = ["fp32", "bf16"] if with_bf16 else ["fp32"]  # the encoders: fp32 and bf16 only
+    precisions = encoder_precisions + (["fp16"] if with_fp16 else [])
     timer = Timer(device, args.warmup, args.steps, args.quiet)
     header = device_line(device)
     started = time.perf_counter()
@@ -429,13 +557,15 @@ def run(args: argparse.Namespace) -> int:
     release(device)  # each section's networks are gone when it returns
     stages["2 local"], stages["3 global"] = cloud_stage_steps(timer, cfg, dataset, images, sizes.stage23, precisions)
     release(device)
-    image = image_encoders(timer, cfg, dataset, images, sizes.eval_images, precisions)
+    image = image_encoders(timer, cfg, dataset, images, sizes.eval_images, encoder_precisions)
     release(device)
     cloud = cloud_encoders(timer, cfg, dataset, sizes.eval_clouds)
     total = time.perf_counter() - started
 
     spconv = "found (not imported, not timed)" if importlib.util.find_spec("spconv") is not None else "not installed"
     bf16_text = {True: "timed", False: "not timed"}[with_bf16]
+    fp16_text = (f"{'on the GPU' if device.type == 'cuda' else 'emulated on a CPU'}, "
+                 f"{'timed (training steps)' if with_fp16 else 'not timed'}")
     shrink = " **Shrunk (`--set` overrides, see Reproduce): not the paper's networks.**" if args.overrides else ""
     small = (f" **--small: {SMALL.stage1} images / {SMALL.stage23} scans per training step, evaluation batches "
              f"{SMALL.eval_images} / {SMALL.eval_clouds}: not the paper's batches.**" if args.small else "")
@@ -443,15 +573,21 @@ def run(args: argparse.Namespace) -> int:
         ["vxp bench gpu", "--data", str(args.data), "--device", args.device, "--steps", str(args.steps),
          "--warmup", str(args.warmup)]
         + (["--small"] if args.small else []) + (["--bf16", args.bf16] if args.bf16 != "auto" else [])
+        + (["--fp16", args.fp16] if args.fp16 != "auto" else [])
         + [f"--set {shlex.quote(o)}" for o in args.overrides] + ["--out", str(args.out)]
     )
     stage_rows, stage_results = [], []
-    for stage, timings in stages.items():
+    for stage, (timings, _) in stages.items():
         batch, unit = (sizes.stage1, "images") if stage == "1 image" else (sizes.stage23, "scans")
         for precision, t in timings.items():
             stage_rows.append(f"| {stage} | {precision} | {batch} | {ms(t.prepare)} | {ms(t.step)} | "
                               f"{rate(t.step, batch)} {unit} | {memory(t.step)} |")
             stage_results += [t.step] + ([t.prepare] if precision == precisions[0] else [])
+    outputs = {"1 image": "image descriptors", "2 local": "projected features", "3 global": "cloud descriptors"}
+    parity_rows = [parity_row(stage, outputs[stage], precision, result)
+                   for stage, (_, parities) in stages.items() for precision, result in parities.items()]
+    parity_errors = [Result(error=r.error) for _, parities in stages.values() for r in parities.values()]
+    parity_notes = sorted({r.note for _, parities in stages.values() for r in parities.values() if r.note})
     image_rows = [
         f"| {precision} | {batch} | {ms(result)} | {ms(result, batch)} | {rate(result, batch)} | {memory(result)} |"
         for (precision, batch), result in image.items()
@@ -469,7 +605,8 @@ def run(args: argparse.Namespace) -> int:
         f"Machine: {header}.",
         "",
         (f"torch {torch.__version__} on `{device}`; float32 matmul precision {torch.get_float32_matmul_precision()}; "
-         f"bf16 autocast: {'native' if native_bf16 else 'not native'} on this device, {bf16_text}."),
+         f"bf16 autocast: {'native' if native_bf16 else 'not native'} on this device, {bf16_text}; "
+         f"fp16 autocast: {fp16_text}."),
         "",
         f"Networks: the paper preset (model/presets/paper.yaml), random weights: {network_line(cfg)}.{shrink}",
         "",
@@ -490,14 +627,38 @@ def run(args: argparse.Namespace) -> int:
         ("Each stage's two halves as it runs them (model/train/*_stage.py). Input: the pipeline's work for one batch "
          "on the CPU (augmentation, masks, cloud reads, voxelisation), done by DataLoader workers ahead of the step "
          "with `vxp train --workers N`, in line otherwise. Step: on a prepared batch (pinned on CUDA), the copies to "
-         "the device, forward under autocast, loss, backward and Adam update; stages 2 and 3 include the frozen image "
-         "network's forward. Per second: samples through the step."),
+         "the device, forward under autocast, loss, backward and Adam update (fp16's through fit's gradient scaler, "
+         "torch.amp.GradScaler); stages 2 and 3 include the frozen image network's forward. Per second: samples "
+         "through the step."),
         "",
         "| stage | precision | batch | input (ms) | step (ms) | per second | peak memory (MiB) |",
         "|---|---|---|---|---|---|---|",
         *stage_rows,
         "",
         *errors(stage_results),
+        "## Precision parity",
+        "",
+        ("Each timed low precision against fp32, stage by stage, on one prepared batch with the same weights (the "
+         "network's before that stage's timed steps: seeded random, stage 3's after stage 2's steps). The batch: the "
+         f"first whose fp32 loss has a gradient, among the first {PARITY_BATCHES} or the timed ones (stage 1's "
+         "triplet loss has none on a batch without a triplet). Compared: the stage's output (stage 1 the image "
+         "network's descriptors, stage 2 the cloud network's projected features, stage 3 its descriptors) and each "
+         "parameter's gradient of the "
+         "stage's loss, the forward under autocast as in the step. Relative L2 error: ||low - fp32|| / ||fp32|| over "
+         "the output. Lowest gradient cosine: the smallest over the parameters of the cosine between a parameter's "
+         "two gradients, leaving out those without a gradient and those whose fp32 gradient's norm is under "
+         f"{NEGLIGIBLE:g} of the largest one's (rounding noise about zero, such as the image head's bias, on which "
+         "the translation-invariant triplet loss does not depend). These are vxp/bench/training.py's `parity`, which "
+         "`vxp bench training` reports for bf16 on the CPU. fp16's gradients are those of the loss times a scale, "
+         f"then divided by it, as torch.amp.GradScaler computes them: the scale starts at {LOSS_SCALE:.0f} "
+         "(GradScaler's initial scale) and is halved while a gradient is not finite (its backoff); the last column "
+         "gives the scale used."
+         + ("" if parity_rows else " Only fp32 is timed here: nothing to compare.")),
+        "",
+        *([("| stage | precision | output | output relative L2 error | lowest gradient cosine | parameters compared "
+            "| loss scale |"), "|---|---|---|---|---|---|---|", *parity_rows, ""] if parity_rows else []),
+        *(line for note in parity_notes for line in (f"No figure: {note}.", "")),
+        *errors(parity_errors),
         "## Eval encoders",
         "",
         ("Eager networks in eval mode, fp32, at evaluation's batch sizes (model/eval/evaluate.py), input from the CPU "

@@ -36,6 +36,7 @@ from vxp.bench import machine
 VARIANTS = [("fp32", 1), ("bf16", 1), ("fp32", 2), ("bf16", 2)]
 IMAGE_VARIANTS = [("contiguous", 1), ("channels_last", 1), ("contiguous", 2), ("channels_last", 2)]
 MEMORY_FORMATS = {"contiguous": torch.contiguous_format, "channels_last": torch.channels_last}
+NEGLIGIBLE = 1e-5  # parity: a parameter gradient this small against the largest one's norm is left out
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -113,16 +114,40 @@ def speed_table(label: str, variants: list[tuple[str, int]], times: dict[tuple[s
     return lines
 
 
+def output_and_gradients(
+    net: torch.nn.Module, forward_backward: Callable[[str], torch.Tensor], precision: str
+) -> tuple[torch.Tensor, list[torch.Tensor | None]]:
+    """forward_backward(precision)'s output (float32) and the gradients it leaves in net's parameters, flattened
+    (None for a parameter without one); the parameters' gradients are cleared before and after."""
+    net.zero_grad(set_to_none=True)
+    output = forward_backward(precision).detach().float()
+    grads = [None if p.grad is None else p.grad.detach().flatten().float() for p in net.parameters()]
+    net.zero_grad(set_to_none=True)
+    return output, grads
+
+
+def parity(
+    reference: tuple[torch.Tensor, list[torch.Tensor | None]], other: tuple[torch.Tensor, list[torch.Tensor | None]]
+) -> tuple[float, float, int]:
+    """(relative L2 error of the output, lowest cosine between a parameter's two gradients, parameters compared),
+    other vs reference, each from output_and_gradients on the same input and weights. A parameter without both
+    gradients, or whose reference gradient is under NEGLIGIBLE of the largest one's norm (rounding noise about
+    zero: a direction the loss does not depend on), is left out; the cosine is nan when none is left."""
+    (full, full_grads), (low, low_grads) = reference, other
+    norms = [0.0 if g is None else float(g.norm()) for g in full_grads]
+    floor = NEGLIGIBLE * max(norms, default=0.0)
+    cosines = [float(torch.nn.functional.cosine_similarity(a, b, dim=0))
+               for a, b, norm in zip(full_grads, low_grads, norms) if a is not None and b is not None and norm > floor]
+    return float((low - full).norm() / full.norm()), min(cosines, default=float("nan")), len(cosines)
+
+
 def bf16_error(net: CloudNetwork, clouds: list[torch.Tensor]) -> tuple[float, float]:
     """(relative L2 error of the projected features, lowest cosine of a parameter gradient), bf16 vs fp32."""
-    results = []
-    for precision in ("fp32", "bf16"):
-        net.zero_grad(set_to_none=True)
-        features = forward_backward(net, clouds, precision)
-        results.append((features, [p.grad.flatten() for p in net.parameters() if p.grad is not None]))
-    (full, full_grads), (mixed, mixed_grads) = results
-    cosine = min(float(torch.nn.functional.cosine_similarity(a, b, dim=0)) for a, b in zip(full_grads, mixed_grads))
-    return float((mixed - full).norm() / full.norm()), cosine
+    def forward(precision: str) -> torch.Tensor:
+        return forward_backward(net, clouds, precision)
+
+    error, cosine, _ = parity(output_and_gradients(net, forward, "fp32"), output_and_gradients(net, forward, "bf16"))
+    return error, cosine
 
 
 def run(args: argparse.Namespace) -> int:

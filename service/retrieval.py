@@ -164,7 +164,7 @@ class Retrieval:
         if decoded.modality != record.modality:
             raise BadInput(
                 f"map {record.name!r} holds {record.modality} places; {name} is {decoded.format.upper()},"
-                f" a {decoded.modality}"
+                f" {'an image' if decoded.modality == 'image' else 'a point cloud'}"
             )
         digest = content_hash(data, pose)
         existing = self.store.find_place(record.id, digest)

@@ -119,7 +119,8 @@ def test_ivf_map_answers_like_exact(client) -> None:
 def test_upload_of_the_wrong_modality_is_refused(client) -> None:
     make_map(client, "images", "image")
     response = add(client, "images", npy_bytes(0), 0.0, 0.0)
-    assert response.status_code == 422 and "holds image places" in response.json()["error"]
+    assert response.status_code == 422
+    assert "holds image places" in response.json()["error"] and "is NPY, a point cloud" in response.json()["error"]
 
 
 def test_metrics_count_requests_and_encodes(client) -> None:

@@ -132,7 +132,7 @@ BAD_FILES = {
     "empty.npy": (b"", "empty.npy is empty"),
     "text.bin": (b"not a point cloud", "unrecognised file format"),
     "many.npy": (npy_bytes(0, n=1100), "1100 points exceed the limit of 1000 (VXP_MAX_POINTS)"),
-    "image.png": (png_bytes(0), "map 'm' holds cloud places; image.png is PNG"),
+    "image.png": (png_bytes(0), "map 'm' holds cloud places; image.png is PNG, an image"),
     "huge.png": (png_bytes(0, (60, 50)), "huge.png: 60 x 50 pixels exceed the limit of 2000 (VXP_MAX_IMAGE_PIXELS)"),
 }
 

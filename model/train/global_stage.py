@@ -34,11 +34,38 @@ from model.data.pipeline import batch_generator, prepared
 from model.nets.cloud_network import CloudNetwork, CloudNetworkConfig
 from model.nets.image_network import ImageNetwork
 from model.nets.loaders import GLOBAL_STAGE, LOCAL_STAGE, checkpoint_path, cloud_checkpoint, load_cloud_network
-from model.train.augment import joint_mirror, random_rigid
-from model.train.local_stage import teacher_and_images
+from model.train.augment import CloudAugmentConfig, joint_mirror, random_rigid
+from model.train.local_stage import encode_prepared, teacher_and_images
 from model.train.losses import global_loss
 from model.train.run_config import GlobalTrainConfig
-from model.train.runner import StageRun, adam_with_step_decay, autocast, fit, shuffled_batches, use_sparse_backend
+from model.train.runner import StageRun, adam_with_step_decay, fit, shuffled_batches, use_sparse_backend
+
+
+def prepare_global_batch(
+    dataset: PlaceDataset, images: ImageCache, net: CloudNetwork, augment: CloudAugmentConfig, rng: torch.Generator,
+    batch: np.ndarray,
+) -> tuple[torch.Tensor, tuple[torch.Tensor, ...], int]:
+    """In the input pipeline, on the CPU: each pair jointly augmented (rigid motion, mirror), the images stacked and
+    the clouds voxelised."""
+    pairs = []
+    for i in batch:
+        image, cloud = images.tensor(i), random_rigid(cloud_tensor(dataset, i), augment, rng)
+        if float(torch.rand((), generator=rng)) < augment.mirror_p:
+            image, cloud = joint_mirror(image, cloud)
+        pairs.append((image, cloud))
+    return torch.stack([image for image, _ in pairs]), net.voxelize([cloud for _, cloud in pairs]), len(pairs)
+
+
+def global_forward(
+    net: CloudNetwork, teacher: ImageNetwork, batch: tuple[torch.Tensor, tuple[torch.Tensor, ...], int],
+    precision: str, device: torch.device | str,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """A prepared batch on the device: the teacher's descriptors, the cloud descriptors, the global loss."""
+    image_batch, voxelized, size = batch
+    with torch.no_grad():
+        _, target = teacher(image_batch.to(device, non_blocking=True))
+    descriptors = net.describe(net.project(encode_prepared(net, voxelized, size, precision, device)), size)
+    return descriptors, global_loss(descriptors, target)
 
 
 def train_global(
@@ -63,24 +90,10 @@ def train_global(
     optimizer, scheduler = adam_with_step_decay(net.parameters(), cfg)
 
     def load(epoch: int, position: int, batch: np.ndarray) -> tuple[torch.Tensor, tuple[torch.Tensor, ...], int]:
-        """In the input pipeline, on the CPU: each pair jointly augmented (rigid motion, mirror), the images
-        stacked and the clouds voxelised."""
-        rng = batch_generator(seed, epoch, position)
-        pairs = []
-        for i in batch:
-            image, cloud = images.tensor(i), random_rigid(cloud_tensor(dataset, i), cfg.augment, rng)
-            if float(torch.rand((), generator=rng)) < cfg.augment.mirror_p:
-                image, cloud = joint_mirror(image, cloud)
-            pairs.append((image, cloud))
-        return torch.stack([image for image, _ in pairs]), net.voxelize([cloud for _, cloud in pairs]), len(pairs)
+        return prepare_global_batch(dataset, images, net, cfg.augment, batch_generator(seed, epoch, position), batch)
 
     def step(batch: tuple[torch.Tensor, tuple[torch.Tensor, ...], int]):
-        image_batch, voxelized, size = batch
-        with torch.no_grad():
-            _, target = teacher(image_batch.to(device, non_blocking=True))
-        with autocast(cfg.precision, device):
-            encoded = net.encode_voxels(*(t.to(device, non_blocking=True) for t in voxelized), size)
-        loss = global_loss(net.describe(net.project(encoded), size), target)
+        _, loss = global_forward(net, teacher, batch, cfg.precision, device)
         return loss, {"loss": float(loss.detach())}
 
     steps = fit(

@@ -16,10 +16,10 @@ from model.data.format import PlaceDataset
 from model.data.geometry import train_test_split
 from model.data.loading import ImageCache
 from model.data.pipeline import batch_generator, prepared
-from model.nets.image_network import ImageNetworkConfig, build_image_network
+from model.nets.image_network import ImageNetwork, ImageNetworkConfig, build_image_network
 from model.nets.loaders import IMAGE_STAGE
 from model.train.augment import ImageAugmentConfig, augment_images
-from model.train.losses import batch_hard_triplet_loss
+from model.train.losses import TripletStats, batch_hard_triplet_loss
 from model.train.runner import OptimizerConfig, StageRun, adam_with_step_decay, autocast, check_precision, fit
 from model.train.sampler import (
     BatchExpansion,
@@ -43,6 +43,27 @@ class ImageTrainConfig(OptimizerConfig):
         check_precision(self.precision, "train_image")
 
 
+def prepare_image_batch(
+    dataset: PlaceDataset, images: ImageCache, augment: ImageAugmentConfig, rng: torch.Generator, batch: list[int]
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """In the input pipeline, on the CPU: the augmented images and the batch's positive and negative masks."""
+    return (augment_images(images.batch(batch), augment, rng), *batch_masks(dataset, batch))
+
+
+def image_forward(
+    net: ImageNetwork, batch: tuple[torch.Tensor, torch.Tensor, torch.Tensor], margin: float, precision: str,
+    device: torch.device | str,
+) -> tuple[torch.Tensor, torch.Tensor, TripletStats]:
+    """A prepared batch on the device: the image network (channels-last) under autocast, the batch-hard triplet
+    loss; returns the descriptors, the loss and its statistics."""
+    x, positive, negative = (t.to(device, non_blocking=True) for t in batch)
+    with autocast(precision, device):
+        _, descriptors = net(x.contiguous(memory_format=torch.channels_last))
+    descriptors = descriptors.float()
+    loss, stats = batch_hard_triplet_loss(descriptors, positive, negative, margin)
+    return descriptors, loss, stats
+
+
 def train_image(
     run_dir: Path, dataset: PlaceDataset, net_cfg: ImageNetworkConfig, cfg: ImageTrainConfig, seed: int,
     progress: bool = True, device: torch.device | str = "cpu", workers: int = 0,
@@ -60,9 +81,7 @@ def train_image(
     epoch_stats = []
 
     def load(epoch: int, position: int, batch: list[int]) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """In the input pipeline, on the CPU: the augmented images and the batch's positive and negative masks."""
-        x = augment_images(images.batch(batch), cfg.augment, batch_generator(seed, epoch, position))
-        return (x, *batch_masks(dataset, batch))
+        return prepare_image_batch(dataset, images, cfg.augment, batch_generator(seed, epoch, position), batch)
 
     def batches(epoch: int):
         sampler.set_epoch(epoch)
@@ -70,12 +89,9 @@ def train_image(
         return prepared(list(sampler), partial(load, epoch), workers, device)
 
     def step(batch: tuple[torch.Tensor, torch.Tensor, torch.Tensor]):
-        x, positive, negative = (t.to(device, non_blocking=True) for t in batch)
-        with autocast(cfg.precision, device):
-            _, descriptors = net(x.contiguous(memory_format=torch.channels_last))
-        loss, stats = batch_hard_triplet_loss(descriptors.float(), positive, negative, cfg.margin)
+        _, loss, stats = image_forward(net, batch, cfg.margin, cfg.precision, device)
         epoch_stats.append(stats)
-        row = {"loss": stats.loss, "batch_size": len(x), "non_zero_share": stats.non_zero_share}
+        row = {"loss": stats.loss, "batch_size": len(batch[0]), "non_zero_share": stats.non_zero_share}
         return (loss if stats.num_non_zero_triplets else None), row
 
     def restore(state: dict) -> None:

@@ -19,6 +19,8 @@ from model.data.pipeline import prepared
 from model.nets.cloud_network import CloudNetwork, CloudNetworkConfig
 from model.nets.image_network import ImageNetwork
 from model.nets.loaders import LOCAL_STAGE, cloud_checkpoint, load_image_network
+from model.nets.projection import PixelFeatures
+from model.nets.sparse_conv import SparseTensor
 from model.train.losses import local_loss
 from model.train.run_config import LocalTrainConfig
 from model.train.runner import StageRun, adam_with_step_decay, autocast, fit, shuffled_batches, use_sparse_backend
@@ -33,6 +35,34 @@ def teacher_and_images(
     teacher.to(device)
     train_idx, _ = train_test_split(dataset)
     return teacher, ImageCache(dataset, train_idx, image_cfg.image_width, image_cfg.image_height, progress), train_idx
+
+
+def encode_prepared(
+    net: CloudNetwork, voxelized: tuple[torch.Tensor, ...], size: int, precision: str, device: torch.device | str
+) -> SparseTensor:
+    """V_out of clouds the input pipeline voxelised (CloudNetwork.voxelize): moved to the device, the encoder under
+    autocast. Stages 2 and 3 both encode this way."""
+    with autocast(precision, device):
+        return net.encode_voxels(*(t.to(device, non_blocking=True) for t in voxelized), size)
+
+
+def prepare_local_batch(
+    dataset: PlaceDataset, images: ImageCache, net: CloudNetwork, batch: np.ndarray
+) -> tuple[torch.Tensor, tuple[torch.Tensor, ...], int]:
+    """In the input pipeline, on the CPU: the batch's images and its voxelised clouds."""
+    return images.batch(batch), net.voxelize([cloud_tensor(dataset, i) for i in batch]), len(batch)
+
+
+def local_forward(
+    net: CloudNetwork, teacher: ImageNetwork, batch: tuple[torch.Tensor, tuple[torch.Tensor, ...], int],
+    precision: str, device: torch.device | str,
+) -> tuple[PixelFeatures, torch.Tensor]:
+    """A prepared batch on the device: the teacher's local map, the projected voxel features, the local loss."""
+    image_batch, voxelized, size = batch
+    with torch.no_grad():
+        image_map, _ = teacher(image_batch.to(device, non_blocking=True))
+    projected = net.project(encode_prepared(net, voxelized, size, precision, device))
+    return projected, local_loss(projected.features, image_map, projected.batch, projected.v, projected.u, projected.depth)
 
 
 def train_local(
@@ -50,17 +80,10 @@ def train_local(
     optimizer, scheduler = adam_with_step_decay(net.parameters(), cfg)
 
     def load(position: int, batch: np.ndarray) -> tuple[torch.Tensor, tuple[torch.Tensor, ...], int]:
-        """In the input pipeline, on the CPU: the batch's images and its voxelised clouds."""
-        return images.batch(batch), net.voxelize([cloud_tensor(dataset, i) for i in batch]), len(batch)
+        return prepare_local_batch(dataset, images, net, batch)
 
     def step(batch: tuple[torch.Tensor, tuple[torch.Tensor, ...], int]):
-        image_batch, voxelized, size = batch
-        with torch.no_grad():
-            image_map, _ = teacher(image_batch.to(device, non_blocking=True))
-        with autocast(cfg.precision, device):
-            encoded = net.encode_voxels(*(t.to(device, non_blocking=True) for t in voxelized), size)
-        projected = net.project(encoded)
-        loss = local_loss(projected.features, image_map, projected.batch, projected.v, projected.u, projected.depth)
+        projected, loss = local_forward(net, teacher, batch, cfg.precision, device)
         return loss, {"loss": float(loss.detach()), "voxels": int(projected.features.shape[0])}
 
     steps = fit(

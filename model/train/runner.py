@@ -55,6 +55,18 @@ def autocast(precision: str, device: torch.device | str = "cpu") -> torch.autoca
     return torch.autocast(device_type, dtype=LOW_PRECISION.get(precision, torch.bfloat16), enabled=precision != "fp32")
 
 
+def gradient_scaler(precision: str, device: torch.device | str) -> torch.amp.GradScaler:
+    """fp16 scales the loss, as AMP does (fp16 gradients underflow otherwise); fp32 and bf16 pass through it."""
+    return torch.amp.GradScaler(torch.device(device).type, enabled=precision == "fp16")
+
+
+def optimizer_step(optimizer: torch.optim.Optimizer, loss: torch.Tensor, scaler: torch.amp.GradScaler) -> None:
+    """Back-propagate the (scaled) loss and take the optimiser's step; gradients must have been zeroed."""
+    scaler.scale(loss).backward()
+    scaler.step(optimizer)
+    scaler.update()
+
+
 def use_sparse_backend(backend: str, device: torch.device | str) -> None:
     """spconv's CPU kernels are only right on one thread (model/nets/spconv_backend.py): a CPU stage that trains
     with it runs on one."""
@@ -220,12 +232,11 @@ def fit(
     batches(epoch) gives the epoch's batches (prepared ahead by model/data/pipeline.py, each with its own random
     generator); step(batch) returns (loss to back-propagate or None to skip the update, row for losses.csv with at
     least "loss"). The state is checkpointed after each epoch (with `extra_state()`), so a resumed run repeats an
-    uninterrupted one. The
-    checkpoint's tensors load onto whichever device the model is on now. fp16 scales the loss (a gradient scaler,
-    as AMP does: fp16 gradients underflow otherwise).
+    uninterrupted one. The checkpoint's tensors load onto whichever device the model is on now. fp16 scales the
+    loss (`gradient_scaler`).
     """
     start_epoch, steps = 0, 0
-    scaler = torch.amp.GradScaler(run.device.split(":")[0], enabled=precision == "fp16")
+    scaler = gradient_scaler(precision, run.device)
     state = run.resume()
     if state is not None:
         model.load_state_dict(state["model"])
@@ -244,9 +255,7 @@ def fit(
             loss, row = step(batch)
             optimizer.zero_grad(set_to_none=True)
             if loss is not None:
-                scaler.scale(loss).backward()
-                scaler.step(optimizer)
-                scaler.update()
+                optimizer_step(optimizer, loss, scaler)
             row = {"epoch": epoch, "step": steps, **row, "lr": optimizer.param_groups[0]["lr"]}
             run.log(row)
             rows.append(row)

@@ -53,11 +53,19 @@ from model.data.pipeline import batch_generator
 from model.device import DEVICE_HELP, resolve_device
 from model.nets.cloud_network import CloudNetwork
 from model.nets.image_network import build_image_network
-from model.train.augment import augment_images, joint_mirror, random_rigid
-from model.train.losses import batch_hard_triplet_loss, global_loss, local_loss
+from model.train.global_stage import global_forward, prepare_global_batch
+from model.train.image_stage import image_forward, prepare_image_batch
+from model.train.local_stage import local_forward, prepare_local_batch
 from model.train.run_config import RunConfig, new_run_config
-from model.train.runner import adam_with_step_decay, autocast, shuffled_batches
-from model.train.sampler import PositivePairBatchSampler, batch_masks, training_positives
+from model.train.runner import (
+    PRECISIONS,
+    adam_with_step_decay,
+    autocast,
+    gradient_scaler,
+    optimizer_step,
+    shuffled_batches,
+)
+from model.train.sampler import PositivePairBatchSampler, training_positives
 from vxp.bench import machine
 from vxp.bench.training import NEGLIGIBLE, output_and_gradients, parity
 
@@ -288,15 +296,10 @@ def image_stage_steps(
     scalers = grad_scalers(device)
 
     def load(position: int, batch: list[int]) -> tuple[torch.Tensor, ...]:
-        x = augment_images(images.batch(batch), cfg.train_image.augment, batch_generator(cfg.seed, 0, position))
-        return (x, *batch_masks(dataset, batch))
+        return prepare_image_batch(dataset, images, cfg.train_image.augment, batch_generator(cfg.seed, 0, position), batch)
 
     def forward(batch: tuple[torch.Tensor, ...], precision: str) -> tuple[torch.Tensor, torch.Tensor]:
-        x, positive, negative = (t.to(device, non_blocking=True) for t in batch)
-        with autocast(precision, device):
-            _, descriptors = net(x.contiguous(memory_format=torch.channels_last))
-        descriptors = descriptors.float()
-        loss, _ = batch_hard_triplet_loss(descriptors, positive, negative, cfg.train_image.margin)
+        descriptors, loss, _ = image_forward(net, batch, cfg.train_image.margin, precision, device)
         return descriptors, loss
 
     def step(batch: tuple[torch.Tensor, ...], precision: str) -> None:
@@ -322,19 +325,14 @@ def cloud_stage_steps(
     local_scalers = grad_scalers(device)
 
     def local_load(position: int, batch: np.ndarray) -> tuple:
-        return images.batch(batch), net.voxelize([cloud_tensor(dataset, i) for i in batch]), len(batch)
+        return prepare_local_batch(dataset, images, net, batch)
 
-    def local_forward(batch: tuple, precision: str) -> tuple[torch.Tensor, torch.Tensor]:
-        image_batch, voxelized, size = batch
-        with torch.no_grad():
-            image_map, _ = teacher(image_batch.to(device, non_blocking=True))
-        with autocast(precision, device):
-            encoded = net.encode_voxels(*(t.to(device, non_blocking=True) for t in voxelized), size)
-        p = net.project(encoded)
-        return p.features, local_loss(p.features, image_map, p.batch, p.v, p.u, p.depth)
+    def local_output(batch: tuple, precision: str) -> tuple[torch.Tensor, torch.Tensor]:
+        projected, loss = local_forward(net, teacher, batch, precision, device)
+        return projected.features, loss
 
     def local_step(batch: tuple, precision: str) -> None:
-        update(local_optimizer, local_forward(batch, precision)[1], local_scalers[precision])
+        update(local_optimizer, local_output(batch, precision)[1], local_scalers[precision])
 
     # Stage 3: pairs jointly augmented (rigid motion, mirror) and voxelised; the teacher's descriptor, the encoder
     # under autocast, GeM + head, the global loss.
@@ -343,29 +341,16 @@ def cloud_stage_steps(
     augment = cfg.train_global.augment
 
     def global_load(position: int, batch: np.ndarray) -> tuple:
-        rng = batch_generator(cfg.seed, 0, position)
-        pairs = []
-        for i in batch:
-            image, cloud = images.tensor(i), random_rigid(cloud_tensor(dataset, i), augment, rng)
-            if float(torch.rand((), generator=rng)) < augment.mirror_p:
-                image, cloud = joint_mirror(image, cloud)
-            pairs.append((image, cloud))
-        return torch.stack([image for image, _ in pairs]), net.voxelize([cloud for _, cloud in pairs]), len(pairs)
+        return prepare_global_batch(dataset, images, net, augment, batch_generator(cfg.seed, 0, position), batch)
 
-    def global_forward(batch: tuple, precision: str) -> tuple[torch.Tensor, torch.Tensor]:
-        image_batch, voxelized, size = batch
-        with torch.no_grad():
-            _, target = teacher(image_batch.to(device, non_blocking=True))
-        with autocast(precision, device):
-            encoded = net.encode_voxels(*(t.to(device, non_blocking=True) for t in voxelized), size)
-        descriptors = net.describe(net.project(encoded), size)
-        return descriptors, global_loss(descriptors, target)
+    def global_output(batch: tuple, precision: str) -> tuple[torch.Tensor, torch.Tensor]:
+        return global_forward(net, teacher, batch, precision, device)
 
     def global_step(batch: tuple, precision: str) -> None:
-        update(global_optimizer, global_forward(batch, precision)[1], global_scalers[precision])
+        update(global_optimizer, global_output(batch, precision)[1], global_scalers[precision])
 
-    return (time_stage(timer, "2", batches, local_load, local_step, precisions, net, local_forward),
-            time_stage(timer, "3", batches, global_load, global_step, precisions, net, global_forward))
+    return (time_stage(timer, "2", batches, local_load, local_step, precisions, net, local_output),
+            time_stage(timer, "3", batches, global_load, global_step, precisions, net, global_output))
 
 
 def full(batches: list, size: int) -> list:
@@ -374,18 +359,14 @@ def full(batches: list, size: int) -> list:
 
 
 def grad_scalers(device: torch.device) -> dict[str, torch.amp.GradScaler]:
-    """precision -> fit's gradient scaler for it (model/train/runner.py): enabled for fp16 only."""
-    return {precision: torch.amp.GradScaler(device.type, enabled=precision == "fp16")
-            for precision in ("fp32", "bf16", "fp16")}
+    """precision -> fit's gradient scaler for it (model/train/runner.py)."""
+    return {precision: gradient_scaler(precision, device) for precision in PRECISIONS}
 
 
 def update(optimizer: torch.optim.Optimizer, loss: torch.Tensor, scaler: torch.amp.GradScaler) -> None:
-    """fit's update (model/train/runner.py), always taken here (a zero loss still back-propagates); the scaler
-    passes fp32's and bf16's loss and step through unchanged."""
+    """fit's update (model/train/runner.py), always taken here (a zero loss still back-propagates)."""
     optimizer.zero_grad(set_to_none=True)
-    scaler.scale(loss).backward()
-    scaler.step(optimizer)
-    scaler.update()
+    optimizer_step(optimizer, loss, scaler)
 
 
 def pin(batch, device: torch.device):

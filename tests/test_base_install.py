@@ -24,12 +24,12 @@ import httpx
 import pytest
 from packaging.requirements import Requirement
 
+from tests.repository import REPOSITORY, build_wheel, copy_files, tracked_files
 from tests.service.conftest import npy_bytes, png_bytes
 from tests.service.test_docker import copied_sources
 from vxp import cli
 from vxp.cli import TRAIN_IMPORTS
 
-REPOSITORY = Path(__file__).resolve().parents[1]
 PROJECT = tomllib.loads((REPOSITORY / "pyproject.toml").read_text())["project"]
 ADMIN = "base-install-admin"
 
@@ -74,25 +74,6 @@ def test_a_missing_module_of_the_project_is_not_taken_for_the_extra(tmp_path: Pa
     monkeypatch.setitem(cli.SUBCOMMANDS, "train", ("probe_command", "probe"))
     with pytest.raises(ModuleNotFoundError, match="model.no_such_module"):
         cli.main(["train"])
-
-
-def _copy(relative_paths: list[str], out: Path) -> Path:
-    for relative in relative_paths:
-        (out / relative).parent.mkdir(parents=True, exist_ok=True)
-        shutil.copy2(REPOSITORY / relative, out / relative)
-    return out
-
-
-def _tracked_files() -> list[str]:
-    listing = subprocess.run(["git", "ls-files", "-z"], cwd=REPOSITORY, capture_output=True, check=True).stdout
-    return [name for name in listing.decode().split("\0") if name and (REPOSITORY / name).is_file()]
-
-
-def _wheel(source: Path, out: Path) -> Path:
-    """Build the project's wheel from a copy (nothing is written into the checkout) with this venv's setuptools."""
-    _run([sys.executable, "-m", "pip", "wheel", "-q", "--no-deps", "--no-build-isolation", "-w", str(out), str(source)])
-    (wheel,) = out.glob("vxp-*.whl")
-    return wheel
 
 
 def _run(command: list, timeout: float = 120, **kwargs) -> subprocess.CompletedProcess:
@@ -168,8 +149,8 @@ def _check_service(python: Path, work: Path) -> None:
 
 @pytest.mark.slow
 def test_the_base_install_serves_and_sends_training_commands_to_the_extra(tmp_path: Path) -> None:
-    tracked = _tracked_files()
-    wheel = _wheel(_copy(tracked, tmp_path / "source"), tmp_path)
+    tracked = tracked_files()
+    wheel = build_wheel(copy_files(tracked, tmp_path / "source"), tmp_path)
     venv = tmp_path / "venv"
     python, vxp = venv / "bin" / "python", venv / "bin" / "vxp"
     try:
@@ -190,8 +171,8 @@ def test_the_base_install_serves_and_sends_training_commands_to_the_extra(tmp_pa
         # What docker/Dockerfile copies installs (`pip install .`; the dependencies are already there) and serves
         # without the training package.
         copied = copied_sources((REPOSITORY / "docker" / "Dockerfile").read_text())
-        image = _copy([f for f in tracked if any(f == s or f.startswith(s + "/") for s in copied)], tmp_path / "image")
-        image_wheel = _wheel(image, tmp_path / "image-wheel")
+        image = copy_files([f for f in tracked if any(f == s or f.startswith(s + "/") for s in copied)], tmp_path / "image")
+        image_wheel = build_wheel(image, tmp_path / "image-wheel")
         _run([python, "-m", "pip", "install", "-q", "--no-deps", "--force-reinstall", image_wheel], env=_environment())
         missing = _run([python, "-c", "import importlib.util; print(importlib.util.find_spec('model'))"],
                        cwd=tmp_path, env=_environment()).stdout.strip()

@@ -3,16 +3,13 @@
 from __future__ import annotations
 
 import re
-import shutil
-import subprocess
-import sys
 import zipfile
 from pathlib import Path
 
 from model.nets.mobilenet import IMAGENET_WEIGHTS
 from model.train.run_config import new_run_config
+from tests.repository import REPOSITORY, build_wheel, copy_files, tracked_files
 
-REPOSITORY = Path(__file__).resolve().parents[1]
 SHARED = "../" + "shared"  # split so that this file does not match its own check
 PARENTS = re.compile(r"__file__\)\.resolve\(\)\.parents\[(\d+)\]")
 PARENT_CHAIN = re.compile(r"__file__\)\.resolve\(\)((?:\.parent)+)")
@@ -20,22 +17,17 @@ CONFIG_SUFFIXES = {".py", ".sh", ".yaml", ".yml", ".toml", ".cfg", ".ini"}
 ABSOLUTE_CHECKOUT = re.compile(r"""["'\s=](/work|/home|/root|/Users)/""")
 
 
-def _tracked_files() -> list[Path]:
-    listing = subprocess.run(["git", "ls-files", "-z"], cwd=REPOSITORY, capture_output=True, check=True).stdout
-    return [REPOSITORY / name for name in listing.decode().split("\0") if name]
-
-
 def _text(path: Path) -> str | None:
     try:
         return path.read_text(encoding="utf-8")
-    except (UnicodeDecodeError, FileNotFoundError):
-        return None  # binary data (weights, scans, images), or deleted in the working tree
+    except UnicodeDecodeError:
+        return None  # binary data (weights, scans, images)
 
 
 def test_no_tracked_file_outside_docs_reads_beside_the_repository() -> None:
     offenders = []
-    for path in _tracked_files():
-        relative = path.relative_to(REPOSITORY)
+    for name in tracked_files():
+        path, relative = REPOSITORY / name, Path(name)
         text = _text(path)
         if text is None or relative.parts[0] == "docs":
             continue
@@ -67,19 +59,7 @@ def test_the_cpu_preset_finds_the_packaged_weights(tmp_path: Path) -> None:
 
 
 def test_the_wheel_ships_the_weights_and_not_the_test_data(tmp_path: Path) -> None:
-    # Built from a copy of the tracked files (so nothing is written into the checkout, and nothing untracked
-    # helps), without build isolation: the venv's setuptools builds it, with no network (~5 s).
-    source = tmp_path / "source"
-    for path in _tracked_files():
-        if path.is_file():
-            (source / path.relative_to(REPOSITORY)).parent.mkdir(parents=True, exist_ok=True)
-            shutil.copy2(path, source / path.relative_to(REPOSITORY))
-    build = subprocess.run(
-        [sys.executable, "-m", "pip", "wheel", "-q", "--no-deps", "--no-build-isolation", "-w", str(tmp_path), str(source)],
-        capture_output=True, text=True, timeout=300,
-    )
-    assert build.returncode == 0, build.stderr[-3000:]
-    (wheel,) = tmp_path.glob("vxp-*.whl")
+    wheel = build_wheel(copy_files(tracked_files(), tmp_path / "source"), tmp_path)
     names = zipfile.ZipFile(wheel).namelist()
     assert "model/nets/weights/mobilenetv2_imagenet.pt" in names and "model/nets/weights/SOURCE.md" in names
     assert "model/presets/cpu.yaml" in names

@@ -32,11 +32,17 @@ def checkpoint_path(run_dir: Path, stage: str) -> Path:
     return Path(run_dir) / stage / CHECKPOINT_NAME
 
 
-def run_dataset(run_dir: Path) -> Path:
-    """The place dataset a run was trained on, as its config.yaml records it."""
+def run_config_path(run_dir: Path) -> Path:
+    """RUN/config.yaml, which must exist: it is what makes a folder a run."""
     path = Path(run_dir) / CONFIG_NAME
     if not path.is_file():
         raise VxpError(f"{path}: not a VXP run folder (no {CONFIG_NAME}); start one with `vxp train image`")
+    return path
+
+
+def run_dataset(run_dir: Path) -> Path:
+    """The place dataset a run was trained on, as its config.yaml records it."""
+    path = run_config_path(run_dir)
     try:
         dataset = (yaml.safe_load(path.read_text(encoding="utf-8")) or {}).get("dataset")
     except (OSError, yaml.YAMLError, AttributeError) as err:

@@ -17,14 +17,11 @@ from model.config import config_from_file, load_config, parse_overrides, save_co
 from model.errors import VxpError
 from model.nets.cloud_network import CloudNetworkConfig
 from model.nets.image_network import ImageNetworkConfig
+from model.nets.loaders import CONFIG_NAME, run_config_path
+from model.nets.voxel_network import SPARSE_BACKENDS
 from model.train.augment import CloudAugmentConfig
 from model.train.image_stage import ImageTrainConfig
 from model.train.runner import OptimizerConfig, check_precision
-
-CONFIG_NAME = "config.yaml"
-
-
-SPARSE_BACKENDS = ("torch", "spconv")
 
 
 def check_sparse_backend(backend: str, section: str) -> None:
@@ -113,7 +110,4 @@ def save_run_config(run_dir: Path, cfg: RunConfig) -> str:
 
 
 def read_run_config(run_dir: Path) -> RunConfig:
-    path = Path(run_dir) / CONFIG_NAME
-    if not path.is_file():
-        raise VxpError(f"{path}: not a VXP run folder (no {CONFIG_NAME}); start one with `vxp train image`")
-    return config_from_file(RunConfig, path)
+    return config_from_file(RunConfig, run_config_path(run_dir))

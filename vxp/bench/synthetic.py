@@ -31,6 +31,7 @@ from model.device import DEVICE_HELP, resolve_device
 from model.eval.evaluate import MODES, evaluate_run, run_descriptors
 from model.eval.plots import plot_recall_panels
 from model.eval.recall import Evaluation
+from model.nets.loaders import checkpoint_path
 from model.train.cli import reuse_image_network, train_stage
 from model.train.run_config import CONFIG_NAME, new_run_config, read_run_config, save_run_config
 from model.train.runner import lock_run
@@ -274,7 +275,7 @@ def run(args: argparse.Namespace) -> int:
     for variant, (_, stages, _) in VARIANTS.items():
         for name, _ in seeds[variant]:
             run_dir = args.runs / name
-            if all((run_dir / stage / "model.pt").is_file() for stage in stages):
+            if all(checkpoint_path(run_dir, stage).is_file() for stage in stages):
                 modes = ["2D-2D"] if stages == ("image",) else list(MODES)
                 results[name] = evaluate_run(run_dir, dataset, modes, progress=progress, device=device)
                 if stages != ("image",):

@@ -1,4 +1,5 @@
-"""`vxp convert kitti|oxford|vivid RAW_DIR OUT_DIR`: turn a downloaded dataset into a place dataset."""
+"""`vxp convert kitti|oxford|vivid|nuscenes|kitti360 RAW_DIR OUT_DIR`: turn a downloaded dataset into a place
+dataset."""
 
 from __future__ import annotations
 
@@ -47,6 +48,68 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     vivid.add_argument("--lidar-topic", help="Ouster PointCloud2 topic (default: the bag's only PointCloud2 topic)")
 
+    nuscenes = sub.add_parser(
+        "nuscenes", help="nuScenes (v1.0-*/ tables, samples/CAM_FRONT, samples/LIDAR_TOP): OUT/<location> per location"
+    )
+    _paths(nuscenes, "the nuScenes folder holding the table folder (e.g. v1.0-trainval/) and samples/")
+    nuscenes.add_argument(
+        "--version", help="table folder in RAW, e.g. v1.0-trainval (default: the only one holding scene.json)"
+    )
+    nuscenes.add_argument(
+        "--location",
+        nargs="+",
+        default=None,
+        help="locations to convert, each into OUT/LOCATION (default: every location of log.json)",
+    )
+    nuscenes.add_argument(
+        "--regions",
+        type=Path,
+        help="YAML list of test boxes {location, name, northing, easting, half_size_m} in the map frame "
+        "(northing = map y, easting = map x)",
+    )
+    nuscenes.add_argument("--step-m", type=_positive, help="a sample every STEP_M metres of a log (default 5)")
+    nuscenes.add_argument(
+        "--positive-m", type=_positive, help="evaluation positives within POSITIVE_M metres (default 20)"
+    )
+    nuscenes.add_argument(
+        "--yaw-rad",
+        type=float,
+        help="evaluation positives below this yaw difference (default 0.5 rad; 0: no limit)",
+    )
+
+    kitti360 = sub.add_parser(
+        "kitti360", help="KITTI-360 (data_2d_raw, data_3d_raw, data_poses, calibration): OUT/train and OUT/eval"
+    )
+    _paths(kitti360, "the KITTI-360 folder holding calibration/, data_2d_raw/, data_3d_raw/ and data_poses/")
+    kitti360.add_argument(
+        "--train-drives",
+        nargs="*",
+        default=None,
+        help="drives of OUT/train (default: LIP-Loc's 3 4 5 6 7 9 10; none: no OUT/train)",
+    )
+    kitti360.add_argument(
+        "--test-drives", nargs="*", default=None, help="drives of OUT/eval (default: LIP-Loc's 0; none: no OUT/eval)"
+    )
+    kitti360.add_argument("--step-m", type=_positive, help="a sample every STEP_M metres of a run (default 5)")
+    kitti360.add_argument(
+        "--query-offset-m", type=float, help="metres into a test drive where its query run starts (default 2.5)"
+    )
+    kitti360.add_argument(
+        "--positive-m", type=_positive, help="evaluation positives within POSITIVE_M metres (default 20)"
+    )
+
+
+def _positive(text: str) -> float:
+    value = float(text)
+    if not value > 0:
+        raise argparse.ArgumentTypeError(f"must be a positive number, got {text}")
+    return value
+
+
+def _given(args: argparse.Namespace, *names: str) -> dict:
+    """Keyword arguments for the options given on the command line (the converter's defaults for the others)."""
+    return {name: getattr(args, name) for name in names if getattr(args, name) is not None}
+
 
 def _paths(parser: argparse.ArgumentParser, raw_help: str) -> None:
     parser.add_argument("raw", type=Path, help=raw_help)
@@ -77,4 +140,21 @@ def run(args: argparse.Namespace) -> int:
         from model.convert.vivid import convert_vivid
 
         convert_vivid(args.raw, args.out, args.extrinsic, args.lidar_topic)
+    elif args.dataset == "nuscenes":
+        from model.convert.nuscenes import convert_nuscenes, read_regions
+
+        convert_nuscenes(
+            args.raw,
+            args.out,
+            args.version,
+            tuple(args.location) if args.location else None,
+            read_regions(args.regions) if args.regions is not None else None,
+            **_given(args, "step_m", "positive_m"),
+            **({} if args.yaw_rad is None else {"yaw_rad": args.yaw_rad if args.yaw_rad > 0 else None}),
+        )
+    elif args.dataset == "kitti360":
+        from model.convert.kitti360 import convert_kitti360
+
+        given = _given(args, "train_drives", "test_drives", "step_m", "query_offset_m", "positive_m")
+        convert_kitti360(args.raw, args.out, **given)
     return 0

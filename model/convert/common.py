@@ -1,17 +1,20 @@
 """What every converter shares: checked access to the download, sampling by distance travelled, rigid
-transforms, and the closing step (write, validate, contact sheet, summary)."""
+transforms, pinhole cameras (normalised calibration, resampling into a reference camera), test boxes around a
+trajectory, and the closing step (write, validate, contact sheet, summary)."""
 
 from __future__ import annotations
 
+import shutil
 from collections import Counter
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+from PIL import Image
 from scipy.spatial.transform import Rotation
 
-from model.data.format import Header, PlaceDataset, Sample, read_dataset, write_dataset
+from model.data.format import Calibration, Header, PlaceDataset, Region, Sample, read_dataset, write_dataset
 from model.data.geometry import in_test_regions
 from model.errors import DatasetError
 
@@ -66,6 +69,50 @@ def transform_points(T: np.ndarray, points: np.ndarray) -> np.ndarray:
     out = np.array(points, dtype=np.float64, copy=True)
     out[:, :3] = out[:, :3] @ T[:3, :3].T + T[:3, 3]
     return out
+
+
+def pinhole_calibration(K: np.ndarray, width: int, height: int, lidar_to_camera: np.ndarray) -> Calibration:
+    """The format's calibration of a pinhole camera: the 3 x 3 pixel matrix K normalised by the image size."""
+    return Calibration(
+        image_width=int(width),
+        image_height=int(height),
+        fx=float(K[0, 0] / width),
+        fy=float(K[1, 1] / height),
+        cx=float(K[0, 2] / width),
+        cy=float(K[1, 2] / height),
+        lidar_to_camera=tuple(tuple(float(v) for v in row) for row in np.asarray(lidar_to_camera)),
+    )
+
+
+def write_pinhole_image(source: Path, target: Path, own: Calibration, ref: Calibration) -> None:
+    """Copy an undistorted image taken with the pinhole `own`, or resample it into the reference pinhole `ref`
+    (both have the same axes, so a reference pixel maps to own pixel K_own K_ref^-1 (u, v, 1)). The image must
+    have own's size; the written one has ref's (JPEG targets at quality 95)."""
+    target.parent.mkdir(parents=True, exist_ok=True)
+    K_own = own.intrinsics_matrix(own.image_width, own.image_height)
+    K_ref = ref.intrinsics_matrix(ref.image_width, ref.image_height)
+    same_size = (own.image_width, own.image_height) == (ref.image_width, ref.image_height)
+    with Image.open(source) as im:
+        if im.size != (own.image_width, own.image_height):
+            raise DatasetError(
+                f"{source}: image of {im.size[0]}x{im.size[1]} pixels, its calibration is for "
+                f"{own.image_width}x{own.image_height}"
+            )
+        if same_size and np.allclose(K_own, K_ref):
+            shutil.copyfile(source, target)
+            return
+        A = K_own @ np.linalg.inv(K_ref)  # reference pixel -> own pixel
+        out = im.convert("RGB").transform(
+            (ref.image_width, ref.image_height), Image.Transform.AFFINE, tuple(A[:2].ravel()), Image.Resampling.BILINEAR
+        )
+    out.save(target, **({"quality": 95} if target.suffix.lower() in (".jpg", ".jpeg") else {}))
+
+
+def enclosing_region(name: str, xy: np.ndarray, margin_m: float) -> Region:
+    """The axis-aligned box around (northing, easting) positions, grown by `margin_m` on every side."""
+    xy = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
+    lo, hi = xy.min(axis=0) - margin_m, xy.max(axis=0) + margin_m
+    return Region(name, float(lo[0]), float(hi[0]), float(lo[1]), float(hi[1]))
 
 
 class Remap:

@@ -40,7 +40,16 @@ import yaml
 from PIL import Image
 from tqdm import tqdm
 
-from model.convert.common import Summary, finish, require_dir, require_file, rigid, sample_by_distance, transform_points
+from model.convert.common import (
+    Summary,
+    finish,
+    require_dir,
+    require_file,
+    rigid,
+    sample_by_distance,
+    transform_points,
+    write_pinhole_image,
+)
 from model.data.format import Calibration, Header, PlaceDataset, Region, Sample, Thresholds, load_cloud, save_cloud
 from model.errors import DatasetError
 
@@ -238,23 +247,6 @@ def read_sequence(raw: Path, seq: str) -> Sequence:
     return Sequence(seq, folder, calibration, times, xy, z, yaw)
 
 
-def _write_image(source: Path, target: Path, own: Calibration, ref: Calibration) -> None:
-    """Copy, or resample into the reference pinhole camera: both are rectified pinholes with the same axes,
-    so a pixel maps by u_own = fx_own / fx_ref * (u_ref - cx_ref) + cx_own (and likewise v)."""
-    target.parent.mkdir(parents=True, exist_ok=True)
-    K_own = own.intrinsics_matrix(own.image_width, own.image_height)
-    K_ref = ref.intrinsics_matrix(ref.image_width, ref.image_height)
-    if (own.image_width, own.image_height) == (ref.image_width, ref.image_height) and np.allclose(K_own, K_ref):
-        shutil.copyfile(source, target)
-        return
-    A = K_own @ np.linalg.inv(K_ref)  # reference pixel -> own pixel
-    with Image.open(source) as im:
-        out = im.convert("RGB").transform(
-            (ref.image_width, ref.image_height), Image.Transform.AFFINE, tuple(A[:2].ravel()), Image.Resampling.BILINEAR
-        )
-    out.save(target)
-
-
 def _write_cloud(source: Path, target: Path, own: Calibration, ref: Calibration) -> None:
     """Copy, or move the scan into the reference LiDAR frame (inv(E_ref) @ E_own) so that the one calibration
     of the dataset projects it exactly as its own sequence's calibration would."""
@@ -271,7 +263,7 @@ def _write_run(seq: Sequence, run: str, frames: np.ndarray, out: Path, ref: Cali
     for frame in tqdm(frames, desc=f"kitti {run}", unit="frame", leave=False):
         image = out / "runs" / run / "images" / f"{frame:06d}.png"
         cloud = out / "runs" / run / "clouds" / f"{frame:06d}.bin"
-        _write_image(seq.image(frame), image, seq.calibration, ref)
+        write_pinhole_image(seq.image(frame), image, seq.calibration, ref)
         _write_cloud(seq.scan(frame), cloud, seq.calibration, ref)
         samples.append(
             Sample(

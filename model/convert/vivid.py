@@ -37,6 +37,7 @@ from tqdm import tqdm
 from model.convert.common import (
     Remap,
     Summary,
+    enclosing_region,
     finish,
     require_dir,
     require_file,
@@ -391,8 +392,7 @@ def convert_vivid(
     for env in environments:
         xy = np.array([[s.northing, s.easting] for s in samples if s.run.startswith(env + "_")]).reshape(-1, 2)
         if len(xy):
-            lo, hi = xy.min(axis=0) - REGION_MARGIN_M, xy.max(axis=0) + REGION_MARGIN_M
-            regions.append(Region(env, float(lo[0]), float(hi[0]), float(lo[1]), float(hi[1])))
+            regions.append(enclosing_region(env, xy, REGION_MARGIN_M))
     evaluation = finish(
         eval_root, _header(calib, eval_runs, tuple(regions), "eval"), samples, replace(summary, dataset="vivid++ eval")
     )

@@ -1,4 +1,5 @@
-"""Tiny raw downloads in the real layouts and file formats of KITTI Odometry, Oxford RobotCar and ViViD++.
+"""Tiny raw downloads in the real layouts and file formats of KITTI Odometry, Oxford RobotCar, ViViD++, nuScenes
+and KITTI-360.
 
 Each writer lays out a few frames exactly as the dataset ships them (folder names, file names, headers, column
 orders, binary layouts), with geometry the tests can predict: trajectories made of straight legs driven at a
@@ -7,6 +8,8 @@ known speed, images whose colour encodes the viewing ray, and scans of a flat gr
 
 from __future__ import annotations
 
+import json
+from datetime import datetime, timedelta
 from pathlib import Path
 
 import numpy as np
@@ -417,3 +420,273 @@ def write_vivid_bag(
             events.append((t + 3_000_000 + lag, lidar, ts.serialize_ros1(cloud, cloud.__msgtype__)))
         for t, conn, raw in sorted(events, key=lambda e: e[0]):
             bag.write(conn, t, raw)
+
+
+# ------------------------------------------------------------------------------------------------ nuScenes
+
+# Sensor -> ego calibrations (translation, quaternion w x y z) and CAM_FRONT intrinsics (pixels at 1600 x 900)
+# close to two nuScenes cars', rounded; the second car has other intrinsics and mountings.
+NUSCENES_RIGS = {
+    "car1": {
+        "LIDAR_TOP": ([0.943713, 0.0, 1.84023], [0.7077955, -0.0064922, 0.0106462, -0.7063073]),
+        "CAM_FRONT": ([1.700791, 0.015946, 1.510958], [0.4998015, -0.5030316, 0.4997798, -0.4973708]),
+        "CAM_BACK": ([0.0283260, 0.0034550, 1.579040], [0.5037872, -0.4971170, -0.4959388, 0.5030758]),
+        "K": [[1266.417, 0.0, 816.267], [0.0, 1266.417, 491.507], [0.0, 0.0, 1.0]],
+    },
+    "car2": {
+        "LIDAR_TOP": ([0.985793, 0.0, 1.84019], [0.7067492, -0.0153010, 0.0173975, -0.7070847]),
+        "CAM_FRONT": ([1.722006, 0.004755, 1.494913], [0.5077241, -0.4973392, 0.4983717, -0.4964832]),
+        "CAM_BACK": ([0.0286597, 0.0045620, 1.567470], [0.5002458, -0.5013020, -0.4974650, 0.5009764]),
+        "K": [[1252.813, 0.0, 826.588], [0.0, 1252.813, 469.985], [0.0, 0.0, 1.0]],
+    },
+}
+NUSCENES_SCALE = 0.1  # images of 160 x 90 pixels
+NUSCENES_SIZE = (160, 90)
+NUSCENES_SAMPLE_PERIOD_US = 500_000  # key frames at 2 Hz
+NUSCENES_CAMERA_LAG_US = 12_000  # the CAM_FRONT key frame follows the LIDAR_TOP one
+NUSCENES_CAMERA_YAW_RATE = 0.25  # rad/s: the car turns a little between the two key frames
+
+
+def nuscenes_intrinsics(rig: str) -> np.ndarray:
+    """CAM_FRONT K of a rig for the fixture's 160 x 90 images."""
+    return np.diag([NUSCENES_SCALE, NUSCENES_SCALE, 1.0]) @ np.array(NUSCENES_RIGS[rig]["K"])
+
+
+def nuscenes_yaw_quaternion(heading: float) -> list[float]:
+    """ego_pose rotation (w, x, y, z) of a car heading `heading` from north (map y) towards east (map x): the ego
+    x axis is turned by pi/2 - heading about z from the map's x axis."""
+    angle = np.pi / 2 - heading
+    return [float(np.cos(angle / 2)), 0.0, 0.0, float(np.sin(angle / 2))]
+
+
+class NuScenesWriter:
+    """A nuScenes download built up log by log and scene by scene, then written by save(): the seven tables the
+    converter reads in RAW/<version>/ and the sample files in RAW/samples/ (key frames) and RAW/sweeps/ (one
+    LIDAR_TOP sweep per sample, not a key frame). Besides CAM_FRONT and LIDAR_TOP the car has a CAM_BACK whose
+    key-frame images are plain blue, so taking the wrong camera shows."""
+
+    def __init__(self, raw: Path, version: str = "v1.0-mini"):
+        self.raw, self.version = Path(raw), version
+        self.tables: dict[str, list[dict]] = {
+            t: [] for t in ("log", "scene", "sample", "sample_data", "ego_pose", "calibrated_sensor", "sensor")
+        }
+        self._count = 0
+        self.sensors = {
+            channel: self._add("sensor", channel=channel, modality=modality)
+            for channel, modality in (("CAM_FRONT", "camera"), ("CAM_BACK", "camera"), ("LIDAR_TOP", "lidar"))
+        }
+
+    def _add(self, table: str, **row) -> str:
+        self._count += 1
+        token = f"{self._count:032x}"
+        self.tables[table].append({"token": token, **row})
+        return token
+
+    def add_log(self, logfile: str, location: str) -> str:
+        date = logfile.split("-", 1)[1][:10]
+        return self._add("log", logfile=logfile, vehicle=logfile[:4], date_captured=date, location=location)
+
+    def _ego_pose(self, northing: float, easting: float, heading: float, t: int) -> str:
+        return self._add(
+            "ego_pose", translation=[easting, northing, 0.0], rotation=nuscenes_yaw_quaternion(heading), timestamp=t
+        )
+
+    def _sample_data(self, sample: str, channel: str, cs: str, pose: str, t: int, key: bool) -> Path:
+        """A sample_data row (the file name as the devkit's: <logfile>__<channel>__<timestamp>) and its folder."""
+        camera = channel.startswith("CAM")
+        folder, suffix = ("samples" if key else "sweeps"), (".jpg" if camera else ".pcd.bin")
+        filename = f"{folder}/{channel}/{self._logfile}__{channel}__{t}{suffix}"
+        width, height = NUSCENES_SIZE if camera else (0, 0)
+        self._add(
+            "sample_data",
+            sample_token=sample,
+            ego_pose_token=pose,
+            calibrated_sensor_token=cs,
+            timestamp=t,
+            fileformat="jpg" if camera else "pcd",
+            is_key_frame=key,
+            height=height,
+            width=width,
+            filename=filename,
+            prev="",
+            next="",
+        )
+        (self.raw / filename).parent.mkdir(parents=True, exist_ok=True)
+        return self.raw / filename
+
+    def add_scene(
+        self,
+        log: str,
+        name: str,
+        description: str,
+        xy: np.ndarray,
+        yaw: np.ndarray,
+        start_us: int,
+        rig: str = "car1",
+        missing_scans: tuple[int, ...] = (),
+        without_camera: tuple[int, ...] = (),
+        seed: int = 0,
+    ) -> None:
+        """One scene: a sample every 0.5 s at each (northing, easting) and heading; its LIDAR_TOP key frame at the
+        sample time, its CAM_FRONT and CAM_BACK key frames NUSCENES_CAMERA_LAG_US later at their own ego pose
+        (driven on at the speed to the next sample and turned a little), and a LIDAR_TOP sweep 0.25 s later."""
+        rng = np.random.default_rng(seed)
+        self._logfile = next(r["logfile"] for r in self.tables["log"] if r["token"] == log)
+        spec, K = NUSCENES_RIGS[rig], nuscenes_intrinsics(rig)
+        cs = {
+            channel: self._add(
+                "calibrated_sensor",
+                sensor_token=self.sensors[channel],
+                translation=spec[channel][0],
+                rotation=spec[channel][1],
+                camera_intrinsic=K.tolist() if channel.startswith("CAM") else [],
+            )
+            for channel in ("CAM_FRONT", "CAM_BACK", "LIDAR_TOP")
+        }
+        scene = self._add("scene", log_token=log, name=name, description=description, nbr_samples=len(xy))
+        front = Image.fromarray(ray_image(*NUSCENES_SIZE, K[0, 0], K[1, 1], K[0, 2], K[1, 2]))
+        back = Image.new("RGB", NUSCENES_SIZE, (20, 20, 230))
+        xy = np.asarray(xy, dtype=np.float64)
+        lag_s, period_s = NUSCENES_CAMERA_LAG_US * 1e-6, NUSCENES_SAMPLE_PERIOD_US * 1e-6
+        for i, ((north, east), heading) in enumerate(zip(xy, yaw)):
+            t = start_us + i * NUSCENES_SAMPLE_PERIOD_US
+            following = min(i + 1, len(xy) - 1)
+            step = xy[following] - xy[max(following - 1, 0)]
+            sample = self._add("sample", timestamp=t, scene_token=scene, prev="", next="")
+            pose = self._ego_pose(north, east, heading, t)
+            scan = self._sample_data(sample, "LIDAR_TOP", cs["LIDAR_TOP"], pose, t, True)
+            if i not in missing_scans:
+                nuscenes_scan(rng).tofile(scan)
+            if i not in without_camera:
+                (n, e), tc = xy[i] + step / period_s * lag_s, t + NUSCENES_CAMERA_LAG_US
+                pose = self._ego_pose(float(n), float(e), heading + NUSCENES_CAMERA_YAW_RATE * lag_s, tc)
+                front.save(self._sample_data(sample, "CAM_FRONT", cs["CAM_FRONT"], pose, tc, True), quality=95)
+                back.save(self._sample_data(sample, "CAM_BACK", cs["CAM_BACK"], pose, tc + 1, True), quality=95)
+            ts = t + NUSCENES_SAMPLE_PERIOD_US // 2
+            sweep = self._sample_data(
+                sample, "LIDAR_TOP", cs["LIDAR_TOP"], self._ego_pose(north, east, heading, ts), ts, False
+            )
+            nuscenes_scan(rng, points=90).tofile(sweep)
+
+    def save(self) -> Path:
+        folder = self.raw / self.version
+        folder.mkdir(parents=True, exist_ok=True)
+        for table, rows in self.tables.items():
+            (folder / f"{table}.json").write_text(json.dumps(rows, indent=0))
+        return folder
+
+
+def nuscenes_scan(rng: np.random.Generator, points: int = 300) -> np.ndarray:
+    """N x 5 float32 LIDAR_TOP scan (x right, y forward, z up; intensity 0-255, ring): the street of
+    street_scan turned into LIDAR_TOP's axes."""
+    street = street_scan(rng, points)
+    ring = rng.integers(0, 32, len(street)).astype(np.float32)
+    return np.stack([-street[:, 1], street[:, 0], street[:, 2], street[:, 3] * 255, ring], axis=1).astype(np.float32)
+
+
+# ------------------------------------------------------------------------------------------------ KITTI-360
+
+# calibration/ close to KITTI-360's published files (rounded): perspective camera 0 and the Velodyne.
+KITTI360_P_RECT_00 = [552.554261, 0.0, 682.049453, 0.0, 0.0, 552.554261, 238.769549, 0.0, 0.0, 0.0, 1.0, 0.0]
+KITTI360_R_RECT_00 = [0.999974, -0.007141, -8.9e-05, 0.007141, 0.999969, -0.003247, 0.000112, 0.003247, 0.999995]
+KITTI360_CAM_TO_VELO = [
+    0.04307104361, -0.08829286498, 0.995162929, 0.8043914418,
+    -0.999004371, 0.007784614041, 0.04392796942, 0.2993489574,
+    -0.01162548558, -0.9960641394, -0.08786966659, -0.1770225824,
+]  # fmt: skip
+KITTI360_CAM_TO_POSE_00 = [
+    0.0371783278, -0.0986182135, 0.9944306009, 1.5752681039,
+    0.9992675562, -0.0053553387, -0.0378902567, 0.0043914093,
+    0.0090621821, 0.9951108181, 0.0983468786, -0.6500000000,
+]  # fmt: skip
+KITTI360_SIZE = (1408, 376)
+KITTI360_SCALE = 1 / 8  # images of 176 x 47 pixels
+KITTI360_START = datetime(2013, 5, 28, 8, 46, 2, 949999)  # image_00/timestamps.txt of frame 0 (to the microsecond)
+KITTI360_ORIGIN = (3000.0, 1000.0, 115.0)  # northing, easting, altitude of the fixture's streets in the world frame
+
+
+def _keyed(key: str, values) -> str:
+    return f"{key}: " + " ".join(f"{v:.6e}" for v in np.ravel(values))
+
+
+def kitti360_scaled_p_rect() -> np.ndarray:
+    return np.diag([KITTI360_SCALE, KITTI360_SCALE, 1.0]) @ np.array(KITTI360_P_RECT_00).reshape(3, 4)
+
+
+def write_kitti360_calibration(raw: Path) -> None:
+    """calibration/{perspective.txt, calib_cam_to_velo.txt, calib_cam_to_pose.txt} as shipped (perspective.txt
+    with its calib_time line and the unrectified camera models), P_rect scaled to the fixture's images."""
+    folder = Path(raw) / "calibration"
+    folder.mkdir(parents=True, exist_ok=True)
+    P0 = kitti360_scaled_p_rect()
+    P1 = P0.copy()
+    P1[0, 3] = -0.60 * P0[0, 0]  # the stereo baseline
+    size = [round(s * KITTI360_SCALE) for s in KITTI360_SIZE]
+    lines = ["calib_time: 09-Jan-2012 13:57:47", "corner_dist: 9.950000e-02"]
+    for cam, P in (("00", P0), ("01", P1)):
+        lines += [
+            _keyed(f"S_{cam}", [1392 * KITTI360_SCALE, 512 * KITTI360_SCALE]),
+            _keyed(f"K_{cam}", [P[0, 0] * 1.4, 0, P[0, 2], 0, P[1, 1] * 1.4, P[1, 2], 0, 0, 1]),
+            _keyed(f"D_{cam}", [-0.37, 0.21, 0.001, 0.0004, -0.07]),
+            _keyed(f"R_{cam}", np.eye(3)),
+            _keyed(f"T_{cam}", [0.0, 0.0, 0.0] if cam == "00" else [-0.6, 0.0, 0.0]),
+            _keyed(f"S_rect_{cam}", size),
+            _keyed(f"R_rect_{cam}", KITTI360_R_RECT_00 if cam == "00" else np.eye(3)),
+            _keyed(f"P_rect_{cam}", P),
+        ]
+    (folder / "perspective.txt").write_text("\n".join(lines) + "\n")
+    (folder / "calib_cam_to_velo.txt").write_text(" ".join(f"{v:.10f}" for v in KITTI360_CAM_TO_VELO) + "\n")
+    (folder / "calib_cam_to_pose.txt").write_text(
+        "".join(_keyed(f"image_0{i}", KITTI360_CAM_TO_POSE_00) + "\n" for i in range(4))
+    )
+
+
+def kitti360_imu_poses(xy: np.ndarray, yaw: np.ndarray) -> np.ndarray:
+    """N x 4 x 4 GPS/IMU -> world poses (x east, y north, z up; the IMU x axis forward) of a level car at
+    (northing, easting) relative to KITTI360_ORIGIN, heading `yaw` from north towards east."""
+    poses = np.tile(np.eye(4), (len(xy), 1, 1))
+    for k, ((north, east), heading) in enumerate(zip(xy, yaw)):
+        angle = np.pi / 2 - heading
+        poses[k, :3, :3] = [[np.cos(angle), -np.sin(angle), 0], [np.sin(angle), np.cos(angle), 0], [0, 0, 1]]
+        poses[k, :3, 3] = [KITTI360_ORIGIN[1] + east, KITTI360_ORIGIN[0] + north, KITTI360_ORIGIN[2]]
+    return poses
+
+
+def write_kitti360_drive(
+    raw: Path,
+    drive: str,
+    xy: np.ndarray,
+    yaw: np.ndarray,
+    first_pose: int = 3,
+    missing_scans: tuple[int, ...] = (),
+    timestamps: bool = True,
+    seed: int = 0,
+) -> None:
+    """One drive: every frame's image_00/data_rect PNG and Velodyne scan, poses.txt and cam0_to_world.txt from
+    frame `first_pose` on (the first frames of a real drive have no pose), image_00/timestamps.txt at 10 Hz."""
+    rng = np.random.default_rng(seed)
+    name = f"2013_05_28_drive_{drive}_sync"
+    images = Path(raw) / "data_2d_raw" / name / "image_00" / "data_rect"
+    scans = Path(raw) / "data_3d_raw" / name / "velodyne_points" / "data"
+    poses_dir = Path(raw) / "data_poses" / name
+    for folder in (images, scans, poses_dir):
+        folder.mkdir(parents=True, exist_ok=True)
+    P = kitti360_scaled_p_rect()
+    size = tuple(round(s * KITTI360_SCALE) for s in KITTI360_SIZE)
+    image = Image.fromarray(ray_image(*size, P[0, 0], P[1, 1], P[0, 2], P[1, 2]))
+    for frame in range(len(xy)):
+        image.save(images / f"{frame:010d}.png")
+        if frame not in missing_scans:
+            street_scan(rng).tofile(scans / f"{frame:010d}.bin")
+    if timestamps:
+        lines = [(KITTI360_START + timedelta(seconds=f * 0.1)).strftime("%Y-%m-%d %H:%M:%S.%f") for f in range(len(xy))]
+        (images.parent / "timestamps.txt").write_text("".join(f"{line}872\n" for line in lines))  # nanoseconds
+    imu = kitti360_imu_poses(xy, yaw)
+    cam_to_pose = np.vstack([np.array(KITTI360_CAM_TO_POSE_00).reshape(3, 4), [0, 0, 0, 1]])
+    rect = np.eye(4)
+    rect[:3, :3] = np.array(KITTI360_R_RECT_00).reshape(3, 3)
+    frames = range(first_pose, len(xy))
+    (poses_dir / "poses.txt").write_text("".join(f"{f} " + _numbers(imu[f][:3]) + "\n" for f in frames))
+    (poses_dir / "cam0_to_world.txt").write_text(
+        "".join(f"{f} " + _numbers(imu[f] @ cam_to_pose @ np.linalg.inv(rect)) + "\n" for f in frames)
+    )

@@ -13,10 +13,9 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-from PIL import Image
 
 from service.errors import BadInput, ConfigError
-from service.formats import Decoded
+from service.profiles import TrainingCamera
 
 ARTIFACT_FORMAT = "vxp-artifacts/1"
 
@@ -32,6 +31,7 @@ class Manifest:
     image_height: int
     cloud_file: str
     point_cloud_range: tuple[float, float, float, float, float, float]
+    camera: TrainingCamera
     model_hash: str
 
     @classmethod
@@ -54,6 +54,7 @@ class Manifest:
                 image_height=int(image["height"]),
                 cloud_file=cloud["file"],
                 point_cloud_range=tuple(float(v) for v in cloud["point_cloud_range"]),  # type: ignore[arg-type]
+                camera=TrainingCamera(**{key: raw["camera"][key] for key in TrainingCamera.__dataclass_fields__}),
                 model_hash=str(raw["model_hash"]).removeprefix("sha256:"),
             )
         except FileNotFoundError:
@@ -107,31 +108,19 @@ class Encoders:
     def model_hash(self) -> str:
         return self.manifest.model_hash
 
-    def encode(self, decoded: Decoded) -> tuple[np.ndarray, float]:
-        """The descriptor float32 [D] of an image or cloud, and the seconds it took."""
+    def encode_image(self, rgb: np.ndarray) -> tuple[np.ndarray, float]:
+        """The descriptor float32 [D] of a uint8 image of the encoder's input size (profiles.fit_image makes one),
+        and the seconds it took."""
+        if (rgb.shape[1], rgb.shape[0]) != (self.manifest.image_width, self.manifest.image_height):
+            raise ValueError(f"the image encoder takes {self.manifest.image_width} x {self.manifest.image_height}"
+                             f" images, got {rgb.shape[1]} x {rgb.shape[0]}")
         start = time.perf_counter()
-        if decoded.modality == "image":
-            descriptor = self._encode_image(decoded.array)
-        else:
-            descriptor = self._encode_cloud(decoded.array)
-        descriptor = np.asarray(descriptor, dtype=np.float32).reshape(-1)
-        if descriptor.shape[0] != self.manifest.descriptor_dim:
-            raise ConfigError(
-                f"the {decoded.modality} encoder returned {descriptor.shape[0]} values,"
-                f" manifest.json says descriptor_dim {self.manifest.descriptor_dim}"
-            )
-        if not np.isfinite(descriptor).all():
-            raise BadInput(f"the {decoded.modality} encoder produced a non-finite descriptor for this input")
-        return descriptor, time.perf_counter() - start
-
-    def _encode_image(self, rgb: np.ndarray) -> np.ndarray:
-        size = (self.manifest.image_width, self.manifest.image_height)
-        if (rgb.shape[1], rgb.shape[0]) != size:
-            rgb = np.asarray(Image.fromarray(rgb).resize(size, Image.Resampling.BILINEAR))
         batch = np.ascontiguousarray(rgb[None], dtype=np.uint8)
-        return self._image.run([self.manifest.image_output], {self.manifest.image_input: batch})[0][0]
+        descriptor = self._image.run([self.manifest.image_output], {self.manifest.image_input: batch})[0][0]
+        return self._checked("image", descriptor), time.perf_counter() - start
 
-    def _encode_cloud(self, points: np.ndarray) -> np.ndarray:
+    def encode_cloud(self, points: np.ndarray) -> tuple[np.ndarray, float]:
+        """The descriptor float32 [D] of N x 3|4 points in the encoder's LiDAR frame, and the seconds it took."""
         low, high = np.array(self.manifest.point_cloud_range[:3]), np.array(self.manifest.point_cloud_range[3:])
         inside = ((points[:, :3] >= low) & (points[:, :3] < high)).all(axis=1)
         if not inside.any():
@@ -139,6 +128,19 @@ class Encoders:
                 f"no point of the cloud lies inside the encoder's range {list(self.manifest.point_cloud_range)}"
                 " (x_min, y_min, z_min, x_max, y_max, z_max in the LiDAR frame, metres)"
             )
+        start = time.perf_counter()
         with self._torch.inference_mode():
-            # np.require copies only a read-only array (one parsed straight from the upload's bytes).
-            return self._cloud(self._torch.from_numpy(np.require(points, requirements="W"))).numpy()
+            tensor = self._torch.from_numpy(np.require(points, np.float32, ["C", "W"]))  # copies only if needed
+            descriptor = self._cloud(tensor).numpy()
+        return self._checked("cloud", descriptor), time.perf_counter() - start
+
+    def _checked(self, modality: str, descriptor: np.ndarray) -> np.ndarray:
+        descriptor = np.asarray(descriptor, dtype=np.float32).reshape(-1)
+        if descriptor.shape[0] != self.manifest.descriptor_dim:
+            raise ConfigError(
+                f"the {modality} encoder returned {descriptor.shape[0]} values,"
+                f" manifest.json says descriptor_dim {self.manifest.descriptor_dim}"
+            )
+        if not np.isfinite(descriptor).all():
+            raise BadInput(f"the {modality} encoder produced a non-finite descriptor for this input")
+        return descriptor

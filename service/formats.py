@@ -1,14 +1,49 @@
-"""Uploaded files to arrays: images (JPEG, PNG) and point clouds (LAS/LAZ, PLY, PCD, .npy, KITTI .bin).
+"""Uploaded files to arrays: images (JPEG, PNG) and point clouds (LAS/LAZ, PLY, PCD, .npy, headerless .bin).
 
-The format is detected from the bytes (magic numbers), not the file name; KITTI .bin has no magic, so it is the
-fallback for headerless data whose length is a multiple of 16 bytes (float32 x, y, z, intensity). Every parser
-checks sizes against the bytes actually present before allocating, so a lying header is refused, not obeyed.
+The format is detected from the bytes (magic numbers), not the file name. Every parser checks sizes against the
+bytes actually present before allocating, so a lying header is refused, not obeyed. A cloud comes back as float64
+[N, 3] or [N, 4] (x, y, z[, intensity]) in the file's own coordinates, never narrowed to float32 (a georeferenced
+tile at easting 635,000 m / northing 5,000,000 m would lose decimetres), with `precision`, the worst-case step
+between representable coordinates of the file in its units (metres): LAS/LAZ the largest header scale; binary data
+the spacing of its coordinate type at the largest |coordinate| (float32: max|v| * 2**-23, float64 likewise,
+integers 1); ASCII PLY/PCD the coarser of that (for the declared type) and of the significant digits actually
+written (open3d writes 6 into an ASCII PLY: 10 m at a northing of 5,000,000 m).
+
+Files that declare their fields use them, whatever layout is asked for: LAS/LAZ (intensity normalised to [0, 1],
+uint16 / 65535), PLY (properties x, y, z and, optionally, `intensity` or CloudCompare's `scalar_Intensity`), PCD
+(fields x, y, z and optionally `intensity`), .npy (N x 3 or N x 4). Intensity is optional: without it the cloud
+is N x 3.
+
+Headerless .bin files (format "bin") have no magic and no header; a point layout says what a record holds, all
+little-endian float32: `xyzi` (16 bytes a point: KITTI Velodyne x, y, z, reflectance), `xyzir` (20 bytes: nuScenes
+LIDAR_TOP x, y, z, intensity, ring; the ring is dropped) and `xyz` (12 bytes). A declared layout is used as
+declared (its record size must divide the length; values must be finite). Layout `auto` decides from the bytes,
+and refuses rather than guesses, because a wrong layout still yields finite numbers and a garbage descriptor:
+
+1. Candidates are the layouts whose record size divides the byte length. None: UnsupportedFormat (415).
+2. Each candidate's columns are checked over the whole file (vectorised; reductions over a float32 view):
+   - *not point data*: a value is NaN or infinite or beyond 1e12 in magnitude;
+   - *contradicted*: |x|, |y| or |z| reaches 1e5, or the signature columns are out of range: xyzi's 4th column
+     outside [0, 255] (reflectance in [0, 1] or 8-bit intensity in [0, 255]); xyzir's 4th column outside
+     [0, 255] or its 5th not integral in [0, 255] (a ring index);
+   - *singled out*: not contradicted and the signature column stands apart from the coordinates: for xyzi,
+     x, y, z do not all lie in the 4th column's range ([0, 1] if it fits there, else [0, 255]); for xyzir, x, y, z
+     are not all integers in [0, 255]. (Read with the wrong record size, the signature column is a mix of every
+     column of the true layout, so it only fits the signature when the coordinates do too.)
+   - *possible*: neither (xyz has no signature and is never singled out; a signature that does not stand apart).
+3. Exactly one candidate singled out: that layout (a KITTI scan of N = 3k points is also 12-byte aligned; xyz
+   is then possible, xyzi singled out, and xyzi wins).
+4. Otherwise, a single candidate by length that is not contradicted (singled out or possible): that layout.
+5. Otherwise, every candidate not point data: UnsupportedFormat (415); else AmbiguousLayout (422), naming the file,
+   its length, each candidate with its verdict, and how to declare the layout.
 """
 
 from __future__ import annotations
 
 import io
+import math
 import warnings
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Literal
 
@@ -18,15 +53,36 @@ from PIL import Image, UnidentifiedImageError
 from service.errors import BadInput, TooLarge, UnsupportedFormat
 
 Modality = Literal["image", "cloud"]
+Layout = Literal["auto", "xyzi", "xyzir", "xyz"]
+LAYOUTS: tuple[Layout, ...] = ("auto", "xyzi", "xyzir", "xyz")
+
+_COLUMNS = {"xyzi": 4, "xyzir": 5, "xyz": 3}  # float32 values a record; the record size is 4 x that
+_AUTO_MAX_COORD = 1e5  # metres: auto accepts sensor-frame and local-frame scans, not georeferenced float32
+_NOT_POINTS = 1e12  # beyond any coordinate in any unit: the bytes are not float32 points in this layout
+_DECLARE = "declare it with the point_layout form field (xyzi, xyzir or xyz) or the map's point_layout"
+_FORMATS = (
+    "expected JPEG, PNG, LAS/LAZ, PLY, PCD, .npy or a headerless little-endian float32 .bin"
+    " (xyzi 16, xyzir 20 or xyz 12 bytes a point)"
+)
+
+
+class AmbiguousLayout(BadInput):
+    """A headerless point file whose layout cannot be told from its bytes: the client must declare it."""
 
 
 @dataclass(frozen=True)
 class Decoded:
-    """An uploaded file as an array: image uint8 [H, W, 3] RGB, or cloud float32 [N, 3|4]."""
+    """An uploaded file as an array: image uint8 [H, W, 3] RGB, or cloud float64 [N, 3|4] (x, y, z[, intensity]).
+
+    `layout` is the point layout used for a headerless .bin (else None); `precision` the worst-case coordinate
+    step of the file in its units (0 for images).
+    """
 
     modality: Modality
     format: str
     array: np.ndarray
+    layout: str | None = None
+    precision: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -35,23 +91,58 @@ class Limits:
     max_image_pixels: int
 
 
-def decode(data: bytes, limits: Limits, name: str = "file") -> Decoded:
-    """Detect the format of `data` from its content and parse it; errors name `name` and the problem."""
+def decode(data: bytes, limits: Limits, name: str = "file", layout: str = "auto") -> Decoded:
+    """Detect the format of `data` from its content and parse it; errors name `name` and the problem.
+
+    `layout` (one of LAYOUTS) applies to headerless .bin files only; other formats use the fields they declare.
+    """
+    if layout not in LAYOUTS:
+        raise BadInput(f"{name}: unknown point layout {layout!r}; expected one of {', '.join(LAYOUTS)}")
     if not data:
         raise BadInput(f"{name} is empty")
-    fmt = detect(data)
+    fmt = _magic(data)
     if fmt in ("jpeg", "png"):
         return Decoded("image", fmt, _image(data, limits, name))
-    parser = {"las": _las, "ply": _ply, "pcd": _pcd, "npy": _npy, "kitti": _kitti}[fmt]
+    if fmt is None:
+        chosen = _choose_layout(data, limits.max_points, name) if layout == "auto" else layout
+        return _headerless(data, chosen, limits.max_points, name)
+    parser = {"las": _las, "ply": _ply, "pcd": _pcd, "npy": _npy}[fmt]
+    label = f"{name} ({fmt.upper()})"
     try:
-        points = parser(data, limits.max_points)
+        points, dtypes, step = parser(data, limits.max_points)
+    except TooLarge as err:
+        raise TooLarge(f"{label}: {err.message}") from None
     except (ValueError, TypeError, IndexError, EOFError, OSError, UnicodeDecodeError) as err:
         raise BadInput(f"{name} is not a valid {fmt.upper()} point cloud: {err}") from None
-    return Decoded("cloud", fmt, check_cloud(points, limits.max_points, f"{name} ({fmt.upper()})"))
+    points = check_cloud(points, limits.max_points, label)
+    return Decoded("cloud", fmt, points, None, _precision(points, dtypes, step))
 
 
-def detect(data: bytes) -> str:
-    """The format name of `data` by magic number; KITTI .bin as the headerless fallback."""
+def detect(data: bytes, name: str = "file") -> str:
+    """The format name of `data` by magic number; "bin" for headerless data whose length fits a point layout."""
+    fmt = _magic(data)
+    if fmt is not None:
+        return fmt
+    if not _candidates(len(data)):
+        raise UnsupportedFormat(f"{name}: unrecognised file format ({len(data)} bytes): {_FORMATS}")
+    return "bin"
+
+
+def check_cloud(points: np.ndarray, max_points: int, name: str) -> np.ndarray:
+    """Validate an N x 3|4 array (non-empty, finite, within the limit) and return it as C-contiguous float64."""
+    if points.ndim != 2 or points.shape[1] not in (3, 4):
+        raise BadInput(f"{name}: a point cloud must be N x 3 or N x 4, got shape {list(points.shape)}")
+    if points.shape[0] == 0:
+        raise BadInput(f"{name}: the point cloud is empty")
+    if points.shape[0] > max_points:
+        raise TooLarge(f"{name}: {points.shape[0]} points exceed the limit of {max_points} (VXP_MAX_POINTS)")
+    points = np.ascontiguousarray(points, dtype=np.float64)
+    if not np.isfinite(points).all():
+        raise BadInput(f"{name}: the point cloud has NaN or infinite coordinates")
+    return points
+
+
+def _magic(data: bytes) -> str | None:
     if data.startswith(b"\xff\xd8\xff"):
         return "jpeg"
     if data.startswith(b"\x89PNG\r\n\x1a\n"):
@@ -65,25 +156,10 @@ def detect(data: bytes) -> str:
     head = data[:256].lstrip()
     if head.startswith(b"# .PCD") or head.startswith(b"VERSION") and b"FIELDS" in data[:1024]:
         return "pcd"
-    if len(data) % 16 == 0 and _plausible_kitti(data):
-        return "kitti"
-    raise UnsupportedFormat(
-        "unrecognised file format: expected JPEG, PNG, LAS/LAZ, PLY, PCD, .npy or KITTI .bin (float32 x, y, z, i)"
-    )
+    return None
 
 
-def check_cloud(points: np.ndarray, max_points: int, name: str) -> np.ndarray:
-    """Validate an N x 3|4 array (non-empty, finite, within the limit) and return it as float32."""
-    if points.ndim != 2 or points.shape[1] not in (3, 4):
-        raise BadInput(f"{name}: a point cloud must be N x 3 or N x 4, got shape {list(points.shape)}")
-    if points.shape[0] == 0:
-        raise BadInput(f"{name}: the point cloud is empty")
-    if points.shape[0] > max_points:
-        raise TooLarge(f"{name}: {points.shape[0]} points exceed the limit of {max_points} (VXP_MAX_POINTS)")
-    points = np.ascontiguousarray(points, dtype=np.float32)
-    if not np.isfinite(points).all():
-        raise BadInput(f"{name}: the point cloud has NaN or infinite coordinates")
-    return points
+# --- images ---------------------------------------------------------------------------------------------------
 
 
 def _image(data: bytes, limits: Limits, name: str) -> np.ndarray:
@@ -113,18 +189,151 @@ def _decode_image(data: bytes, limits: Limits, name: str) -> np.ndarray:
     return rgb
 
 
-def _plausible_kitti(data: bytes) -> bool:
-    """Headerless float32 x4 is accepted only if its first values are finite, sane metric coordinates."""
-    sample = np.frombuffer(data[: 16 * 256], dtype="<f4").reshape(-1, 4)
-    return bool(np.isfinite(sample).all() and (np.abs(sample[:, :3]) < 1e5).all())
+# --- headerless .bin ------------------------------------------------------------------------------------------
 
 
-def _kitti(data: bytes, max_points: int) -> np.ndarray:
-    _check_count(len(data) // 16, max_points)
-    return np.frombuffer(data, dtype="<f4").reshape(-1, 4)
+def _candidates(length: int) -> list[str]:
+    return [layout for layout, columns in _COLUMNS.items() if length > 0 and length % (4 * columns) == 0]
 
 
-def _npy(data: bytes, max_points: int) -> np.ndarray:
+def _records(data: bytes, layout: str) -> np.ndarray:
+    return np.frombuffer(data, dtype="<f4").reshape(-1, _COLUMNS[layout])
+
+
+def _headerless(data: bytes, layout: str, max_points: int, name: str) -> Decoded:
+    label = f"{name} (BIN {layout})"
+    size = 4 * _COLUMNS[layout]
+    if len(data) % size:
+        raise BadInput(f"{name}: {len(data)} bytes is not a whole number of {layout} points ({size} bytes each)")
+    count = len(data) // size
+    if count > max_points:
+        raise TooLarge(f"{label}: {count} points exceed the limit of {max_points} (VXP_MAX_POINTS)")
+    records = _records(data, layout)
+    points = check_cloud(records[:, :4], max_points, label)  # xyzir: the ring is dropped
+    return Decoded("cloud", "bin", points, layout, _precision(points, [records.dtype] * 3))
+
+
+def _choose_layout(data: bytes, max_points: int, name: str) -> str:
+    """The layout of a headerless file by the rule of the module docstring, or an error saying why not."""
+    candidates = _candidates(len(data))
+    if not candidates:
+        raise UnsupportedFormat(f"{name}: unrecognised file format ({len(data)} bytes): {_FORMATS}")
+    fewest = len(data) // (4 * max(_COLUMNS[c] for c in candidates))
+    if fewest > max_points:  # every reading holds too many points: refused before reading the values
+        raise TooLarge(f"{name} (BIN): {fewest} points or more exceed the limit of {max_points} (VXP_MAX_POINTS)")
+    verdicts = {layout: _assess(_records(data, layout), layout) for layout in candidates}
+    singled = [layout for layout, (verdict, _) in verdicts.items() if verdict == "singled out"]
+    if len(singled) == 1:
+        return singled[0]
+    if len(candidates) == 1 and verdicts[candidates[0]][0] == "possible":
+        return candidates[0]
+    reasons = "; ".join(f"{layout} ({4 * _COLUMNS[layout]} bytes a point): {why}" for layout, (_, why) in verdicts.items())
+    if all(verdict == "not point data" for verdict, _ in verdicts.values()):
+        raise UnsupportedFormat(
+            f"{name}: unrecognised file format ({len(data)} bytes, headerless but no float32 point layout reads"
+            f" as points: {reasons}): {_FORMATS}"
+        )
+    raise AmbiguousLayout(
+        f"{name}: cannot tell the point layout of a headerless file of {len(data)} bytes; candidates: {reasons};"
+        f" {_DECLARE}"
+    )
+
+
+def _assess(records: np.ndarray, layout: str) -> tuple[str, str]:
+    """(verdict, reason) of reading `records` as `layout`: not point data, contradicted, singled out or possible."""
+    with np.errstate(invalid="ignore", over="ignore"):  # NaN and infinities are the answer here, not a fault
+        # Column by column: a strided reduction is several times faster than min(axis=0) over rows of 3 to 5.
+        low = np.array([records[:, c].min() for c in range(records.shape[1])], dtype=np.float64)
+        high = np.array([records[:, c].max() for c in range(records.shape[1])], dtype=np.float64)
+    if not (np.isfinite(low).all() and np.isfinite(high).all()):
+        return "not point data", "NaN or infinite values"
+    reach = max(np.abs(low).max(), np.abs(high).max())
+    if reach > _NOT_POINTS:
+        return "not point data", f"values reach {reach:.3g}"
+    coord = max(np.abs(low[:3]).max(), np.abs(high[:3]).max())
+    if coord >= _AUTO_MAX_COORD:
+        return "contradicted", f"|x|, |y|, |z| reach {coord:.3g}, auto reads only below {_AUTO_MAX_COORD:.0e}"
+    if layout == "xyz":
+        return "possible", "x, y, z plausible, no column signature"
+    if low[3] < 0 or high[3] > 255:
+        return "contradicted", f"4th column spans [{low[3]:.3g}, {high[3]:.3g}], not an intensity in [0, 255]"
+    if layout == "xyzir":
+        ring = records[:, 4]
+        if low[4] < 0 or high[4] > 255 or not np.array_equal(ring, np.floor(ring)):
+            return "contradicted", "5th column is not an integral ring index in [0, 255]"
+        xyz = records[:, :3]
+        if low[:3].min() >= 0 and high[:3].max() <= 255 and np.array_equal(xyz, np.floor(xyz)):
+            return "possible", "ring column in [0, 255] but x, y, z are integers in [0, 255] too"
+        return "singled out", "4th column in [0, 255], 5th an integral ring index"
+    top = 1.0 if high[3] <= 1 else 255.0
+    if low[:3].min() >= 0 and high[:3].max() <= top:
+        return "possible", f"4th column in [0, {top:g}] but x, y, z lie there too"
+    return "singled out", f"4th column in [0, {top:g}]"
+
+
+# --- precision ------------------------------------------------------------------------------------------------
+
+
+def _step(dtype: np.dtype, magnitude: float) -> float:
+    """The spacing of `dtype` at `magnitude`: the coarsest step of a coordinate stored in that type."""
+    if dtype.kind == "f":
+        return float(np.spacing(np.abs(dtype.type(magnitude))))
+    return 1.0
+
+
+def _precision(points: np.ndarray, dtypes: Sequence[np.dtype], step: float = 0.0) -> float:
+    """The worst-case step of the x, y, z of a checked cloud stored as `dtypes`, and no finer than `step`."""
+    steps = [_step(dtype, float(np.abs(points[:, axis]).max())) for axis, dtype in enumerate(dtypes)]
+    return max([step, *steps])
+
+
+def _text_step(tokens: Sequence[str], magnitude: float) -> float:
+    """The step of numbers written as text, at `magnitude`: a writer keeps P significant digits (%g) or a fixed
+    number of decimals (%f, where the largest numbers carry the most digits); either way the most significant
+    digits any token carries, P, puts the step at the largest magnitude M at 10 ** (floor(log10 M) + 1 - P).
+    open3d's ASCII PLY (6 digits: 5e+06 for a northing of 5,000,022 m) gives 10 m; %.3f gives 0.001."""
+    digits = max((len(t.lower().partition("e")[0].lstrip("+-").replace(".", "").lstrip("0")) for t in set(tokens)),
+                 default=0)
+    if digits == 0 or not 0 < magnitude < np.inf:  # all zeros, or non-finite values the check refuses
+        return 0.0
+    return 10.0 ** (math.floor(math.log10(magnitude)) + 1 - digits)
+
+
+def _ascii_table(body: bytes, count: int, width: int, what: str) -> list[list[str]]:
+    rows = body.decode("ascii").split("\n", count)[:count]
+    if len(rows) < count:
+        raise ValueError(f"the header announces {count} {what}, the file holds {len(rows)}")
+    table = [row.split()[:width] for row in rows]
+    if any(len(row) != width for row in table):
+        raise ValueError(f"the {what} rows do not match the {width} values the header declares")
+    return table
+
+
+def _ascii_columns(table: list[list[str]], indices: list[int]) -> tuple[np.ndarray, float]:
+    """The columns `indices` of an ASCII table as float64, and the text step of the first three (x, y, z)."""
+    points = np.array([[row[i] for i in indices] for row in table], dtype=np.float64)
+    tokens = [row[i] for row in table for i in indices[:3]]
+    magnitude = float(np.abs(points[:, :3]).max()) if len(points) else 0.0
+    return points, _text_step(tokens, magnitude)
+
+
+# --- formats with a header ------------------------------------------------------------------------------------
+
+# A parser's result: the points (N x 3|4, any numeric dtype), the stored types of x, y, z (for the precision) and
+# a step the precision is no finer than (LAS: the largest scale; ASCII: the step of the digits written).
+_Parsed = tuple[np.ndarray, list[np.dtype], float]
+
+
+def _intensity_field(names: Sequence[str]) -> str | None:
+    """The intensity field: `intensity` (any case), else CloudCompare's `scalar_Intensity` (any case)."""
+    for wanted in ("intensity", "scalar_intensity"):
+        for field in names:
+            if field.lower() == wanted:
+                return field
+    return None
+
+
+def _npy(data: bytes, max_points: int) -> _Parsed:
     buffer = io.BytesIO(data)
     version = np.lib.format.read_magic(buffer)
     # The header alone first: shape and dtype are checked before anything is allocated.
@@ -138,10 +347,10 @@ def _npy(data: bytes, max_points: int) -> np.ndarray:
     needed = int(np.prod(shape)) * dtype.itemsize
     if len(data) - buffer.tell() < needed:
         raise ValueError(f"the header announces shape {list(shape)} ({needed} bytes), the file has fewer")
-    return np.load(io.BytesIO(data), allow_pickle=False)
+    return np.load(io.BytesIO(data), allow_pickle=False), [dtype] * 3, 0.0
 
 
-def _las(data: bytes, max_points: int) -> np.ndarray:
+def _las(data: bytes, max_points: int) -> _Parsed:
     import laspy
     import lazrs
 
@@ -162,9 +371,10 @@ def _las(data: bytes, max_points: int) -> np.ndarray:
         raise ValueError(str(err)) from None
     if len(points) != header.point_count:
         raise ValueError(f"the header announces {header.point_count} points, the file holds {len(points)}")
-    xyz = np.stack([np.asarray(points.x), np.asarray(points.y), np.asarray(points.z)], axis=1)
+    # x, y, z are offset + scale * int32 in float64: exact to the scale, whatever the magnitude.
+    xyz = np.stack([np.asarray(points.x), np.asarray(points.y), np.asarray(points.z)], axis=1).astype(np.float64)
     intensity = np.asarray(points.intensity, dtype=np.float64)[:, None] / 65535.0
-    return np.hstack([xyz, intensity])
+    return np.hstack([xyz, intensity]), [], float(np.max(np.abs(header.scales)))
 
 
 _PLY_TYPES = {
@@ -174,7 +384,7 @@ _PLY_TYPES = {
 }
 
 
-def _ply(data: bytes, max_points: int) -> np.ndarray:
+def _ply(data: bytes, max_points: int) -> _Parsed:
     end = data.find(b"end_header")
     if end < 0:
         raise ValueError("no end_header line")
@@ -208,27 +418,28 @@ def _ply(data: bytes, max_points: int) -> np.ndarray:
     for axis in ("x", "y", "z"):
         if axis not in names:
             raise ValueError(f"vertex has no property {axis!r}")
-    columns = ["x", "y", "z"] + (["intensity"] if "intensity" in names else [])
+    intensity = _intensity_field(names)
+    columns = ["x", "y", "z"] + ([intensity] if intensity else [])
+    order = "<" if fmt in ("ascii", "binary_little_endian") else ">"
+    types = dict(props)
+    coord_dtypes = [np.dtype(order + types[axis]) for axis in ("x", "y", "z")]
     body = data[body_start:]
     if fmt == "ascii":
-        rows = body.decode("ascii").split("\n", count)[:count]
-        if len(rows) < count:
-            raise ValueError(f"the header announces {count} vertices, the file holds {len(rows)}")
-        table = np.array([row.split()[: len(props)] for row in rows], dtype=np.float64)
-        if table.shape != (count, len(props)):
-            raise ValueError("vertex rows do not match the properties")
-        return table[:, [names.index(c) for c in columns]]
+        table = _ascii_table(body, count, len(props), "vertices")
+        points, text_step = _ascii_columns(table, [names.index(c) for c in columns])
+        return points, coord_dtypes, text_step
     if fmt not in ("binary_little_endian", "binary_big_endian"):
         raise ValueError(f"unknown format {fmt!r}")
-    order = "<" if fmt == "binary_little_endian" else ">"
     dtype = np.dtype([(name, order + code) for name, code in props])
     if len(body) < count * dtype.itemsize:
-        raise ValueError(f"the header announces {count} vertices ({count * dtype.itemsize} bytes), the body has {len(body)}")
+        raise ValueError(
+            f"the header announces {count} vertices ({count * dtype.itemsize} bytes), the body has {len(body)}"
+        )
     table = np.frombuffer(body, dtype=dtype, count=count)
-    return np.stack([table[c].astype(np.float64) for c in columns], axis=1)
+    return np.stack([table[c].astype(np.float64) for c in columns], axis=1), coord_dtypes, 0.0
 
 
-def _pcd(data: bytes, max_points: int) -> np.ndarray:
+def _pcd(data: bytes, max_points: int) -> _Parsed:
     header: dict[str, list[str]] = {}
     offset = 0
     while True:
@@ -255,26 +466,27 @@ def _pcd(data: bytes, max_points: int) -> np.ndarray:
     for axis in ("x", "y", "z"):
         if axis not in names:
             raise ValueError(f"no field {axis!r}")
-    columns = ["x", "y", "z"] + (["intensity"] if "intensity" in names else [])
-    mode = header["DATA"][0].lower()
-    body = data[offset:]
-    if mode == "ascii":
-        rows = body.decode("ascii").split("\n", count)[:count]
-        if len(rows) < count:
-            raise ValueError(f"POINTS is {count}, the file holds {len(rows)} rows")
-        table = np.array([row.split()[: sum(counts)] for row in rows], dtype=np.float64)
-        starts = np.cumsum([0] + counts[:-1])
-        return table[:, [starts[names.index(c)] for c in columns]]
-    if mode != "binary":
-        raise ValueError(f"DATA {mode} is not supported (use ascii or binary)")
     kinds = {"F": "f", "I": "i", "U": "u"}
     if any(t not in kinds for t in types):
         raise ValueError(f"unknown TYPE in {types}")
-    dtype = np.dtype([(n, f"<{kinds[t]}{s}", (c,)) for n, s, t, c in zip(names, sizes, types, counts)])
+    field_dtypes = [np.dtype(f"<{kinds[t]}{s}") for t, s in zip(types, sizes)]
+    intensity = _intensity_field(names)
+    columns = ["x", "y", "z"] + ([intensity] if intensity else [])
+    coord_dtypes = [field_dtypes[names.index(axis)] for axis in ("x", "y", "z")]
+    mode = header["DATA"][0].lower()
+    body = data[offset:]
+    if mode == "ascii":
+        table = _ascii_table(body, count, sum(counts), "points")
+        starts = np.cumsum([0] + counts[:-1])
+        points, text_step = _ascii_columns(table, [int(starts[names.index(c)]) for c in columns])
+        return points, coord_dtypes, text_step
+    if mode != "binary":
+        raise ValueError(f"DATA {mode} is not supported (use ascii or binary)")
+    dtype = np.dtype([(n, d, (c,)) for n, d, c in zip(names, field_dtypes, counts)])
     if len(body) < count * dtype.itemsize:
         raise ValueError(f"POINTS is {count} ({count * dtype.itemsize} bytes), the body has {len(body)}")
     table = np.frombuffer(body, dtype=dtype, count=count)
-    return np.stack([table[c][:, 0].astype(np.float64) for c in columns], axis=1)
+    return np.stack([table[c][:, 0].astype(np.float64) for c in columns], axis=1), coord_dtypes, 0.0
 
 
 def _check_count(count: int, max_points: int) -> None:
@@ -282,4 +494,3 @@ def _check_count(count: int, max_points: int) -> None:
         raise ValueError(f"negative point count {count}")
     if count > max_points:
         raise TooLarge(f"{count} points exceed the limit of {max_points} (VXP_MAX_POINTS)")
-

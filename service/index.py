@@ -20,8 +20,8 @@ import faiss
 import numpy as np
 
 from service.errors import NotReady
-from vxp.fsio import write_atomic
 from service.store import MapRecord, Store
+from vxp.fsio import write_atomic
 
 INDEX_KINDS = ("exact", "hnsw", "ivf")
 HNSW_M = 32  # neighbours per node

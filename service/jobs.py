@@ -12,6 +12,10 @@ added twice.
 Manifest `places.csv` at the archive's root, one row per place:
     file,northing,easting[,height][,yaw][,timestamp][,tags]
 `file` is the member's path inside the archive; `tags` a JSON object of strings.
+
+A georeferenced job (kind GEOREFERENCED) takes point-cloud tiles and `trajectory.csv` instead (service/georef.py):
+its tiles are loaded once, then each trajectory row is a place cut from them, with the same progress, per-line
+errors and resumption (a cut's bytes are deterministic, so its content hash recognises it after a restart).
 """
 
 from __future__ import annotations
@@ -37,12 +41,15 @@ from functools import partial
 from pathlib import Path
 from typing import IO, BinaryIO
 
-from service import metrics
-from service.errors import BadInput, NotFound, ServiceError, TooLarge, UnsupportedFormat
-from vxp.fsio import copy_atomic, fsync_folder
-from service.retrieval import Retrieval, check_pose
-from service.store import JobRecord, MapRecord, Pose
+import numpy as np
 
+from service import georef, metrics
+from service.errors import BadInput, NotFound, ServiceError, TooLarge, UnsupportedFormat
+from service.retrieval import Retrieval, Sensing, check_pose
+from service.store import JobRecord, MapRecord, Pose
+from vxp.fsio import copy_atomic, fsync_folder
+
+PLACES, GEOREFERENCED = "places", "georeferenced"  # the job kinds
 MANIFEST_NAME = "places.csv"
 REQUIRED_COLUMNS = ("file", "northing", "easting")
 OPTIONAL_COLUMNS = ("height", "yaw", "timestamp", "tags")
@@ -284,14 +291,21 @@ class JobRunner:
         if self._thread.is_alive():
             self._thread.join(timeout=30)
 
-    def submit(self, record: MapRecord, upload: BinaryIO) -> JobRecord:
-        """Store the archive durably, validate it and record the job; the job runs in the background."""
+    def submit(self, record: MapRecord, upload: BinaryIO, kind: str = PLACES) -> JobRecord:
+        """Store the archive durably, validate it and record the job; the job runs in the background.
+        `kind`: PLACES (files and places.csv) or GEOREFERENCED (tiles and trajectory.csv, for a cloud map)."""
+        if kind == GEOREFERENCED and record.modality != "cloud":
+            raise BadInput(f"map {record.name!r} holds image places; georeferenced tiles make cloud places")
         job_id = uuid.uuid4().hex
         path = self.folder / f"{job_id}.archive"
         copy_atomic(upload, path)
         try:
-            rows = inspect_archive(path, self.settings.max_archive_members, self.settings.max_unpacked_bytes)
-            job = self.store.create_job(job_id, record.id, str(path), len(rows))
+            limits = (self.settings.max_archive_members, self.settings.max_unpacked_bytes)
+            if kind == GEOREFERENCED:
+                total = len(georef.inspect_georef_archive(path, *limits).rows)
+            else:
+                total = len(inspect_archive(path, *limits))
+            job = self.store.create_job(job_id, record.id, str(path), total, kind)
         except BaseException:
             path.unlink(missing_ok=True)
             raise
@@ -330,46 +344,73 @@ class JobRunner:
         # Checked again, as on submission: a restart may bring other artifacts or limits, the archive may be damaged.
         self.retrieval.check_model(record)
         path = Path(job.archive)
-        rows = inspect_archive(path, self.settings.max_archive_members, self.settings.max_unpacked_bytes)
-        by_file: dict[str, list[Row]] = defaultdict(list)
-        for row in rows:
-            by_file[row.file].append(row)
+        steps = self._georeferenced_steps(record, path) if job.kind == GEOREFERENCED else self._file_steps(record, path)
         # A resumed job starts its counts afresh: rows recorded before the kill now count as existing.
         counts = {"processed": 0, "added": 0, "existing": 0, "failed": 0}
         errors: list[dict[str, object]] = []
         self.store.update_job(job.id, status="running", starts=job.starts + 1, errors=errors, **counts)
+        for line, file, add in steps:
+            if self._stop.is_set():
+                self.store.update_job(job.id, errors=errors, **counts)
+                return  # still 'running' in the record: the next start resumes it
+            outcome = self._outcome(line, file, add, errors)
+            counts[outcome] += 1
+            counts["processed"] += 1
+            metrics.JOB_PLACES.inc(outcome=outcome)
+            if counts["processed"] % PROGRESS_EVERY == 0:
+                self.store.update_job(job.id, errors=errors, **counts)
+        self.store.update_job(job.id, status="done", errors=errors, finished_at=time.time(), **counts)
+        path.unlink(missing_ok=True)
+        fsync_folder(self.folder)
+
+    def _file_steps(self, record: MapRecord, path: Path) -> Iterator[tuple[int, str, Callable[[], bool]]]:
+        """(line, file, add) per places.csv row, in archive order; add() records the row's place (True if new)."""
+        rows = inspect_archive(path, self.settings.max_archive_members, self.settings.max_unpacked_bytes)
+        by_file: dict[str, list[Row]] = defaultdict(list)
+        for row in rows:
+            by_file[row.file].append(row)
         for name, read in read_members(path, set(by_file), self.settings.max_body_bytes, "VXP_MAX_BODY_BYTES"):
             try:
                 data: bytes | ServiceError = read()
             except ServiceError as err:  # too large or damaged: its rows fail alone, like those of a bad file
                 data = err
             for row in by_file[name]:
-                if self._stop.is_set():
-                    self.store.update_job(job.id, errors=errors, **counts)
-                    return  # still 'running' in the record: the next start resumes it
-                outcome = self._add(record, row, data, errors)
-                counts[outcome] += 1
-                counts["processed"] += 1
-                metrics.JOB_PLACES.inc(outcome=outcome)
-                if counts["processed"] % PROGRESS_EVERY == 0:
-                    self.store.update_job(job.id, errors=errors, **counts)
-        self.store.update_job(job.id, status="done", errors=errors, finished_at=time.time(), **counts)
-        path.unlink(missing_ok=True)
-        fsync_folder(self.folder)
+                yield row.line, row.file, partial(self._add_file, record, row, data)
 
-    def _add(self, record: MapRecord, row: Row, data: bytes | ServiceError, errors: list[dict[str, object]]) -> str:
-        """Add the row's place from its member's bytes (or the error that kept them from being read)."""
-        if isinstance(data, bytes):
-            try:
-                _, created = self.retrieval.add_place(record, data, row.pose, row.tags, name=row.file)
-                return "added" if created else "existing"
-            except NotFound:
-                raise
-            except ServiceError as err:
-                data = err
-        if len(errors) < MAX_REPORTED_ERRORS:
-            errors.append({"line": row.line, "file": row.file, "error": data.message})
-        return "failed"
+    def _add_file(self, record: MapRecord, row: Row, data: bytes | ServiceError) -> bool:
+        if isinstance(data, ServiceError):
+            raise data
+        return self.retrieval.add_place(record, data, row.pose, row.tags, name=row.file)[1]
+
+    def _georeferenced_steps(self, record: MapRecord, path: Path) -> Iterator[tuple[int, str, Callable[[], bool]]]:
+        """(line, trajectory.csv, add) per trajectory row: the tiles are loaded once (a tile that cannot be read
+        fails the job), then each row's cut is encoded and recorded."""
+        settings = self.settings
+        tiles, rows = georef.load_georef_archive(
+            path, settings.max_archive_members, settings.max_unpacked_bytes, settings.max_tile_bytes,
+            "VXP_MAX_TILE_BYTES", settings.max_georeferenced_points, settings.max_georeferenced_points)
+        point_cloud_range = self.retrieval.encoders.manifest.point_cloud_range
+        for row, cut in georef.cut_trajectory(tiles, rows, point_cloud_range):
+            yield row.line, georef.TRAJECTORY_NAME, partial(self._add_cut, record, row, cut)
+
+    def _add_cut(self, record: MapRecord, row: georef.TrajectoryRow, cut: np.ndarray | BadInput) -> bool:
+        if isinstance(cut, BadInput):
+            raise cut
+        # The cut is in the encoder's LiDAR frame already: the map's profile is not applied to it again.
+        where = f"{georef.TRAJECTORY_NAME} line {row.line}"
+        return self.retrieval.add_place(record, georef.scan_bytes(cut), row.pose, row.tags, name=where,
+                                        sensing=Sensing())[1]
+
+    def _outcome(self, line: int, file: str, add: Callable[[], bool], errors: list[dict[str, object]]) -> str:
+        """Run one row's add: 'added', 'existing', or 'failed' with its error recorded (a deleted map ends the job)."""
+        try:
+            return "added" if add() else "existing"
+        except NotFound:
+            raise
+        except ServiceError as err:
+            if len(errors) < MAX_REPORTED_ERRORS:
+                errors.append({"line": line, "file": file, "error": err.message})
+            return "failed"
 
     def _finish(self, job_id: str, status: str, message: str) -> None:
         try:

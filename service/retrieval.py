@@ -12,7 +12,8 @@ import logging
 import math
 import threading
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+from typing import Any
 
 import faiss
 import numpy as np
@@ -20,11 +21,13 @@ import numpy as np
 from service import metrics
 from service.encoders import Encoders
 from service.errors import BadInput, Conflict, NotFound, NotReady
-from service.formats import Decoded, Limits, decode
-from vxp.fsio import remove_temporaries
+from service.formats import LAYOUTS, Decoded, Limits, decode
+from service.georef import query_cloud
 from service.index import INDEX_KINDS, MapIndex, exact_search
+from service.profiles import check_profile, fit_image, merge, to_encoder_frame
 from service.settings import Settings
 from service.store import MapRecord, PlaceRecord, Pose, Store, check_map_name
+from vxp.fsio import remove_temporaries
 
 log = logging.getLogger("vxp.service")
 MODALITIES = ("image", "cloud")
@@ -46,10 +49,33 @@ class Hit:
     distance: float
 
 
-def content_hash(data: bytes, pose: Pose) -> str:
-    """sha256 of the file's bytes and its pose: the same file at the same pose is the same place."""
+@dataclass(frozen=True)
+class Sensing:
+    """How one upload is read and placed before encoding: the layout of a headerless point file, the sensor
+    profile (service/profiles.py) and, for a georeferenced cloud, the sensor's pose in the cloud's coordinates
+    (service/georef.py: all of northing, easting, height, yaw)."""
+
+    point_layout: str = "auto"
+    profile: dict[str, Any] = field(default_factory=dict)
+    origin: Pose | None = None
+
+    @classmethod
+    def of(cls, record: MapRecord | None, point_layout: str | None = None, profile: dict[str, Any] | None = None,
+           origin: Pose | None = None) -> Sensing:
+        """A request's settings over its map's: a given layout or profile part replaces the map's."""
+        if point_layout is not None and point_layout not in LAYOUTS:
+            raise BadInput(f"point_layout {point_layout!r} is not one of {list(LAYOUTS)}")
+        base_layout, base_profile = (record.point_layout, record.profile) if record else ("auto", {})
+        return cls(point_layout or base_layout, merge(base_profile, check_profile(profile or {})), origin)
+
+
+def content_hash(data: bytes, pose: Pose, sensing: Sensing | None = None) -> str:
+    """sha256 of the file's bytes and its pose, and of a declared layout or profile when there is one: the same
+    file at the same pose, read the same way, is the same place."""
     digest = hashlib.sha256(data)
     digest.update(json.dumps([pose.northing, pose.easting, pose.height, pose.yaw]).encode())
+    if sensing is not None and (sensing.point_layout != "auto" or sensing.profile):
+        digest.update(json.dumps([sensing.point_layout, sensing.profile], sort_keys=True).encode())
     return digest.hexdigest()
 
 
@@ -107,12 +133,16 @@ class Retrieval:
 
     # --- maps -------------------------------------------------------------------------------------------------
 
-    def create_map(self, name: str, modality: str, index_kind: str) -> MapRecord:
+    def create_map(self, name: str, modality: str, index_kind: str, point_layout: str = "auto",
+                   profile: dict[str, Any] | None = None) -> MapRecord:
         if modality not in MODALITIES:
             raise BadInput(f"modality {modality!r} is not one of {list(MODALITIES)}")
         if index_kind not in INDEX_KINDS:
             raise BadInput(f"index kind {index_kind!r} is not one of {list(INDEX_KINDS)}")
-        record = self.store.create_map(name, modality, index_kind, self.model_hash, self.dim)
+        if point_layout not in LAYOUTS:
+            raise BadInput(f"point_layout {point_layout!r} is not one of {list(LAYOUTS)}")
+        record = self.store.create_map(name, modality, index_kind, self.model_hash, self.dim, point_layout,
+                                       check_profile(profile or {}))
         index = MapIndex(record, self.store, self.index_folder)
         index.load()
         with self._indexes_lock:
@@ -146,31 +176,52 @@ class Retrieval:
 
     # --- places -----------------------------------------------------------------------------------------------
 
-    def decode(self, data: bytes, name: str = "file") -> Decoded:
-        return decode(data, self.limits, name)
+    def decode(self, data: bytes, name: str = "file", sensing: Sensing | None = None) -> Decoded:
+        return decode(data, self.limits, name, (sensing or Sensing()).point_layout)
 
-    def encode(self, decoded: Decoded) -> np.ndarray:
-        descriptor, seconds = self.encoders.encode(decoded)
+    def encode(self, decoded: Decoded, sensing: Sensing | None = None, name: str = "file") -> np.ndarray:
+        """The descriptor of a decoded upload, once its sensing is applied: an image fitted to the encoder's input,
+        a cloud moved into the encoder's LiDAR frame (by the sensor's pose when it is georeferenced, else by the
+        profile's lidar_to_encoder)."""
+        sensing = sensing or Sensing()
+        manifest = self.encoders.manifest
+        if decoded.modality == "image":
+            rgb = fit_image(decoded.array, sensing.profile, manifest.camera, manifest.image_width,
+                            manifest.image_height)
+            descriptor, seconds = self.encoders.encode_image(rgb)
+        else:
+            points = query_cloud(decoded, sensing.origin, manifest.point_cloud_range, name)
+            if sensing.origin is None:  # with an origin the pose defines the encoder's frame itself
+                points = to_encoder_frame(points, sensing.profile)
+            descriptor, seconds = self.encoders.encode_cloud(points)
         metrics.ENCODE_SECONDS.observe(seconds, modality=decoded.modality)
         return descriptor
 
     def add_place(
-        self, record: MapRecord, data: bytes, pose: Pose, tags: dict[str, str], name: str = "file"
+        self, record: MapRecord, data: bytes, pose: Pose, tags: dict[str, str], name: str = "file",
+        sensing: Sensing | None = None,
     ) -> tuple[PlaceRecord, bool]:
-        """Decode, encode and durably record one place; returns it and whether it is new (not a duplicate)."""
+        """Decode, encode and durably record one place; returns it and whether it is new (not a duplicate).
+        `sensing` defaults to the map's layout and profile."""
         self.check_model(record)
         check_pose(pose)
-        decoded = self.decode(data, name)
+        sensing = sensing or Sensing.of(record)
+        decoded = self.decode(data, name, sensing)
         if decoded.modality != record.modality:
             raise BadInput(
                 f"map {record.name!r} holds {record.modality} places; {name} is {decoded.format.upper()},"
                 f" {'an image' if decoded.modality == 'image' else 'a point cloud'}"
             )
-        digest = content_hash(data, pose)
+        digest = content_hash(data, pose, sensing)
         existing = self.store.find_place(record.id, digest)
         if existing is not None:  # a retried or resumed upload: no need to encode it again
             return existing, False
-        descriptor = self.encode(decoded)
+        return self.record_place(record, digest, pose, tags, self.encode(decoded, sensing, name))
+
+    def record_place(
+        self, record: MapRecord, digest: str, pose: Pose, tags: dict[str, str], descriptor: np.ndarray
+    ) -> tuple[PlaceRecord, bool]:
+        """Durably record an encoded place, then add it to the map's index."""
         place, created = self.store.add_place(record.id, digest, pose, tags, descriptor)
         index = self.index_of(record)
         index.add(place.id, descriptor)

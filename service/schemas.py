@@ -6,6 +6,7 @@ from typing import Annotated, Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
+from service.formats import LAYOUTS
 from service.retrieval import MAX_K, Hit
 from service.store import JobRecord, MapRecord, PlaceRecord
 
@@ -14,6 +15,10 @@ NAME_PATTERN = r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$"
 MapName = Annotated[str, Field(pattern=NAME_PATTERN, examples=["town-day"])]
 Modality = Literal["image", "cloud"]
 IndexKind = Literal["exact", "hnsw", "ivf"]
+PointLayout = Literal[LAYOUTS]  # type: ignore[valid-type]
+LAYOUT_DOC = ("How headerless point files (.bin) are read: xyzi (KITTI: 4 float32 a point), xyzir (nuScenes: 5),"
+              " xyz (3), or auto: only when the file's length or columns single one layout out, else 422.")
+NUSCENES_LIDAR = [[0.0, 1.0, 0.0, 0.0], [-1.0, 0.0, 0.0, 0.0], [0.0, 0.0, 1.0, 0.0], [0.0, 0.0, 0.0, 1.0]]
 SHA256 = "3f2a9c1e5b7d4f608a1b2c3d4e5f60718293a4b5c6d7e8f90a1b2c3d4e5f6071"
 
 
@@ -33,13 +38,45 @@ class Ready(BaseModel):
     maps: int = Field(description="Maps whose index is loaded.", examples=[2])
 
 
+class Camera(BaseModel):
+    """A pinhole camera's intrinsics in pixels (OpenCV's convention: pixel centres at integer coordinates)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    width: Annotated[int, Field(ge=1, le=100_000, examples=[1600])]
+    height: Annotated[int, Field(ge=1, le=100_000, examples=[900])]
+    fx: Annotated[float, Field(gt=0, allow_inf_nan=False, examples=[1266.4])]
+    fy: Annotated[float, Field(gt=0, allow_inf_nan=False, examples=[1266.4])]
+    cx: Annotated[float, Field(allow_inf_nan=False, examples=[816.3])]
+    cy: Annotated[float, Field(allow_inf_nan=False, examples=[491.5])]
+
+
+class SensorProfile(BaseModel):
+    """The sensor setup of a rig other than the training one (service/profiles.py); parts left out are the
+    identity. Validated on arrival (a rigid transform, finite values) and applied before encoding."""
+
+    model_config = ConfigDict(extra="forbid", json_schema_extra={"examples": [{"lidar_to_encoder": NUSCENES_LIDAR}]})
+
+    lidar_to_encoder: Annotated[
+        list[Annotated[list[Finite], Field(min_length=4, max_length=4)]] | None,
+        Field(min_length=4, max_length=4, description="4 x 4 rigid transform, row-major, from this LiDAR's frame"
+              " into the encoder's (x forward, y left, z up), applied to every point.")] = None
+    camera: Camera | None = Field(None, description="The query camera's intrinsics: images are resampled into the"
+                                  " training camera's view. Absent: a centre crop to the training aspect ratio.")
+
+
 class MapCreate(BaseModel):
     model_config = ConfigDict(extra="forbid", json_schema_extra={
-        "examples": [{"name": "town-day", "modality": "cloud", "index_kind": "exact"}]})
+        "examples": [{"name": "town-day", "modality": "cloud", "index_kind": "exact"},
+                     {"name": "boston-seaport", "modality": "cloud", "point_layout": "xyzir",
+                      "profile": {"lidar_to_encoder": NUSCENES_LIDAR}}]})
 
     name: MapName
     modality: Modality = Field(description="What the map's places are: camera images or LiDAR clouds.")
     index_kind: IndexKind = Field("exact", description="exact L2 (default), or HNSW / IVF for large maps.")
+    point_layout: PointLayout = Field("auto", description=LAYOUT_DOC + " A request may state its own.")
+    profile: SensorProfile = Field(default_factory=SensorProfile, description="The rig the map's places come from;"
+                                   " also the default of queries to this map.")
 
 
 class MapOut(BaseModel):
@@ -48,6 +85,8 @@ class MapOut(BaseModel):
     index_kind: IndexKind
     model_hash: str = Field(description="The encoders that filled the map.", examples=[SHA256])
     descriptor_dim: int = Field(examples=[256])
+    point_layout: PointLayout
+    profile: SensorProfile
     size: int = Field(description="Places in the record.", examples=[1200])
     index_size: int = Field(description="Places in the loaded index (equals size once loaded).", examples=[1200])
     comparable: bool = Field(description="False when the map was filled by a model other than the loaded one.")
@@ -56,6 +95,7 @@ class MapOut(BaseModel):
     @classmethod
     def of(cls, record: MapRecord, index_size: int, model_hash: str) -> MapOut:
         return cls(name=record.name, modality=record.modality, index_kind=record.index_kind,  # type: ignore[arg-type]
+                   point_layout=record.point_layout, profile=SensorProfile(**record.profile),
                    model_hash=record.model_hash, descriptor_dim=record.descriptor_dim, size=record.size,
                    index_size=index_size, comparable=record.model_hash == model_hash, created_at=record.created_at)
 
@@ -94,6 +134,7 @@ class PlaceList(BaseModel):
 class EncodeOut(BaseModel):
     modality: Modality
     format: str = Field(description="Detected from the bytes.", examples=["las"])
+    point_layout: PointLayout | None = Field(None, description="The layout a headerless point file was read with.")
     dim: int = Field(examples=[256])
     descriptor: list[float]
     model_hash: str = Field(examples=[SHA256])
@@ -127,14 +168,16 @@ class QueryOut(BaseModel):
     map: str
     query_modality: Modality | Literal["descriptor"]
     query_format: str = Field(examples=["jpeg"])
+    query_point_layout: PointLayout | None = Field(None, description="The layout a headerless query was read with.")
     k: int
     results: list[HitOut]
 
     @classmethod
-    def of(cls, map_name: str, modality: str, fmt: str, k: int, hits: list[Hit]) -> QueryOut:
+    def of(cls, map_name: str, modality: str, fmt: str, k: int, hits: list[Hit], layout: str | None = None) -> QueryOut:
         results = [HitOut(rank=i + 1, distance=h.distance, place=PlaceOut.of(h.place, map_name))
                    for i, h in enumerate(hits)]
-        return cls(map=map_name, query_modality=modality, query_format=fmt, k=k, results=results)  # type: ignore[arg-type]
+        return cls(map=map_name, query_modality=modality, query_format=fmt,  # type: ignore[arg-type]
+                   query_point_layout=layout, k=k, results=results)
 
 
 class JobError(BaseModel):
@@ -146,6 +189,8 @@ class JobError(BaseModel):
 class JobOut(BaseModel):
     id: str
     map: str
+    kind: Literal["places", "georeferenced"] = Field(description="places: files and places.csv; georeferenced:"
+                                                     " point-cloud tiles and trajectory.csv, cut per pose.")
     status: Literal["queued", "running", "done", "failed"]
     total: int = Field(description="Rows in the manifest.")
     processed: int
@@ -159,7 +204,7 @@ class JobOut(BaseModel):
 
     @classmethod
     def of(cls, job: JobRecord, map_name: str) -> JobOut:
-        return cls(id=job.id, map=map_name, status=job.status, total=job.total,  # type: ignore[arg-type]
+        return cls(id=job.id, map=map_name, kind=job.kind, status=job.status, total=job.total,  # type: ignore[arg-type]
                    processed=job.processed, added=job.added, existing=job.existing, failed=job.failed,
                    errors=[JobError(**e) for e in job.errors], starts=job.starts, created_at=job.created_at,
                    finished_at=job.finished_at)

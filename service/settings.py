@@ -28,6 +28,8 @@ class Settings:
     max_image_pixels: int = 50_000_000  # width x height of an uploaded image, checked before decoding
     max_archive_members: int = 100_000
     max_unpacked_bytes: int = 8192 * MIB  # sum of an archive's member sizes (archive bombs)
+    max_tile_bytes: int = 2048 * MIB  # one georeferenced tile in an archive
+    max_georeferenced_points: int = 100_000_000  # points of all tiles of one georeferenced job (32 bytes each)
     threads: int = 4  # intra-op threads of onnxruntime and torch
     index_save_seconds: float = 2.0  # how often changed FAISS indexes are written back (they are derived data)
     seed_archive: Path | None = None  # a bulk archive (places.csv + files) to fill `seed_map` on first start

@@ -9,12 +9,13 @@ serialised by one lock so they never wait on SQLite's busy handler.
 from __future__ import annotations
 
 import json
+import logging
 import re
 import sqlite3
 import threading
 import time
 from collections.abc import Iterator
-from contextlib import contextmanager
+from contextlib import closing, contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -24,7 +25,12 @@ import numpy as np
 from service.errors import BadInput, ConfigError, Conflict, NotFound
 from vxp.fsio import FolderInUse, FolderLock
 
-SCHEMA = """
+log = logging.getLogger("vxp.service")
+
+# The schema is versioned in `PRAGMA user_version`. Version 1 is the schema of the first release (which left
+# user_version at 0); each later version is one migration, applied in order. A new store runs them all, so a fresh
+# store and a migrated one are the same by construction. Never edit a released step: add one.
+SCHEMA_V1 = """
 CREATE TABLE IF NOT EXISTS maps (
     id INTEGER PRIMARY KEY AUTOINCREMENT,
     name TEXT NOT NULL UNIQUE,
@@ -66,6 +72,16 @@ CREATE TABLE IF NOT EXISTS jobs (
     finished_at REAL
 );
 """
+# MIGRATIONS[k] takes a store from version k + 1 to version k + 2.
+MIGRATIONS = (
+    # 1 -> 2: a map's point layout and sensor profile (service/profiles.py); a job's kind (service/jobs.py).
+    """
+    ALTER TABLE maps ADD COLUMN point_layout TEXT NOT NULL DEFAULT 'auto';
+    ALTER TABLE maps ADD COLUMN profile TEXT NOT NULL DEFAULT '{}';
+    ALTER TABLE jobs ADD COLUMN kind TEXT NOT NULL DEFAULT 'places';
+    """,
+)
+SCHEMA_VERSION = 1 + len(MIGRATIONS)
 
 _NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$")
 
@@ -79,6 +95,8 @@ class MapRecord:
     model_hash: str
     descriptor_dim: int
     created_at: float
+    point_layout: str  # the default layout of the map's headerless point files (service/formats.py)
+    profile: dict[str, Any]  # the sensor setup its places come from (service/profiles.py), as stored
     size: int
 
 
@@ -116,6 +134,7 @@ class JobRecord:
     starts: int
     created_at: float
     finished_at: float | None
+    kind: str  # 'places' (files + places.csv) or 'georeferenced' (tiles + trajectory.csv)
 
 
 def check_map_name(name: str) -> str:
@@ -124,6 +143,43 @@ def check_map_name(name: str) -> str:
             f"map name {name!r} is invalid: use 1-64 letters, digits, '_', '.' or '-', starting with a letter or digit"
         )
     return name
+
+
+def schema_version(conn: sqlite3.Connection) -> int:
+    """The store's schema version: user_version, or 1 for a store of the first release (tables, user_version 0);
+    0 for an empty database."""
+    version = conn.execute("PRAGMA user_version").fetchone()[0]
+    if version == 0 and conn.execute("SELECT 1 FROM sqlite_master WHERE name = 'maps'").fetchone():
+        return 1
+    return version
+
+
+def migrate(conn: sqlite3.Connection, path: Path) -> None:
+    """Bring the store to SCHEMA_VERSION, one transaction per step. An existing store is first copied to
+    `vxp.sqlite3.vN.bak` (N its version), so the previous release can still be run on its data."""
+    version = schema_version(conn)
+    if version > SCHEMA_VERSION:
+        raise ConfigError(f"the store {path} has schema version {version}; this VXP reads versions up to"
+                          f" {SCHEMA_VERSION}: upgrade VXP, or give it another store folder")
+    if 0 < version < SCHEMA_VERSION:
+        backup = path.with_name(f"{path.name}.v{version}.bak")
+        if not backup.exists():
+            with closing(sqlite3.connect(backup)) as target:
+                conn.backup(target)
+        log.info("migrating the store %s from schema version %d to %d (backup: %s)", path, version,
+                 SCHEMA_VERSION, backup.name)
+    steps = [SCHEMA_V1, *MIGRATIONS]
+    for target in range(max(version, 0) + 1, SCHEMA_VERSION + 1):
+        conn.execute("BEGIN IMMEDIATE")
+        try:
+            for statement in steps[target - 1].split(";"):
+                if statement.strip():
+                    conn.execute(statement)
+            conn.execute(f"PRAGMA user_version = {target}")
+        except BaseException:
+            conn.execute("ROLLBACK")
+            raise
+        conn.execute("COMMIT")
 
 
 class StoreLock(FolderLock):
@@ -152,7 +208,7 @@ class Store:
         self._write_lock = threading.Lock()
         self._connections: list[sqlite3.Connection] = []
         self._connections_lock = threading.Lock()
-        self._conn().executescript(SCHEMA)
+        migrate(self._conn(), self.path)
 
     def _conn(self) -> sqlite3.Connection:
         conn = getattr(self._local, "conn", None)
@@ -191,14 +247,18 @@ class Store:
 
     # --- maps -------------------------------------------------------------------------------------------------
 
-    def create_map(self, name: str, modality: str, index_kind: str, model_hash: str, dim: int) -> MapRecord:
+    def create_map(
+        self, name: str, modality: str, index_kind: str, model_hash: str, dim: int, point_layout: str = "auto",
+        profile: dict[str, Any] | None = None,
+    ) -> MapRecord:
         check_map_name(name)
         with self._write() as conn:
             try:
                 conn.execute(
-                    "INSERT INTO maps (name, modality, index_kind, model_hash, descriptor_dim, created_at)"
-                    " VALUES (?, ?, ?, ?, ?, ?)",
-                    (name, modality, index_kind, model_hash, dim, time.time()),
+                    "INSERT INTO maps (name, modality, index_kind, model_hash, descriptor_dim, created_at,"
+                    " point_layout, profile) VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
+                    (name, modality, index_kind, model_hash, dim, time.time(), point_layout,
+                     json.dumps(profile or {}, sort_keys=True)),
                 )
             except sqlite3.IntegrityError:
                 raise Conflict(f"map {name!r} already exists") from None
@@ -208,7 +268,7 @@ class Store:
         rows = self._conn().execute(
             "SELECT maps.*, (SELECT COUNT(*) FROM places WHERE map_id = maps.id) AS size FROM maps ORDER BY name"
         )
-        return [MapRecord(**dict(row)) for row in rows]
+        return [_map(row) for row in rows]
 
     def get_map(self, name: str) -> MapRecord:
         row = self._conn().execute(
@@ -217,7 +277,7 @@ class Store:
         ).fetchone()
         if row is None:
             raise NotFound(f"map {name!r} does not exist")
-        return MapRecord(**dict(row))
+        return _map(row)
 
     def map_name(self, map_id: int) -> str:
         row = self._conn().execute("SELECT name FROM maps WHERE id = ?", (map_id,)).fetchone()
@@ -323,11 +383,12 @@ class Store:
 
     # --- jobs -------------------------------------------------------------------------------------------------
 
-    def create_job(self, job_id: str, map_id: int, archive: str, total: int) -> JobRecord:
+    def create_job(self, job_id: str, map_id: int, archive: str, total: int, kind: str = "places") -> JobRecord:
         with self._write() as conn:
             conn.execute(
-                "INSERT INTO jobs (id, map_id, archive, status, total, created_at) VALUES (?, ?, ?, 'queued', ?, ?)",
-                (job_id, map_id, archive, total, time.time()),
+                "INSERT INTO jobs (id, map_id, archive, status, total, created_at, kind)"
+                " VALUES (?, ?, ?, 'queued', ?, ?, ?)",
+                (job_id, map_id, archive, total, time.time(), kind),
             )
         return self.get_job(job_id)
 
@@ -361,6 +422,12 @@ def _place(row: sqlite3.Row) -> PlaceRecord:
         tags=json.loads(row["tags"]),
         created_at=row["created_at"],
     )
+
+
+def _map(row: sqlite3.Row) -> MapRecord:
+    values = dict(row)
+    values["profile"] = json.loads(values["profile"])
+    return MapRecord(**values)
 
 
 def _job(row: sqlite3.Row) -> JobRecord:

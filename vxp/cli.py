@@ -22,7 +22,8 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "serve": ("vxp.demo", "run the retrieval service over an artifact folder and a map store (--demo: a ready demo)"),
     "bench": ("vxp.bench", "run a benchmark (synthetic, training, encoders, service, gpu) and write its report under benchmarks/"),
     "export": ("export.cli", "turn a trained run into the artifact folder the service loads, checking parity"),
-    "convert": ("model.convert.cli", "convert a downloaded dataset (kitti, oxford, vivid) into a place dataset"),
+    "convert": ("model.convert.cli", "convert a downloaded dataset (kitti, oxford, vivid, nuscenes, kitti360) into a place dataset"),
+    "georef": ("vxp.georef", "cut per-pose LiDAR scans out of georeferenced LAS/LAZ/PLY tiles into a bulk archive"),
 }
 
 # The import names of the `train` extra's distributions (pyproject.toml; tests/test_base_install.py keeps the two

@@ -2,12 +2,17 @@
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import Annotated, Any
 
-from fastapi import Form, Path
+from fastapi import Depends, Form, Path
+from pydantic import ValidationError
 from pydantic.json_schema import SkipJsonSchema
 
-from service.schemas import NAME_PATTERN, ErrorBody
+from service.errors import BadInput
+from service.retrieval import Sensing
+from service.schemas import LAYOUT_DOC, NAME_PATTERN, ErrorBody, PointLayout, SensorProfile
+from service.store import MapRecord, Pose
 
 MapPath = Annotated[str, Path(pattern=NAME_PATTERN, description="The map's name.", examples=["town-day"])]
 # Optional form fields: a form cannot carry null, so an absent value is a field left out. The spec says "number" (or
@@ -39,3 +44,58 @@ WRITE_ERRORS = (401, 403, 404, 409, 413, 415, 422, 503)
 # Reads are open unless VXP_READ_TOKEN is set. The spec is one document whatever the settings, so it makes the bearer
 # token optional on reads: FastAPI lists {"HTTPBearer": []} from the dependency and openapi_extra appends {} to it.
 OPTIONAL_AUTH: dict[str, Any] = {"security": [{}]}
+
+
+@dataclass(frozen=True)
+class SensingForm:
+    """What a file upload says about how to read and place its file (service/retrieval.py's Sensing)."""
+
+    point_layout: str | None
+    profile: dict[str, Any] | None
+    origin: Pose | None
+
+    def over(self, record: MapRecord | None) -> Sensing:
+        """These settings over the map's."""
+        return Sensing.of(record, self.point_layout, self.profile, self.origin)
+
+
+ORIGIN_DOC = ("For a georeferenced cloud (coordinates in a map frame, e.g. UTM): the LiDAR's {} in that frame;"
+              " give all four origin fields to encode it in the sensor frame (service/georef.py).")
+
+
+def sensing_form(
+    point_layout: Annotated[PointLayout | Absent, Form(description=LAYOUT_DOC + " Default: the map's.")] = None,
+    profile: Annotated[str | Absent, Form(description="A JSON SensorProfile (lidar_to_encoder, camera); its parts"
+                                          " replace the map's.")] = None,
+    origin_northing: Annotated[float | Absent, Form(allow_inf_nan=False, description=ORIGIN_DOC.format("northing"))] = None,
+    origin_easting: Annotated[float | Absent, Form(allow_inf_nan=False, description=ORIGIN_DOC.format("easting"))] = None,
+    origin_height: Annotated[float | Absent, Form(allow_inf_nan=False, description=ORIGIN_DOC.format("height"))] = None,
+    origin_yaw: Annotated[float | Absent, Form(
+        allow_inf_nan=False, description=ORIGIN_DOC.format("heading (radians, counter-clockwise from grid east)"))] = None,
+) -> SensingForm:
+    return SensingForm(point_layout, _profile(profile), _origin(origin_northing, origin_easting, origin_height, origin_yaw))
+
+
+SensingFormDep = Annotated[SensingForm, Depends(sensing_form)]
+
+
+def _profile(text: str | None) -> dict[str, Any] | None:
+    if text is None or not text.strip():
+        return None
+    try:
+        profile = SensorProfile.model_validate_json(text)
+    except ValidationError as err:
+        first = err.errors()[0]
+        where = ".".join(str(part) for part in first["loc"])
+        raise BadInput(f"profile{'.' + where if where else ''}: {first['msg']}") from None
+    return profile.model_dump(exclude_none=True)
+
+
+def _origin(northing: float | None, easting: float | None, height: float | None, yaw: float | None) -> Pose | None:
+    values = {"origin_northing": northing, "origin_easting": easting, "origin_height": height, "origin_yaw": yaw}
+    missing = [name for name, value in values.items() if value is None]
+    if len(missing) == len(values):
+        return None
+    if missing:
+        raise BadInput(f"a sensor origin needs all four of {list(values)}; missing {missing}")
+    return Pose(northing, easting, height, yaw)  # type: ignore[arg-type]

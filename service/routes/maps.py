@@ -20,7 +20,8 @@ def _out(retrieval: Retrieval, name: str) -> MapOut:
 @router.post("", status_code=201, response_model=MapOut, dependencies=Admin,
              responses=errors(BODY_ERROR, *WRITE_ERRORS), summary="Create an empty map")
 def create_map(body: MapCreate, retrieval: RetrievalDep) -> MapOut:
-    retrieval.create_map(body.name, body.modality, body.index_kind)
+    retrieval.create_map(body.name, body.modality, body.index_kind, body.point_layout,
+                         body.profile.model_dump(exclude_none=True))
     return _out(retrieval, body.name)
 
 

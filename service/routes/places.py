@@ -8,8 +8,18 @@ from fastapi import APIRouter, File, Form, Path, Query, Response, UploadFile
 from fastapi.responses import JSONResponse
 
 from service.deps import Admin, JobRunnerDep, Reader, RetrievalDep, SettingsDep, read_upload
-from service.jobs import parse_tags
-from service.routes import BODY_ERROR, OPTIONAL_AUTH, READ_ERRORS, WRITE_ERRORS, Absent, MapPath, OptionalForm, errors
+from service.jobs import GEOREFERENCED, parse_tags
+from service.routes import (
+    BODY_ERROR,
+    OPTIONAL_AUTH,
+    READ_ERRORS,
+    WRITE_ERRORS,
+    Absent,
+    MapPath,
+    OptionalForm,
+    SensingFormDep,
+    errors,
+)
 from service.schemas import JobOut, PlaceList, PlaceOut
 from service.store import Pose
 
@@ -30,6 +40,7 @@ def add_place(
     retrieval: RetrievalDep,
     settings: SettingsDep,
     file: Annotated[UploadFile, File(description=UPLOAD_DOC)],
+    sensing: SensingFormDep,
     northing: Annotated[float, Form(allow_inf_nan=False, description="Metres.")],
     easting: Annotated[float, Form(allow_inf_nan=False, description="Metres.")],
     height: OptionalForm = None,
@@ -40,7 +51,8 @@ def add_place(
     record = retrieval.get_map(name)
     data = read_upload(file, settings.max_body_bytes)
     pose = Pose(northing, easting, height, yaw, timestamp)
-    place, created = retrieval.add_place(record, data, pose, parse_tags(tags, "tags"), name=file.filename or "file")
+    place, created = retrieval.add_place(record, data, pose, parse_tags(tags, "tags"), name=file.filename or "file",
+                                         sensing=sensing.over(record))
     body = PlaceOut.of(place, record.name).model_dump(mode="json")
     return JSONResponse(body, status_code=201 if created else 200)
 
@@ -61,6 +73,27 @@ def add_places_bulk(
     record = retrieval.get_map(name)
     retrieval.check_model(record)
     return JobOut.of(runner.submit(record, archive.file), record.name)
+
+
+@router.post(
+    "/georeferenced", status_code=202, response_model=JobOut, dependencies=Admin,
+    responses=errors(BODY_ERROR, *WRITE_ERRORS),
+    summary="Add places cut from georeferenced point-cloud tiles at the poses of a trajectory, as a job",
+    description="A tar or zip archive of LAS/LAZ/PLY tiles (any folder; one metric projected CRS, x = easting,"
+    " y = northing) and trajectory.csv at its root: `northing,easting,height,yaw[,timestamp][,tags]`, yaw the heading"
+    " of the LiDAR's x axis counter-clockwise from grid east (radians), height the LiDAR origin's. For each row the"
+    " points inside the encoder's range around the pose are moved into the LiDAR frame, encoded and stored"
+    " (service/georef.py). Cloud maps only. Follow the job's progress with GET /v1/jobs/{id}.",
+)
+def add_places_georeferenced(
+    name: MapPath,
+    retrieval: RetrievalDep,
+    runner: JobRunnerDep,
+    archive: Annotated[UploadFile, File(description="tar (optionally gzip/bzip2/xz) or zip archive.")],
+) -> JobOut:
+    record = retrieval.get_map(name)
+    retrieval.check_model(record)
+    return JobOut.of(runner.submit(record, archive.file, GEOREFERENCED), record.name)
 
 
 @router.get("", response_model=PlaceList, dependencies=Reader, responses=errors(*READ_ERRORS),

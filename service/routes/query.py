@@ -10,7 +10,7 @@ from pydantic import Field
 from service.deps import Reader, RetrievalDep, SettingsDep, read_upload
 from service.errors import BadInput, Conflict
 from service.retrieval import MAX_K, Prior
-from service.routes import BODY_ERROR, OPTIONAL_AUTH, READ_ERRORS, Absent, MapPath, OptionalForm, errors
+from service.routes import BODY_ERROR, OPTIONAL_AUTH, READ_ERRORS, Absent, MapPath, OptionalForm, SensingFormDep, errors
 from service.routes.places import UPLOAD_DOC
 from service.schemas import DescriptorQuery, EncodeOut, QueryOut
 
@@ -22,12 +22,15 @@ Radius = Annotated[float, Field(gt=0)]  # the bound inside the union, so the spe
 @router.post("/v1/encode", response_model=EncodeOut, dependencies=Reader, responses=FILE_ERRORS,
              openapi_extra=OPTIONAL_AUTH, summary="Encode an image or a point cloud to its descriptor")
 def encode(
-    retrieval: RetrievalDep, settings: SettingsDep, file: Annotated[UploadFile, File(description=UPLOAD_DOC)]
+    retrieval: RetrievalDep, settings: SettingsDep, file: Annotated[UploadFile, File(description=UPLOAD_DOC)],
+    sensing: SensingFormDep,
 ) -> EncodeOut:
-    decoded = retrieval.decode(read_upload(file, settings.max_body_bytes), file.filename or "file")
-    descriptor = retrieval.encode(decoded)
-    return EncodeOut(modality=decoded.modality, format=decoded.format, dim=descriptor.shape[0],
-                     descriptor=descriptor.tolist(), model_hash=retrieval.model_hash)
+    how = sensing.over(None)
+    name = file.filename or "file"
+    decoded = retrieval.decode(read_upload(file, settings.max_body_bytes), name, how)
+    descriptor = retrieval.encode(decoded, how, name)
+    return EncodeOut(modality=decoded.modality, format=decoded.format, point_layout=decoded.layout,
+                     dim=descriptor.shape[0], descriptor=descriptor.tolist(), model_hash=retrieval.model_hash)
 
 
 @router.post(
@@ -42,6 +45,7 @@ def query_file(
     retrieval: RetrievalDep,
     settings: SettingsDep,
     file: Annotated[UploadFile, File(description=UPLOAD_DOC)],
+    sensing: SensingFormDep,
     k: Annotated[int, Form(ge=1, le=MAX_K)] = 5,
     prior_northing: OptionalForm = None,
     prior_easting: OptionalForm = None,
@@ -50,9 +54,11 @@ def query_file(
     record = retrieval.get_map(name)
     retrieval.check_model(record)
     prior = _prior(prior_northing, prior_easting, prior_radius)
-    decoded = retrieval.decode(read_upload(file, settings.max_body_bytes), file.filename or "file")
-    hits = retrieval.query(record, retrieval.encode(decoded), k, prior)
-    return QueryOut.of(record.name, decoded.modality, decoded.format, k, hits)
+    how = sensing.over(record)
+    filename = file.filename or "file"
+    decoded = retrieval.decode(read_upload(file, settings.max_body_bytes), filename, how)
+    hits = retrieval.query(record, retrieval.encode(decoded, how, filename), k, prior)
+    return QueryOut.of(record.name, decoded.modality, decoded.format, k, hits, decoded.layout)
 
 
 @router.post("/v1/maps/{name}/query/descriptor", response_model=QueryOut, dependencies=Reader,

@@ -25,7 +25,7 @@ CLOUD_FILES = {
     "pcd-ascii": lambda: pcd_bytes(POINTS, "ascii"),
     "pcd-binary": lambda: pcd_bytes(POINTS, "binary"),
     "npy": lambda: npy_of(POINTS),
-    "kitti": lambda: POINTS.astype("<f4").tobytes(),
+    "bin": lambda: POINTS.astype("<f4").tobytes(),  # headerless: 50 points, also 20-byte aligned (xyzir)
 }
 
 
@@ -34,9 +34,14 @@ def test_every_cloud_format_parses_to_the_same_points(kind: str) -> None:
     decoded = decode(CLOUD_FILES[kind](), LIMITS, name="upload.dat")  # a name that says nothing
     assert decoded.modality == "cloud"
     assert decoded.format == kind.split("-")[0].replace("laz", "las")
-    assert decoded.array.dtype == np.float32 and decoded.array.shape == (50, 4)
+    assert decoded.layout == ("xyzi" if kind == "bin" else None)
+    assert decoded.array.dtype == np.float64 and decoded.array.shape == (50, 4)
+    assert decoded.array.flags.c_contiguous
     np.testing.assert_allclose(decoded.array[:, :3], POINTS[:, :3], atol=1e-3)  # LAS stores mm integers
     np.testing.assert_allclose(decoded.array[:, 3], POINTS[:, 3], atol=1e-4)
+    # LAS: its scale; every other writer here stores float32 (ASCII: 6 decimals, finer than float32 at 40 m).
+    float32_step = float(np.spacing(np.float32(np.abs(POINTS[:, :3]).max())))
+    assert decoded.precision == (0.001 if kind in ("las", "laz") else float32_step)
 
 
 @pytest.mark.parametrize("fmt", ["PNG", "JPEG"])
@@ -45,22 +50,37 @@ def test_images_decode_to_rgb(fmt: str) -> None:
     Image.new("L", (20, 10), color=128).save(buffer, format=fmt)  # greyscale: converted to RGB
     decoded = decode(buffer.getvalue(), LIMITS, name="cloud.bin")
     assert (decoded.modality, decoded.format, decoded.array.shape) == ("image", fmt.lower(), (10, 20, 3))
+    assert (decoded.layout, decoded.precision) == (None, 0.0)
 
 
 def test_npy_with_three_columns_is_accepted() -> None:
-    assert decode(npy_of(POINTS[:, :3]), LIMITS).array.shape == (50, 3)
+    decoded = decode(npy_of(POINTS[:, :3]), LIMITS)
+    assert decoded.array.shape == (50, 3) and decoded.array.dtype == np.float64
+
+
+def test_npy_keeps_float64_and_reports_its_precision() -> None:
+    utm = POINTS.astype(np.float64) + [635_000.0, 5_000_000.0, 0.0, 0.0]
+    decoded = decode(npy_of(utm), LIMITS)
+    np.testing.assert_array_equal(decoded.array, utm)  # not narrowed to float32
+    assert decoded.precision == np.spacing(np.abs(utm[:, :3]).max()) < 1e-9
+    assert decode(npy_of(utm.astype(np.float32)), LIMITS).precision == 0.5  # float32 at 5,000,000 m
+    assert decode(npy_of(np.arange(12, dtype=np.int32).reshape(4, 3)), LIMITS).precision == 1.0
 
 
 def test_random_bytes_are_unrecognised() -> None:
     noise = np.random.default_rng(0).integers(0, 256, size=1000, dtype=np.uint8).tobytes()
     with pytest.raises(UnsupportedFormat, match="unrecognised file format"):
-        detect(noise + b"x")  # not a multiple of 16 either
+        detect(noise + b"x")  # not a multiple of 12, 16 or 20 either
+    with pytest.raises(UnsupportedFormat, match=r"upload\.dat: unrecognised file format \(1001 bytes\)"):
+        decode(noise + b"x", LIMITS, name="upload.dat")
+    assert detect(noise[:960]) == "bin"  # headerless and of a point length: decode reads the values
 
 
 def test_random_bytes_of_kitti_length_are_refused() -> None:
-    noise = np.random.default_rng(1).integers(0, 256, size=1600, dtype=np.uint8).tobytes()
-    with pytest.raises((UnsupportedFormat, BadInput)):
-        decode(noise, LIMITS)
+    for seed in range(20):  # 1600 bytes: 16- and 20-byte aligned; some seeds read as all-finite float32
+        noise = np.random.default_rng(seed).integers(0, 256, size=1600, dtype=np.uint8).tobytes()
+        with pytest.raises(UnsupportedFormat, match="no float32 point layout reads as points"):
+            decode(noise, LIMITS)
 
 
 def test_lying_las_header_is_refused() -> None:

@@ -1,0 +1,177 @@
+"""Sensor profiles: how a rig's sensors differ from the one the encoders were trained on, applied before encoding.
+
+A profile has two optional parts, both stored with a map (the rig its places come from) and both may be stated by a
+request (a query from another vehicle); a request's part replaces the map's, a part neither gives is the identity.
+
+- `lidar_to_encoder`: the 4 x 4 rigid transform from this LiDAR's frame into the encoder's LiDAR frame (x forward,
+  y left, z up: the frame of the manifest's `cloud_encoder.point_cloud_range` and `camera.lidar_to_camera`), applied
+  to every point before the encoder crops its range. nuScenes LIDAR_TOP (x right, y forward, z up) is
+  [[0, 1, 0, 0], [-1, 0, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]]; its translation can also move the origin to the height
+  of the training LiDAR above the road.
+- `camera`: the query camera's pinhole intrinsics in pixels (`width`, `height`, `fx`, `fy`, `cx`, `cy`; OpenCV's
+  convention, pixel centres at integer coordinates) of an undistorted image. Given, the image is resampled into
+  the field of view of the training camera (the manifest's `camera`, normalised intrinsics) at the encoder's input
+  size: each encoder pixel takes the query pixel that sees the same ray (the cameras' orientations are taken to be
+  the same). Absent, the image is centre-cropped to the training camera's aspect ratio and then resized to the
+  encoder's input as training resized its images (bilinear), so an image of the training camera's own size is
+  encoded exactly as in training.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from PIL import Image
+
+from service.errors import BadInput
+
+PARTS = ("lidar_to_encoder", "camera")
+CAMERA_FIELDS = ("width", "height", "fx", "fy", "cx", "cy")
+ORTHONORMAL_TOLERANCE = 1e-4
+# The training view may be at most this much wider (padded black) or narrower (magnified) than a query image.
+MIN_VIEW, MAX_VIEW = 0.05, 4.0
+
+
+@dataclass(frozen=True)
+class TrainingCamera:
+    """The manifest's `camera`: the calibrated image size and normalised intrinsics training used."""
+
+    image_width: int
+    image_height: int
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+
+
+def check_profile(profile: dict[str, Any], where: str = "profile") -> dict[str, Any]:
+    """The profile with its parts checked (finite numbers, a rigid transform, a positive camera); BadInput names
+    the part and the problem. Parts are plain JSON values, as stored and shown."""
+    unknown = [key for key in profile if key not in PARTS]
+    if unknown:
+        raise BadInput(f"{where} has unknown parts {unknown}; it may have {list(PARTS)}")
+    checked: dict[str, Any] = {}
+    if profile.get("lidar_to_encoder") is not None:
+        checked["lidar_to_encoder"] = _check_transform(profile["lidar_to_encoder"], f"{where}.lidar_to_encoder")
+    if profile.get("camera") is not None:
+        checked["camera"] = _check_camera(profile["camera"], f"{where}.camera")
+    return checked
+
+
+def merge(base: dict[str, Any], override: dict[str, Any] | None) -> dict[str, Any]:
+    """The map's profile with the parts a request states replacing its own."""
+    return {**base, **(override or {})}
+
+
+def _check_transform(value: Any, where: str) -> list[list[float]]:
+    try:
+        matrix = np.array(value, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise BadInput(f"{where} must be a 4 x 4 matrix of numbers") from None
+    if matrix.shape != (4, 4):
+        raise BadInput(f"{where} must be a 4 x 4 matrix, got shape {list(matrix.shape)}")
+    if not np.isfinite(matrix).all():
+        raise BadInput(f"{where} has NaN or infinite values")
+    if not np.allclose(matrix[3], [0, 0, 0, 1]):
+        raise BadInput(f"{where}: the last row must be [0, 0, 0, 1], got {matrix[3].tolist()}")
+    rotation = matrix[:3, :3]
+    error = float(np.abs(rotation.T @ rotation - np.eye(3)).max())
+    if error > ORTHONORMAL_TOLERANCE:
+        raise BadInput(f"{where}: the rotation (upper-left 3 x 3) is not orthonormal (R^T R differs from I by {error:.3g})")
+    if np.linalg.det(rotation) < 0:
+        raise BadInput(f"{where}: the rotation is a reflection (determinant -1); frames must be right-handed")
+    return matrix.tolist()
+
+
+def _check_camera(value: Any, where: str) -> dict[str, float]:
+    if not isinstance(value, dict):
+        raise BadInput(f"{where} must be an object with {list(CAMERA_FIELDS)}")
+    missing = [key for key in CAMERA_FIELDS if key not in value]
+    unknown = [key for key in value if key not in CAMERA_FIELDS]
+    if missing or unknown:
+        raise BadInput(f"{where} needs exactly {list(CAMERA_FIELDS)}" + (f"; missing {missing}" if missing else "")
+                       + (f"; unknown {unknown}" if unknown else ""))
+    camera: dict[str, float] = {}
+    for key in CAMERA_FIELDS:
+        number = value[key]
+        if isinstance(number, bool) or not isinstance(number, int | float) or not math.isfinite(number):
+            raise BadInput(f"{where}.{key} must be a finite number, got {number!r}")
+        camera[key] = number
+    for key in ("width", "height"):
+        if camera[key] != int(camera[key]) or camera[key] < 1:
+            raise BadInput(f"{where}.{key} must be a positive whole number of pixels, got {camera[key]}")
+        camera[key] = int(camera[key])
+    for key in ("fx", "fy"):
+        if camera[key] <= 0:
+            raise BadInput(f"{where}.{key} must be positive, got {camera[key]}")
+    return camera
+
+
+def to_encoder_frame(points: np.ndarray, profile: dict[str, Any]) -> np.ndarray:
+    """N x 3|4 points (x, y, z[, intensity]) moved by the profile's `lidar_to_encoder` (the identity without one)."""
+    transform = profile.get("lidar_to_encoder")
+    if transform is None:
+        return points
+    matrix = np.asarray(transform, dtype=np.float64)
+    moved = np.array(points, dtype=np.float64)
+    moved[:, :3] = points[:, :3] @ matrix[:3, :3].T + matrix[:3, 3]
+    return moved
+
+
+def fit_image(rgb: np.ndarray, profile: dict[str, Any], camera: TrainingCamera, width: int, height: int) -> np.ndarray:
+    """An H x W x 3 uint8 image as the encoder's height x width input: the part of the image the training camera
+    would see (through the profile's camera intrinsics, else the centred crop of the training aspect ratio),
+    resized as training resized (bilinear, antialiased); parts outside the image are black."""
+    intrinsics = profile.get("camera")
+    if intrinsics is not None:
+        if (rgb.shape[1], rgb.shape[0]) != (intrinsics["width"], intrinsics["height"]):
+            raise BadInput(f"the image is {rgb.shape[1]} x {rgb.shape[0]} pixels; the profile's camera is"
+                           f" {intrinsics['width']} x {intrinsics['height']}")
+        box = _training_view(intrinsics, camera)
+        ratio = (box[2] - box[0]) / rgb.shape[1], (box[3] - box[1]) / rgb.shape[0]
+        if not (MIN_VIEW <= ratio[0] <= MAX_VIEW and MIN_VIEW <= ratio[1] <= MAX_VIEW):
+            raise BadInput(f"through the profile's camera the training camera sees {ratio[0]:.3g} x {ratio[1]:.3g}"
+                           f" times this image (allowed {MIN_VIEW} to {MAX_VIEW}): check fx, fy (pixels)")
+    else:
+        box = _centre_crop(rgb.shape[1], rgb.shape[0], camera.image_width / camera.image_height)
+    if box == (0, 0, rgb.shape[1], rgb.shape[0]) and (rgb.shape[1], rgb.shape[0]) == (width, height):
+        return rgb
+    image, box = _padded(Image.fromarray(rgb), box)
+    return np.asarray(image.resize((width, height), Image.Resampling.BILINEAR, box=box))
+
+
+def _centre_crop(width: int, height: int, aspect: float) -> tuple[float, float, float, float]:
+    """The largest centred box of the given width / height ratio (fractional pixels: no rounding shift)."""
+    if width / height > aspect:
+        kept = height * aspect
+        return ((width - kept) / 2, 0, (width + kept) / 2, height)
+    kept = width / aspect
+    return (0, (height - kept) / 2, width, (height + kept) / 2)
+
+
+def _training_view(intrinsics: dict[str, float], camera: TrainingCamera) -> tuple[float, float, float, float]:
+    """The box of the query image (continuous coordinates, pixel i covering [i, i + 1)) that sees the training
+    camera's field of view: the training image's edge at normalised coordinate a is the ray (a - cx) / fx, which
+    the query camera images at fx_q * ray + cx_q + 0.5 (the 0.5: OpenCV's pixel centres are at integers)."""
+    def edge(a: float, f: float, c: float, f_q: float, c_q: float) -> float:
+        return f_q * (a - c) / f + c_q + 0.5
+
+    return (edge(0, camera.fx, camera.cx, intrinsics["fx"], intrinsics["cx"]),
+            edge(0, camera.fy, camera.cy, intrinsics["fy"], intrinsics["cy"]),
+            edge(1, camera.fx, camera.cx, intrinsics["fx"], intrinsics["cx"]),
+            edge(1, camera.fy, camera.cy, intrinsics["fy"], intrinsics["cy"]))
+
+
+def _padded(image: Image.Image, box: tuple[float, float, float, float]) -> tuple[Image.Image, tuple[float, ...]]:
+    """The image on a black canvas large enough to hold the box (PIL resizes only from inside the image), and the
+    box in the canvas's coordinates; the image itself when the box is inside it already."""
+    left, top = max(0, math.ceil(-box[0])), max(0, math.ceil(-box[1]))
+    right, bottom = max(0, math.ceil(box[2] - image.width)), max(0, math.ceil(box[3] - image.height))
+    if not (left or top or right or bottom):
+        return image, box
+    canvas = Image.new("RGB", (image.width + left + right, image.height + top + bottom))
+    canvas.paste(image, (left, top))
+    return canvas, (box[0] + left, box[1] + top, box[2] + left, box[3] + top)

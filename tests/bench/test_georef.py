@@ -1,0 +1,38 @@
+"""`vxp bench georef` on the tiny town and the tiny exported run: scans placed in the world come back from the
+service's cut, and the report has both databases for both modes."""
+
+from __future__ import annotations
+
+import argparse
+import re
+from pathlib import Path
+
+import numpy as np
+
+from model.data.format import load_cloud, read_dataset
+from service.georef import to_sensor_frame
+from vxp.bench import georef
+
+
+def test_placing_a_scan_in_the_world_is_undone_by_the_cut_transform(town: Path) -> None:
+    dataset = read_dataset(town)
+    scan = load_cloud(dataset.samples[0].cloud)
+    world = georef._world(scan, 5_000_123.4, 500_456.7, 1.85, 2.5)
+    assert np.abs(world[:, 0] - 500_456.7).max() < 150  # placed around the pose
+    back = to_sensor_frame(world, 5_000_123.4, 500_456.7, 1.85, 2.5)
+    np.testing.assert_allclose(back, scan, atol=1e-6)
+
+
+def test_the_benchmark_reports_both_maps_for_both_modes(town: Path, artifacts: Path, tmp_path: Path) -> None:
+    out = tmp_path / "georef.md"
+    args = argparse.Namespace(data=town, artifacts=artifacts, lidar_height=1.85, tile_size=100.0, threads=1, out=out)
+    assert georef.run(args) == 0
+    report = out.read_text()
+    rows = re.findall(r"^\| (2D-3D|3D-3D) \| (per-scan|georeferenced) \| ([\d.]+) \| ([\d.]+) \| ([\d.]+) \| (\d+) \|$",
+                      report, flags=re.M)
+    assert [(mode, kind) for mode, kind, *_ in rows] == [("2D-3D", "per-scan"), ("2D-3D", "georeferenced"),
+                                                          ("3D-3D", "per-scan"), ("3D-3D", "georeferenced")]
+    evaluated = {int(row[-1]) for row in rows}
+    assert len(evaluated) == 1 and evaluated.pop() > 0  # the same queries against either database
+    assert all(0 <= float(value) <= 100 for row in rows for value in row[2:5])
+    assert "LAZ tiles" in report and "vxp bench georef" in report

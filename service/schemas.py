@@ -38,6 +38,10 @@ class Ready(BaseModel):
     maps: int = Field(description="Maps whose index is loaded.", examples=[2])
 
 
+# Numbers of a profile are strict: true/false are not numbers (pydantic would read them as 1 and 0).
+ProfileNumber = Annotated[float, Field(strict=True, allow_inf_nan=False)]
+
+
 class Camera(BaseModel):
     """A pinhole camera's intrinsics in pixels (OpenCV's convention: pixel centres at integer coordinates)."""
 
@@ -45,10 +49,10 @@ class Camera(BaseModel):
 
     width: Annotated[int, Field(ge=1, le=100_000, examples=[1600])]
     height: Annotated[int, Field(ge=1, le=100_000, examples=[900])]
-    fx: Annotated[float, Field(gt=0, allow_inf_nan=False, examples=[1266.4])]
-    fy: Annotated[float, Field(gt=0, allow_inf_nan=False, examples=[1266.4])]
-    cx: Annotated[float, Field(allow_inf_nan=False, examples=[816.3])]
-    cy: Annotated[float, Field(allow_inf_nan=False, examples=[491.5])]
+    fx: Annotated[ProfileNumber, Field(gt=0, examples=[1266.4])]
+    fy: Annotated[ProfileNumber, Field(gt=0, examples=[1266.4])]
+    cx: Annotated[ProfileNumber, Field(examples=[816.3])]
+    cy: Annotated[ProfileNumber, Field(examples=[491.5])]
 
 
 class SensorProfile(BaseModel):
@@ -58,7 +62,7 @@ class SensorProfile(BaseModel):
     model_config = ConfigDict(extra="forbid", json_schema_extra={"examples": [{"lidar_to_encoder": NUSCENES_LIDAR}]})
 
     lidar_to_encoder: Annotated[
-        list[Annotated[list[Finite], Field(min_length=4, max_length=4)]] | None,
+        list[Annotated[list[ProfileNumber], Field(min_length=4, max_length=4)]] | None,
         Field(min_length=4, max_length=4, description="4 x 4 rigid transform, row-major, from this LiDAR's frame"
               " into the encoder's (x forward, y left, z up), applied to every point.")] = None
     camera: Camera | None = Field(None, description="The query camera's intrinsics: images are resampled into the"

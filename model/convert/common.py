@@ -9,8 +9,10 @@ from collections import Counter
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
+import yaml
 from PIL import Image
 from scipy.spatial.transform import Rotation
 
@@ -106,6 +108,34 @@ def write_pinhole_image(source: Path, target: Path, own: Calibration, ref: Calib
             (ref.image_width, ref.image_height), Image.Transform.AFFINE, tuple(A[:2].ravel()), Image.Resampling.BILINEAR
         )
     out.save(target, **({"quality": 95} if target.suffix.lower() in (".jpg", ".jpeg") else {}))
+
+
+def read_region_boxes(
+    path: Path, group_key: str, parse_group: Callable[[Any], str | None], half_size_m: float
+) -> list[tuple[str | None, Region]]:
+    """--regions FILE: a YAML list of {GROUP_KEY, name, northing, easting[, half_size_m]} square test boxes, as
+    (group, box) pairs; `parse_group` turns an entry's group value (None when absent) into its group (a sequence,
+    a location) or raises KeyError / TypeError / ValueError."""
+    fields = f"{{{group_key}, name, northing, easting, half_size_m}}"
+    try:
+        entries = yaml.safe_load(require_file(path, "a YAML list of test-region boxes").read_text())
+    except yaml.YAMLError as err:
+        raise DatasetError(f"{path}: invalid YAML: {err}") from None
+    if not isinstance(entries, list):
+        raise DatasetError(f"{path}: expected a list of {fields}")
+    regions = []
+    for i, entry in enumerate(entries):
+        try:
+            group = parse_group(entry.get(group_key))
+            n, e = float(entry["northing"]), float(entry["easting"])
+            half = float(entry.get("half_size_m", half_size_m))
+            name = str(entry.get("name", f"{group or 'region'}_{i + 1}"))
+        except (KeyError, TypeError, ValueError, AttributeError) as err:
+            raise DatasetError(f"{path}: entry {i + 1}: expected {fields} with numbers ({err})") from None
+        if half <= 0:
+            raise DatasetError(f"{path}: entry {i + 1}: half_size_m must be positive, got {half}")
+        regions.append((group, Region(name, n - half, n + half, e - half, e + half)))
+    return regions
 
 
 def enclosing_region(name: str, xy: np.ndarray, margin_m: float) -> Region:

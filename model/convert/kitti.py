@@ -36,13 +36,13 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-import yaml
 from PIL import Image
 from tqdm import tqdm
 
 from model.convert.common import (
     Summary,
     finish,
+    read_region_boxes,
     require_dir,
     require_file,
     rigid,
@@ -176,24 +176,7 @@ def release_regions(origin_easting: float, origin_northing: float) -> list[tuple
 
 def read_regions(path: Path) -> list[tuple[str, Region]]:
     """--regions FILE: a YAML list of {sequence, name, northing, easting[, half_size_m]} in the poses frame."""
-    try:
-        entries = yaml.safe_load(require_file(path, "a YAML list of test-region boxes").read_text())
-    except yaml.YAMLError as err:
-        raise DatasetError(f"{path}: invalid YAML: {err}") from None
-    if not isinstance(entries, list):
-        raise DatasetError(f"{path}: expected a list of {{sequence, name, northing, easting, half_size_m}}")
-    regions = []
-    for i, entry in enumerate(entries):
-        try:
-            seq = f"{int(entry['sequence']):02d}"
-            half = float(entry.get("half_size_m", REGION_HALF_SIZE_M))
-            region = _box(
-                str(entry.get("name", f"{seq}_{i + 1}")), float(entry["northing"]), float(entry["easting"]), half
-            )
-        except (KeyError, TypeError, ValueError, AttributeError) as err:
-            raise DatasetError(f"{path}: entry {i + 1}: needs sequence, northing, easting numbers ({err})") from None
-        regions.append((seq, region))
-    return regions
+    return read_region_boxes(path, "sequence", lambda value: f"{int(value):02d}", REGION_HALF_SIZE_M)  # type: ignore[return-value]
 
 
 def _shifted(region: Region, seq: str) -> Region:

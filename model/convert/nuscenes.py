@@ -49,7 +49,6 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-import yaml
 from scipy.spatial.transform import Rotation
 from tqdm import tqdm
 
@@ -57,6 +56,7 @@ from model.convert.common import (
     Summary,
     finish,
     pinhole_calibration,
+    read_region_boxes,
     require_dir,
     require_file,
     rigid,
@@ -186,28 +186,9 @@ def find_version(raw: Path, version: str | None) -> Path:
 
 
 def read_regions(path: Path) -> list[tuple[str | None, Region]]:
-    """--regions FILE: a YAML list of {location, name, northing, easting[, half_size_m]} in the map frame."""
-    try:
-        entries = yaml.safe_load(require_file(path, "a YAML list of test-region boxes").read_text())
-    except yaml.YAMLError as err:
-        raise DatasetError(f"{path}: invalid YAML: {err}") from None
-    if not isinstance(entries, list):
-        raise DatasetError(f"{path}: expected a list of {{location, name, northing, easting, half_size_m}}")
-    regions = []
-    for i, entry in enumerate(entries):
-        try:
-            location = entry.get("location")
-            n, e = float(entry["northing"]), float(entry["easting"])
-            half = float(entry.get("half_size_m", REGION_HALF_SIZE_M))
-            name = str(entry.get("name", f"{location or 'region'}_{i + 1}"))
-        except (KeyError, TypeError, ValueError, AttributeError) as err:
-            raise DatasetError(f"{path}: entry {i + 1}: needs northing and easting numbers ({err})") from None
-        if half <= 0:
-            raise DatasetError(f"{path}: entry {i + 1}: half_size_m must be positive, got {half}")
-        regions.append(
-            (None if location is None else str(location), Region(name, n - half, n + half, e - half, e + half))
-        )
-    return regions
+    """--regions FILE: a YAML list of {location, name, northing, easting[, half_size_m]} in the map frame (a box
+    without a location applies to every location)."""
+    return read_region_boxes(path, "location", lambda value: None if value is None else str(value), REGION_HALF_SIZE_M)
 
 
 # --------------------------------------------------------------------------------------------- key frames

@@ -8,7 +8,8 @@ from fastapi import APIRouter, File, Form, Path, Query, Response, UploadFile
 from fastapi.responses import JSONResponse
 
 from service.deps import Admin, JobRunnerDep, Reader, RetrievalDep, SettingsDep, read_upload
-from service.jobs import GEOREFERENCED, parse_tags
+from service.jobs import GEOREFERENCED, PLACES, JobRunner, parse_tags
+from service.retrieval import Retrieval
 from service.routes import (
     BODY_ERROR,
     OPTIONAL_AUTH,
@@ -25,6 +26,7 @@ from service.store import Pose
 
 router = APIRouter(prefix="/v1/maps/{name}/places", tags=["places"])
 
+Archive = Annotated[UploadFile, File(description="tar (optionally gzip/bzip2/xz) or zip archive.")]
 PlaceId = Annotated[int, Path(ge=1, le=2**62, description="The place's id.")]
 UPLOAD_DOC = "An image (JPEG, PNG) or point cloud (LAS, LAZ, PLY, PCD, .npy, KITTI .bin); the format is detected from the bytes."
 
@@ -64,15 +66,8 @@ def add_place(
     description="places.csv at the archive's root: `file,northing,easting[,height][,yaw][,timestamp][,tags]`."
     " Follow the job's progress with GET /v1/jobs/{id}.",
 )
-def add_places_bulk(
-    name: MapPath,
-    retrieval: RetrievalDep,
-    runner: JobRunnerDep,
-    archive: Annotated[UploadFile, File(description="tar (optionally gzip/bzip2/xz) or zip archive.")],
-) -> JobOut:
-    record = retrieval.get_map(name)
-    retrieval.check_model(record)
-    return JobOut.of(runner.submit(record, archive.file), record.name)
+def add_places_bulk(name: MapPath, retrieval: RetrievalDep, runner: JobRunnerDep, archive: Archive) -> JobOut:
+    return _submit(name, retrieval, runner, archive, PLACES)
 
 
 @router.post(
@@ -85,15 +80,14 @@ def add_places_bulk(
     " points inside the encoder's range around the pose are moved into the LiDAR frame, encoded and stored"
     " (service/georef.py). Cloud maps only. Follow the job's progress with GET /v1/jobs/{id}.",
 )
-def add_places_georeferenced(
-    name: MapPath,
-    retrieval: RetrievalDep,
-    runner: JobRunnerDep,
-    archive: Annotated[UploadFile, File(description="tar (optionally gzip/bzip2/xz) or zip archive.")],
-) -> JobOut:
+def add_places_georeferenced(name: MapPath, retrieval: RetrievalDep, runner: JobRunnerDep, archive: Archive) -> JobOut:
+    return _submit(name, retrieval, runner, archive, GEOREFERENCED)
+
+
+def _submit(name: str, retrieval: Retrieval, runner: JobRunner, archive: UploadFile, kind: str) -> JobOut:
     record = retrieval.get_map(name)
     retrieval.check_model(record)
-    return JobOut.of(runner.submit(record, archive.file, GEOREFERENCED), record.name)
+    return JobOut.of(runner.submit(record, archive.file, kind), record.name)
 
 
 @router.get("", response_model=PlaceList, dependencies=Reader, responses=errors(*READ_ERRORS),

@@ -13,8 +13,8 @@ Outputs: RUN/eval/results.json, results.md, recall_at_k.png, and one retrievals-
 from __future__ import annotations
 
 import hashlib
+from collections.abc import Callable
 from pathlib import Path
-from typing import Callable
 
 import numpy as np
 import torch
@@ -25,7 +25,14 @@ from model.data.loading import ImageCache, cloud_tensor
 from model.device import DEVICE_HELP, resolve_device
 from model.errors import VxpError
 from model.eval.plots import plot_pair_on_trajectory, plot_recall_curves
-from model.eval.recall import Evaluation, RunSamples, evaluate_run_pairs, write_results_json, write_results_markdown
+from model.eval.recall import (
+    QUERY_SETS,
+    Evaluation,
+    RunSamples,
+    evaluate_run_pairs,
+    write_results_json,
+    write_results_markdown,
+)
 from model.nets.loaders import (
     GLOBAL_STAGE,
     IMAGE_STAGE,
@@ -122,16 +129,17 @@ def run_descriptors(
 
 def evaluate_run(
     run_dir: Path, dataset: PlaceDataset, modes: list[str] | None = None, out_dir: Path | None = None,
-    progress: bool = True, device: torch.device | str = "cpu",
+    progress: bool = True, device: torch.device | str = "cpu", queries: str = "test-regions",
 ) -> dict[str, Evaluation]:
-    """Evaluate the given modes (default: all four) and write the JSON, markdown and plots."""
+    """Evaluate the given modes (default: all four) and write the JSON, markdown and plots. `queries`: the
+    samples in the test regions, or "all" of them (a town held out of training)."""
     modes = list(MODES) if modes is None else modes
     unknown = [m for m in modes if m not in MODES]
     if unknown:
         raise VxpError(f"unknown mode(s) {', '.join(unknown)}; choose from {', '.join(MODES)}")
     out_dir = Path(run_dir) / "eval" if out_dir is None else Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    runs = {run: RunSamples.from_dataset(dataset, run) for run in dataset.runs}
+    runs = {run: RunSamples.from_dataset(dataset, run, queries) for run in dataset.runs}
     modalities = sorted({x for mode in modes for x in MODES[mode]})
     descriptors = {m: run_descriptors(run_dir, dataset, m, progress, device) for m in modalities}
     results = {}
@@ -143,7 +151,8 @@ def evaluate_run(
         first = next((p for p in results[mode].pairs if p.recall.num_evaluated), None)
         if first is not None:
             plot_pair_on_trajectory(first, runs, out_dir / f"retrievals_{mode}.png")
-    meta = {"run": str(Path(run_dir).resolve()), "dataset": dataset.header.name, "eval_thresholds": str(dataset.header.eval)}
+    meta = {"run": str(Path(run_dir).resolve()), "dataset": dataset.header.name, "eval_thresholds": str(dataset.header.eval),
+            "queries": queries}
     write_results_json(results, out_dir / "results.json", meta)
     write_results_markdown(results, out_dir / "results.md")
     plot_recall_curves({m: r.mean.recall_at for m, r in results.items()}, out_dir / "recall_at_k.png", title=f"Recall@K: {Path(run_dir).name}")
@@ -154,6 +163,9 @@ def add_arguments(parser) -> None:
     parser.add_argument("run", type=Path, help="a trained run folder")
     parser.add_argument("--dataset", type=Path, help="place dataset to evaluate on (default: the run's own)")
     parser.add_argument("--modes", nargs="+", default=list(MODES), choices=list(MODES), help="retrieval modes")
+    parser.add_argument("--queries", choices=QUERY_SETS, default="test-regions",
+                        help="which samples are queries: those in the test regions (default), or all (a dataset that"
+                        " training never saw, such as a held-out town)")
     parser.add_argument("--out", type=Path, help="output folder (default RUN/eval)")
     parser.add_argument("--device", default="auto", help=f"where to compute the descriptors: {DEVICE_HELP}")
     parser.add_argument("--quiet", action="store_true", help="no progress bars")
@@ -165,6 +177,7 @@ def run(args) -> int:
 
     dataset = read_dataset(args.dataset if args.dataset is not None else run_dataset(args.run))
     device = resolve_device(args.device)
-    results = evaluate_run(args.run, dataset, args.modes, args.out, progress=not args.quiet, device=device)
+    results = evaluate_run(args.run, dataset, args.modes, args.out, progress=not args.quiet, device=device,
+                           queries=args.queries)
     print(markdown_tables(results))
     return 0

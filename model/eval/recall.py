@@ -17,9 +17,10 @@ from __future__ import annotations
 
 import json
 import math
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Mapping, Sequence
+from typing import Any
 
 import numpy as np
 from tqdm import tqdm
@@ -124,6 +125,9 @@ def evaluate_retrieval(
 # --------------------------------------------------------------------------------------------- run pairs
 
 
+QUERY_SETS = ("test-regions", "all")
+
+
 @dataclass(frozen=True)
 class RunSamples:
     """One run's samples as evaluation needs them, in the row order of that run's descriptor arrays."""
@@ -135,7 +139,11 @@ class RunSamples:
     condition: str  # the run's condition label, e.g. "night"
 
     @classmethod
-    def from_dataset(cls, dataset: PlaceDataset, run: str) -> RunSamples:
+    def from_dataset(cls, dataset: PlaceDataset, run: str, queries: str = "test-regions") -> RunSamples:
+        """queries: "test-regions" (the samples inside the test regions may be queries) or "all" (every sample:
+        a town held out of training, whole)."""
+        if queries not in QUERY_SETS:
+            raise VxpError(f"queries must be one of {', '.join(QUERY_SETS)}, got {queries!r}")
         idx = dataset.run_indices(run)
         xy = dataset.positions(idx)
         labels = sorted({dataset.samples[i].condition for i in idx} - {""})
@@ -143,7 +151,7 @@ class RunSamples:
             positions=xy,
             yaws=dataset.yaws(idx),
             times_s=dataset.timestamps_s(idx),
-            is_query=in_test_regions(xy, dataset.header.test_regions),
+            is_query=np.ones(len(idx), bool) if queries == "all" else in_test_regions(xy, dataset.header.test_regions),
             condition="+".join(labels) or "unlabelled",
         )
 

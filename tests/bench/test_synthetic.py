@@ -108,3 +108,49 @@ def test_pictures_compare_the_variants_and_copy_the_vxp_run(tmp_path, monkeypatc
     # nothing trained: no pictures, and no picture section in the report
     assert write_pictures(tmp_path / "empty", {}, seeds, tmp_path / "none") == []
     assert not (tmp_path / "empty").exists()
+
+
+def test_held_out_towns_have_each_towns_row_their_mean_and_vxps_conditions() -> None:
+    from model.eval.recall import Evaluation, MeanRecall
+    from vxp.bench.synthetic import MODES, held_out_lines
+
+    def evaluation(r1: float) -> Evaluation:
+        mean = MeanRecall(np.array([r1, r1 + 5]), r1 + 10, 12, 100, 0)
+        return Evaluation(mean, {("night", "day"): MeanRecall(np.array([r1 / 2, r1]), r1, 3, 25, 0)})
+
+    towns = {100: {"vxp": {m: evaluation(20.0) for m in MODES}, "global-only": {m: evaluation(10.0) for m in MODES}},
+             101: {"vxp": {m: evaluation(40.0) for m in MODES}}}
+    text = "\n".join(held_out_lines("Held-out test towns", "note", towns))
+    assert "| vxp | 100 | 20.0 / 30.0 |" in text and "| vxp | 101 | 40.0 / 50.0 |" in text
+    assert "| vxp | mean of 2 | 30.0 / 40.0 |" in text
+    assert "| global-only | 100 | 10.0 / 20.0 |" in text and "| global-only | mean" not in text
+    assert "| night -> day | 15.0 / 30.0 |" in text  # VXP's condition pair, averaged over the two towns
+    assert held_out_lines("t", "n", {}) == []
+
+
+def test_several_training_towns_are_merged_and_held_out_towns_evaluated_whole(town, trained, tmp_path) -> None:
+    import argparse
+    import shutil
+
+    from model.data.format import read_dataset
+    from vxp.bench.synthetic import evaluate_towns, training_data
+
+    data = tmp_path / "town-small"
+    shutil.copytree(town, data)
+    shutil.copytree(town, tmp_path / "town-small-seed5")
+    folder, seconds = training_data(data, [0, 5], 0, progress=False)
+    assert folder == tmp_path / "town-small-train-0-5" and seconds is None  # both towns exist: nothing generated
+    merged = read_dataset(folder)
+    assert len(merged) == 2 * len(read_dataset(data)) and merged.runs[0].startswith("town-small_")
+    assert training_data(data, [0], 0, progress=False)[0] == data
+
+    runs = tmp_path / "runs"
+    shutil.copytree(trained, runs / "vxp")
+    args = argparse.Namespace(data=data, seed=0, runs=runs)
+    results = evaluate_towns(args, [5], {"vxp": [("vxp", 0)]}, progress=False, device="cpu")
+    evaluation = results[5]["vxp"]["2D-3D"]
+    # every sample of a run is a query: the queries evaluated are all samples with a positive in the other run
+    in_regions = read_dataset(data)
+    assert evaluation.mean.num_evaluated > 0
+    assert (runs / "vxp" / "eval" / "town-seed5" / "results.json").is_file()
+    assert results[5]["vxp"]["2D-3D"].mean.num_evaluated > len(in_regions.samples) // 4

@@ -9,7 +9,14 @@ a from-scratch small ViT, the backbone comparison), then with the preset's image
 and evaluate every variant in all four modes on the test regions. `--cloud-seeds` repeats the cloud stages of
 the cross-modal variants with other training seeds (on the same image network), since a single run of them
 moves by several points with float rounding alone. Finished stages are reused, so an interrupted study resumes.
-Nothing is tuned on the test regions: every value comes from the preset (`cpu`, or `--preset`, e.g. `cpu-wide`).
+Nothing is tuned on the test regions: every value comes from the preset (`cpu`, or `--preset`, e.g. `cpu-wide`,
+with `--set` overrides).
+
+Generalisation (the protocol that matters to a user, who queries streets training never saw): `--train-towns`
+trains on several towns (generated from those seeds, merged by model/data/merge.py: the in-town protocol then
+uses every training town's test regions), and `--test-towns` / `--val-towns` evaluate every variant on whole
+towns of other seeds that training never saw: every run, every place, each sample a query against every other
+run. Validation towns are for choosing settings; test towns only for the report.
 """
 
 from __future__ import annotations
@@ -18,8 +25,8 @@ import argparse
 import json
 import shutil
 import time
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Sequence
 
 import numpy as np
 import torch
@@ -27,7 +34,9 @@ import torch
 from model.config import read_preset
 from model.data.format import HEADER_NAME, PlaceDataset, read_dataset
 from model.data.geometry import train_test_split
+from model.data.merge import merge
 from model.device import DEVICE_HELP, resolve_device
+from model.errors import VxpError
 from model.eval.evaluate import MODES, evaluate_run, run_descriptors
 from model.eval.plots import plot_recall_panels
 from model.eval.recall import Evaluation
@@ -63,12 +72,50 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--cloud-seeds", nargs="+", type=int, default=[], metavar="SEED",
                         help="more training seeds for stages 2 and 3 of the cross-modal variants (runs VARIANT-seedN, "
                         "reusing the image network of the --seed run); the report adds each seed's row and the mean")
+    parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                        help="override a preset value in every new run (e.g. train_local.epochs=3)")
+    parser.add_argument("--train-towns", nargs="+", type=int, metavar="SEED",
+                        help="train on these towns (merged; default: the --seed town alone); each town of another seed"
+                        " than --seed is DATA's sibling folder town-small-seedN, generated if missing")
+    parser.add_argument("--val-towns", nargs="+", type=int, default=[], metavar="SEED",
+                        help="whole towns never trained on, evaluated to choose settings")
+    parser.add_argument("--test-towns", nargs="+", type=int, default=[], metavar="SEED",
+                        help="whole towns never trained on, evaluated for the report (choose nothing on them)")
     parser.add_argument("--variants", nargs="+", choices=list(VARIANTS), default=list(VARIANTS),
                         help="variants to train now (several processes can share the work); the report covers every "
                         "variant whose training has finished")
     parser.add_argument("--report-only", action="store_true", help="train nothing: evaluate the finished runs and write the report")
     parser.add_argument("--device", default="auto", help=f"where to train and evaluate: {DEVICE_HELP}")
     parser.add_argument("--quiet", action="store_true", help="no progress bars")
+
+
+def town_folder(data: Path, seed: int, study_seed: int) -> Path:
+    """The folder of the `small` town of a seed: DATA itself for the study's seed, else DATA's sibling."""
+    return data if seed == study_seed else data.parent / f"town-small-seed{seed}"
+
+
+def ensure_town(folder: Path, seed: int, progress: bool) -> tuple[PlaceDataset, float | None]:
+    """The town in `folder`, generated first (seconds returned) when missing."""
+    seconds = None
+    if not (folder / HEADER_NAME).is_file():
+        from model.synth.town import generate, preset
+
+        start = time.time()
+        generate(preset("small", seed), folder, progress)
+        seconds = time.time() - start
+    return read_dataset(folder), seconds
+
+
+def training_data(data: Path, seeds: list[int], study_seed: int, progress: bool) -> tuple[Path, float | None]:
+    """The training dataset's folder: the one town, or the towns merged (made once) beside DATA."""
+    towns = [ensure_town(town_folder(data, s, study_seed), s, progress) for s in seeds]
+    seconds = sum(t for _, t in towns if t is not None) or None
+    if len(seeds) == 1:
+        return town_folder(data, seeds[0], study_seed), seconds
+    folder = data.parent / ("town-small-train-" + "-".join(map(str, seeds)))
+    if not (folder / HEADER_NAME).is_file():
+        merge([d for d, _ in towns], folder, name=f"small towns {', '.join(map(str, seeds))}")
+    return folder, seconds
 
 
 def _train(run_dir: Path, dataset, preset: str, overrides: list[str], stages: tuple[str, ...], image_from: Path | None,
@@ -170,6 +217,39 @@ def write_pictures(
     return written
 
 
+def held_out_lines(title: str, note: str, towns: dict[int, dict[str, dict[str, Evaluation]]]) -> list[str]:
+    """A report section: per variant the mean over the towns, each town's row, and VXP per condition pair (the
+    mean over towns of each pair's figures)."""
+    if not towns:
+        return []
+    variants = [v for v in VARIANTS if any(v in results for results in towns.values())]
+    lines = ["", f"## {title}", "", note, "", "| variant | town seed | " + " | ".join(MODES) + " |",
+             "|---|---|" + "---|" * len(MODES)]
+    for variant in variants:
+        done = {seed: results[variant] for seed, results in towns.items() if variant in results}
+        for seed, evaluation in done.items():
+            lines.append(f"| {variant} | {seed} | " + " | ".join(_cells(evaluation)) + " |")
+        if len(done) > 1:
+            lines.append(f"| {variant} | mean of {len(done)} | " + " | ".join(_cells(*done.values())) + " |")
+    vxp = [results["vxp"] for results in towns.values() if "vxp" in results]
+    if vxp:
+        lines += ["", f"VXP per condition pair, mean over {len(vxp)} town(s) (query -> database; R@1 / R@1%):", "",
+                  "| query -> database | " + " | ".join(MODES) + " |", "|---|" + "---|" * len(MODES)]
+        keys = sorted({k for e in vxp for m in MODES if m in e for k in e[m].by_condition})
+        for key in keys:
+            cells = []
+            for m in MODES:
+                found = [e[m].by_condition[key] for e in vxp if m in e and key in e[m].by_condition]
+                if not found:
+                    cells.append("-")
+                    continue
+                r1 = float(np.mean([r.recall_at[0] for r in found]))
+                r1p = float(np.mean([r.recall_at_1_percent for r in found]))
+                cells.append(f"{_pct(r1)} / {_pct(r1p)}")
+            lines.append(f"| {key[0]} -> {key[1]} | " + " | ".join(cells) + " |")
+    return lines
+
+
 def write_report(
     path: Path,
     results: dict[str, dict[str, Evaluation]],
@@ -181,14 +261,15 @@ def write_report(
     missing: list[str],
     preset: str = "cpu",
     pictures: Sequence[Path] = (),
+    held_out: Sequence[str] = (),
 ) -> None:
     lines = [
         f"# Synthetic-town benchmark (`{preset}` preset)",
         "",
         f"Command: `{command}`",
         f"Machine: {machine()}.",
-        "Protocol: queries are the query run's samples inside the 4 test regions, the database is the whole other run;"
-        " every ordered pair of different runs, averaged (model/eval/recall.py). Positives within 20 m and 0.5 rad.",
+        ("Protocol: queries are the query run's samples inside the training towns' test regions, the database is the whole other run;"
+        " every ordered pair of different runs, averaged (model/eval/recall.py). Positives within 20 m and 0.5 rad."),
         "",
         "## Mean over run pairs (R@1 / R@1%, percent)",
         "",
@@ -207,6 +288,7 @@ def write_report(
             for name, seed in runs_:
                 lines.append(f"| {variant} | {seed} | " + " | ".join(_cells(results[name])) + " |")
             lines.append(f"| {variant} | mean of {len(runs_)} | " + " | ".join(_cells(*[results[n] for n, _ in runs_])) + " |")
+    lines += list(held_out)
     if "vxp" in results:
         lines += ["", "## VXP per condition pair (query condition -> database condition; R@1 / R@1%)", ""]
         modes = list(results["vxp"])
@@ -220,16 +302,16 @@ def write_report(
             lines.append(f"| {key[0]} -> {key[1]} | " + " | ".join(cells) + " |")
     if fits:
         lines += ["", "## How well the cloud descriptor copies the image descriptor", "",
-                  "R^2 of each sample's cloud descriptor against its image descriptor (1: a copy, 0: no better than the"
-                  " image descriptors' mean) and the spread ratio (cloud over image per-dimension standard deviation).",
+                  ("R^2 of each sample's cloud descriptor against its image descriptor (1: a copy, 0: no better than the"
+                  " image descriptors' mean) and the spread ratio (cloud over image per-dimension standard deviation)."),
                   "", "| variant | R^2 training samples | R^2 test regions | spread training | spread test |", "|---|---|---|---|---|"]
         for name, fit in fits.items():
             (r2_train, spread_train), (r2_test, spread_test) = fit["training samples"], fit["test regions"]
             lines.append(f"| {name} | {r2_train:.3f} | {r2_test:.3f} | {spread_train:.2f} | {spread_test:.2f} |")
     lines += ["", "## Training time per stage (wall clock, seconds)", "",
-              "Each stage's time as it ran: runs trained side by side (`--variants` in several processes) shared the"
+              ("Each stage's time as it ran: runs trained side by side (`--variants` in several processes) shared the"
               " cores, and a stage reused from another run (global-only's and Ortho-VXP's image stage is VXP's) shows"
-              " that run's time.", "", "| run | image | local | global |", "|---|---|---|---|"]
+              " that run's time."), "", "| run | image | local | global |", "|---|---|---|---|"]
     for name in [n for runs_ in seeds.values() for n, _ in runs_]:
         times = [_stage_time(runs / name, s) for s in ("image", "local", "global")]
         lines.append(f"| {name} | " + " | ".join("-" if t is None else f"{t:.0f}" for t in times) + " |")
@@ -247,29 +329,45 @@ def write_report(
     path.write_text("\n".join(lines).rstrip("\n") + "\n", encoding="utf-8")
 
 
+def evaluate_towns(args: argparse.Namespace, seeds: list[int], variants: dict[str, list[tuple[str, int]]],
+                   progress: bool, device: torch.device) -> dict[int, dict[str, dict[str, Evaluation]]]:
+    """Per held-out town, every finished variant's evaluation on the whole town (the study seed's run only)."""
+    out: dict[int, dict[str, dict[str, Evaluation]]] = {}
+    for seed in seeds:
+        town, _ = ensure_town(town_folder(args.data, seed, args.seed), seed, progress)
+        out[seed] = {}
+        for variant, (_, stages, _) in VARIANTS.items():
+            run_dir = args.runs / variant
+            if variant in variants and all(checkpoint_path(run_dir, stage).is_file() for stage in stages):
+                modes = ["2D-2D"] if stages == ("image",) else list(MODES)
+                out[seed][variant] = evaluate_run(run_dir, town, modes, run_dir / "eval" / f"town-seed{seed}",
+                                                  progress=progress, device=device, queries="all")
+    return out
+
+
 def run(args: argparse.Namespace) -> int:
     progress = not args.quiet
     device = resolve_device(args.device)
     read_preset(args.preset)  # an unknown preset fails here, not after the town is generated
-    synth_s = None
-    if not (args.data / HEADER_NAME).is_file():
-        from model.synth.town import generate, preset
-
-        start = time.time()
-        generate(preset("small", args.seed), args.data, progress)
-        synth_s = time.time() - start
-    dataset = read_dataset(args.data)
+    train_seeds = args.train_towns or [args.seed]
+    held_out = set(args.val_towns) | set(args.test_towns)
+    if held_out & set(train_seeds) or set(args.val_towns) & set(args.test_towns):
+        raise VxpError("--train-towns, --val-towns and --test-towns must be different towns")
+    data, synth_s = training_data(args.data, train_seeds, args.seed, progress)
+    dataset = read_dataset(data)
     seeds = {variant: _runs_of(variant, args.seed, args.cloud_seeds) for variant in VARIANTS}
+    overrides = list(args.overrides)
     for variant in [] if args.report_only else args.variants:
-        overrides, stages, image_from = VARIANTS[variant]
+        variant_overrides, stages, image_from = VARIANTS[variant]
         for name, seed in seeds[variant]:
             if name == variant:
                 source = None if image_from is None else args.runs / image_from
-                _train(args.runs / name, dataset, args.preset, overrides, stages, source, args.data, seed, progress, device)
+                _train(args.runs / name, dataset, args.preset, [*overrides, *variant_overrides], stages, source, data,
+                       seed, progress, device)
             else:  # another seed of the cloud stages, on the study's image network
                 cloud_stages = tuple(stage for stage in stages if stage != "image")
-                _train(args.runs / name, dataset, args.preset, overrides, cloud_stages, args.runs / "vxp", args.data, seed, progress,
-                       device)
+                _train(args.runs / name, dataset, args.preset, [*overrides, *variant_overrides], cloud_stages,
+                       args.runs / "vxp", data, seed, progress, device)
     results: dict[str, dict[str, Evaluation]] = {}
     fits: dict[str, dict[str, tuple[float, float]]] = {}
     for variant, (_, stages, _) in VARIANTS.items():
@@ -280,14 +378,26 @@ def run(args: argparse.Namespace) -> int:
                 results[name] = evaluate_run(run_dir, dataset, modes, progress=progress, device=device)
                 if stages != ("image",):
                     fits[name] = _fit_by_split(run_dir, dataset)
+    sections = held_out_lines(
+        "Held-out test towns (whole towns training never saw; R@1 / R@1%)",
+        "Every sample of every run of the town is a query against every other run of it (ordered pairs, as"
+        " `vxp eval --dataset TOWN --queries all`); nothing was chosen on these towns.",
+        evaluate_towns(args, args.test_towns, seeds, progress, device))
+    sections += held_out_lines(
+        "Validation towns (whole towns training never saw, for choosing settings; R@1 / R@1%)",
+        "The same protocol as the test towns, on towns kept for choosing settings (benchmarks/validation.md).",
+        evaluate_towns(args, args.val_towns, seeds, progress, device))
     options = [("data", args.data), ("runs", args.runs), ("out", args.out), ("seed", args.seed)]
     if args.preset != "cpu":
         options.append(("preset", args.preset))
-    if args.cloud_seeds:
-        options.append(("cloud-seeds", " ".join(map(str, args.cloud_seeds))))
+    options += [("set", value) for value in args.overrides]
+    for flag, values in (("train-towns", args.train_towns), ("val-towns", args.val_towns),
+                         ("test-towns", args.test_towns), ("cloud-seeds", args.cloud_seeds)):
+        if values:
+            options.append((flag, " ".join(map(str, values))))
     command = "vxp bench synthetic " + " ".join(f"--{k} {v}" for k, v in options)
     missing = [n for runs_ in seeds.values() for n, _ in runs_ if n not in results]
     pictures = write_pictures(args.out.with_suffix(""), results, seeds, args.runs)
-    write_report(args.out, results, fits, seeds, args.runs, command, synth_s, missing, args.preset, pictures)
+    write_report(args.out, results, fits, seeds, args.runs, command, synth_s, missing, args.preset, pictures, sections)
     print(f"wrote {args.out}")
     return 0

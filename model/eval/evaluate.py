@@ -7,7 +7,8 @@ size and modification time) keeps datasets whose runs share names (every synthet
 apart, and notices a samples.csv or a file changed in place. Files are written whole or not at all. Every ordered
 pair of different runs is evaluated (queries: the query run's samples inside the test regions; database: the
 whole database run) and averaged, per mode and per condition pair (model/eval/recall.py holds the conventions).
-Outputs: RUN/eval/results.json, results.md, recall_at_k.png, and one retrievals-on-trajectory PNG per mode.
+An artifact folder of `vxp export` is evaluated through its exported encoders instead (model/eval/artifacts.py;
+not cached). Outputs: RUN/eval/results.json, results.md, recall_at_k.png, and one retrievals-on-trajectory PNG per mode.
 """
 
 from __future__ import annotations
@@ -24,6 +25,7 @@ from model.data.format import PlaceDataset
 from model.data.loading import ImageCache, cloud_tensor
 from model.device import DEVICE_HELP, resolve_device
 from model.errors import VxpError
+from model.eval.artifacts import artifact_descriptors, is_artifact_folder
 from model.eval.plots import plot_pair_on_trajectory, plot_recall_curves
 from model.eval.recall import (
     QUERY_SETS,
@@ -141,7 +143,10 @@ def evaluate_run(
     out_dir.mkdir(parents=True, exist_ok=True)
     runs = {run: RunSamples.from_dataset(dataset, run, queries) for run in dataset.runs}
     modalities = sorted({x for mode in modes for x in MODES[mode]})
-    descriptors = {m: run_descriptors(run_dir, dataset, m, progress, device) for m in modalities}
+    if is_artifact_folder(run_dir):  # a shipped model: its exported encoders, as the service runs them
+        descriptors = {m: artifact_descriptors(run_dir, dataset, m, progress) for m in modalities}
+    else:
+        descriptors = {m: run_descriptors(run_dir, dataset, m, progress, device) for m in modalities}
     results = {}
     for mode in modes:
         query, database = MODES[mode]
@@ -160,7 +165,8 @@ def evaluate_run(
 
 
 def add_arguments(parser) -> None:
-    parser.add_argument("run", type=Path, help="a trained run folder")
+    parser.add_argument("run", type=Path, help="a trained run folder, or an artifact folder of `vxp export` (then"
+                        " --dataset is needed)")
     parser.add_argument("--dataset", type=Path, help="place dataset to evaluate on (default: the run's own)")
     parser.add_argument("--modes", nargs="+", default=list(MODES), choices=list(MODES), help="retrieval modes")
     parser.add_argument("--queries", choices=QUERY_SETS, default="test-regions",
@@ -175,6 +181,8 @@ def run(args) -> int:
     from model.data.format import read_dataset
     from model.eval.recall import markdown_tables
 
+    if args.dataset is None and is_artifact_folder(args.run):
+        raise VxpError(f"{args.run} is an artifact folder: give the dataset to evaluate it on with --dataset")
     dataset = read_dataset(args.dataset if args.dataset is not None else run_dataset(args.run))
     device = resolve_device(args.device)
     results = evaluate_run(args.run, dataset, args.modes, args.out, progress=not args.quiet, device=device,

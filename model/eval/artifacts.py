@@ -1,0 +1,55 @@
+"""Descriptors from an artifact folder (`vxp export`'s ONNX image encoder and TorchScript cloud encoder, read through
+its manifest.json; docs/artifacts.md), so that `vxp eval ARTIFACTS --dataset DS` scores a shipped model, such as
+the demo's, on any place dataset without its training run. Images are resized to the encoder's input as training
+resized them (the dataset's camera is the training camera's); clouds go in as stored, in the LiDAR frame."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from model.data.format import PlaceDataset, load_cloud, load_image
+from model.data.loading import resize_image
+from model.errors import VxpError
+
+MANIFEST_NAME = "manifest.json"
+
+
+def is_artifact_folder(path: Path) -> bool:
+    return (Path(path) / MANIFEST_NAME).is_file()
+
+
+def artifact_descriptors(folder: Path, dataset: PlaceDataset, modality: str, progress: bool = True,
+                         batch_size: int = 32) -> dict[str, np.ndarray]:
+    """Per run of the dataset, one descriptor row per sample (in the run's sample order)."""
+    try:
+        manifest = json.loads((Path(folder) / MANIFEST_NAME).read_text())
+        image, cloud = manifest["image_encoder"], manifest["cloud_encoder"]
+    except (OSError, json.JSONDecodeError, KeyError, TypeError) as err:
+        raise VxpError(f"{folder}: not an artifact folder of `vxp export` ({err!r})") from None
+    if modality == "image":
+        import onnxruntime
+
+        session = onnxruntime.InferenceSession(str(Path(folder) / image["file"]), providers=["CPUExecutionProvider"])
+
+        def encode(indices: np.ndarray) -> np.ndarray:
+            out = []
+            for start in range(0, len(indices), batch_size):
+                batch = np.stack([resize_image(load_image(dataset.samples[int(i)].image), image["width"],
+                                               image["height"]) for i in indices[start:start + batch_size]])
+                out.append(session.run([image["output"]], {image["input"]: batch})[0])
+            return np.concatenate(out)
+    else:
+        module = torch.jit.load(str(Path(folder) / cloud["file"]), map_location="cpu").eval()
+
+        def encode(indices: np.ndarray) -> np.ndarray:
+            with torch.inference_mode():
+                return np.stack([module(torch.from_numpy(load_cloud(dataset.samples[int(i)].cloud))).numpy()
+                                 for i in indices])
+
+    return {run: encode(dataset.run_indices(run)).astype(np.float32)
+            for run in tqdm(dataset.runs, desc=f"{modality} descriptors", unit="run", disable=not progress)}

@@ -2,8 +2,9 @@
 
 --demo serves the small artifact folder committed in demo/artifacts (trained by this project on its synthetic
 town; demo/README.md has the commands that made it) and, on the first start, a map built from one synthetic run:
-the day run's LiDAR scans of the `small` town (seed 0, the town the artifacts were trained on), generated into
-.demo/ and bulk-loaded through the service's own seed-archive path. It then prints a curl command that queries
+the day run's LiDAR scans of a `small` town the artifacts never trained on (seed DEMO_TOWN_SEED: what a newcomer
+sees is what a user querying new streets gets), generated into .demo/ and bulk-loaded through the service's own
+seed-archive path. It then prints a curl command that queries
 that map with a camera image from the night run (2D-3D across conditions).
 
 It sits above both packages because it generates the town (model) and serves it (service); the service itself never
@@ -31,6 +32,7 @@ REPOSITORY = Path(__file__).resolve().parents[1]
 DEMO_ARTIFACTS = REPOSITORY / "demo" / "artifacts"
 DEMO_CACHE = REPOSITORY / ".demo"
 MAP_RUN, QUERY_RUN = "run00", "run01"  # the small town's first two runs: day and night
+DEMO_TOWN_SEED = 7  # not a training town of demo/artifacts (demo/README.md lists those)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -71,7 +73,7 @@ def demo_store(artifacts: Path) -> Path:
         model = str(json.loads(manifest.read_text())["model_hash"])[:12]
     except (OSError, ValueError, KeyError, TypeError):
         model = "unknown"
-    return DEMO_CACHE / f"store-{model}"
+    return DEMO_CACHE / f"store-{model}-town{DEMO_TOWN_SEED}"  # a new model or demo town: a new map
 
 
 def prepare_demo() -> tuple[Path, Sample]:
@@ -82,11 +84,11 @@ def prepare_demo() -> tuple[Path, Sample]:
 
     if not (DEMO_ARTIFACTS / "manifest.json").is_file():
         raise VxpError(f"{DEMO_ARTIFACTS}: the demo artifact folder is missing (demo/README.md says how to make it)")
-    town = DEMO_CACHE / "town"
+    town = DEMO_CACHE / f"town-seed{DEMO_TOWN_SEED}"
     if not (town / HEADER_NAME).is_file():
         print(f"vxp serve --demo: generating the demo's synthetic runs into {town} (first start only)")
-        generate(preset("small", 0, runs=2), town, progress=True)
-    archive = DEMO_CACHE / "map.tar"
+        generate(preset("small", DEMO_TOWN_SEED, runs=2), town, progress=True)
+    archive = DEMO_CACHE / f"map-seed{DEMO_TOWN_SEED}.tar"
     if not archive.is_file():
         _seed_archive(town, archive)
     ds = read_dataset(town)

@@ -15,7 +15,16 @@ import pytest
 
 from model.data.format import load_cloud, read_dataset
 from model.synth.town import generate, preset
-from vxp.demo import DEMO_ARTIFACTS, DEMO_CACHE, MAP_RUN, _seed_archive, add_arguments, demo_settings, demo_store
+from vxp.demo import (
+    DEMO_ARTIFACTS,
+    DEMO_CACHE,
+    DEMO_TOWN_SEED,
+    MAP_RUN,
+    _seed_archive,
+    add_arguments,
+    demo_settings,
+    demo_store,
+)
 
 
 def test_seed_archive_holds_every_scan_of_the_map_run_with_its_pose(tmp_path: Path) -> None:
@@ -41,8 +50,8 @@ def test_each_demo_model_gets_its_own_store(tmp_path: Path) -> None:
         (tmp_path / name).mkdir()
         (tmp_path / name / "manifest.json").write_text(json.dumps({"model_hash": model_hash}))
     assert demo_store(tmp_path / "a") != demo_store(tmp_path / "b")
-    assert demo_store(tmp_path / "a") == DEMO_CACHE / "store-111111111111"
-    assert demo_store(tmp_path / "missing").name == "store-unknown"
+    assert demo_store(tmp_path / "a") == DEMO_CACHE / f"store-111111111111-town{DEMO_TOWN_SEED}"
+    assert demo_store(tmp_path / "missing").name == f"store-unknown-town{DEMO_TOWN_SEED}"
 
 
 def test_the_demo_settings_take_the_place_of_the_environment_but_not_of_the_folder_options(

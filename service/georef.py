@@ -105,6 +105,29 @@ def to_sensor_frame(points: np.ndarray, northing: float, easting: float, height:
     return out
 
 
+def visible(points: np.ndarray, lidar: dict[str, float] | None) -> np.ndarray:
+    """What a LiDAR at the origin of `points` (sensor frame) would have returned: per beam (row of the vertical field
+    of view, `beams` rows from top_deg to bottom_deg) and azimuth step, the nearest point; points outside the field
+    of view are dropped. Every point when `lidar` is None. A cut or a merged map holds each pass's points, also
+    those a single scan from the pose could not see, and far denser than one scan: the encoder was trained on
+    scans (service/profiles.py, virtual_lidar)."""
+    if lidar is None or len(points) == 0:
+        return points
+    xyz = np.asarray(points[:, :3], dtype=np.float64)
+    distance = np.linalg.norm(xyz, axis=1)
+    elevation = np.degrees(np.arcsin(np.clip(xyz[:, 2] / np.maximum(distance, 1e-9), -1.0, 1.0)))
+    spacing = (lidar["top_deg"] - lidar["bottom_deg"]) / max(lidar["beams"] - 1, 1)
+    row = np.round((lidar["top_deg"] - elevation) / spacing).astype(np.int64)
+    steps = int(lidar["azimuth_steps"])
+    column = np.floor((np.arctan2(xyz[:, 1], xyz[:, 0]) + math.pi) / (2 * math.pi) * steps).astype(np.int64) % steps
+    seen = (row >= 0) & (row < lidar["beams"]) & (distance > 0)
+    cell = row * steps + column
+    order = np.lexsort((distance, cell))  # by cell, nearest first
+    first = np.r_[True, cell[order][1:] != cell[order][:-1]]
+    nearest = order[first]
+    return points[np.sort(nearest[seen[nearest]])]
+
+
 def check_range(point_cloud_range: Sequence[float]) -> Range:
     """The encoder's range box as six floats [x_min, y_min, z_min, x_max, y_max, z_max], each min below its max."""
     values = tuple(float(v) for v in point_cloud_range)
@@ -150,10 +173,11 @@ def georeferenced_message(name: str) -> str:
 
 
 def query_cloud(decoded: Decoded, origin: Pose | None, point_cloud_range: Sequence[float],
-                name: str = "file") -> np.ndarray:
+                name: str = "file", lidar: dict[str, float] | None = None) -> np.ndarray:
     """A query cloud in the LiDAR frame, float32 [N, 3|4]: moved by the origin pose when one is given (which needs
-    northing, easting, height and yaw, and a file precise enough for map coordinates), else as decoded, refused
-    when plainly georeferenced."""
+    northing, easting, height and yaw, and a file precise enough for map coordinates; then, with `lidar`, only what
+    that LiDAR would have seen of the range box: see TileMap.cut), else as decoded, refused when plainly
+    georeferenced."""
     box = check_range(point_cloud_range)
     if origin is None:
         if plainly_georeferenced(decoded.array, box):
@@ -171,6 +195,8 @@ def query_cloud(decoded: Decoded, origin: Pose | None, point_cloud_range: Sequen
             f"{name}: moved by the given origin pose, the cloud lies far from the sensor; it is probably in the LiDAR"
             f" frame already: leave out {', '.join(ORIGIN_FIELDS)}, or check them"
         )
+    if lidar is not None:
+        moved = visible(moved[inside_range(moved, box)], lidar)
     return np.ascontiguousarray(moved, dtype=np.float32)
 
 
@@ -262,10 +288,12 @@ class TileMap:
         b = self._bounds
         return bool(((b[:, 0] <= easting) & (easting <= b[:, 3]) & (b[:, 1] <= northing) & (northing <= b[:, 4])).any())
 
-    def cut(self, pose: Pose, point_cloud_range: Sequence[float], where: str = "pose") -> np.ndarray:
-        """The tile points inside the range box of the LiDAR at `pose` (height and yaw needed), in its frame:
-        float32 [M, channels]. BadInput, prefixed by `where`, when the pose lies outside every tile or no point
-        lies within the range."""
+    def cut(self, pose: Pose, point_cloud_range: Sequence[float], where: str = "pose",
+            lidar: dict[str, float] | None = None) -> np.ndarray:
+        """The tile points inside the range box of the LiDAR at `pose` (height and yaw needed), in its frame, and
+        (with `lidar`, a virtual_lidar profile part) only those that LiDAR would have seen: float32 [M, channels].
+        The range box is convex and holds the sensor, so every point that hides one inside it is inside it too.
+        BadInput, prefixed by `where`, when the pose lies outside every tile or no point lies within the range."""
         from service.retrieval import check_pose
 
         box = check_range(point_cloud_range)
@@ -293,7 +321,7 @@ class TileMap:
                 f" metres) of the pose (northing {pose.northing:.3f}, easting {pose.easting:.3f}, height"
                 f" {pose.height:.3f}, yaw {pose.yaw:.4f}){hint}"
             )
-        return np.ascontiguousarray(local[inside], dtype=np.float32)
+        return np.ascontiguousarray(visible(local[inside], lidar), dtype=np.float32)
 
     def _candidates(self, pose: Pose, box: Range) -> np.ndarray:
         """The points of the grid cells under the range box's footprint (a superset of the cut)."""
@@ -314,13 +342,14 @@ class TileMap:
 
 
 def cut_trajectory(tiles: TileMap, rows: Iterable[TrajectoryRow], point_cloud_range: Sequence[float],
-                   name: str = TRAJECTORY_NAME) -> Iterator[tuple[TrajectoryRow, np.ndarray | BadInput]]:
+                   name: str = TRAJECTORY_NAME, lidar: dict[str, float] | None = None,
+                   ) -> Iterator[tuple[TrajectoryRow, np.ndarray | BadInput]]:
     """(row, cut float32 [M, channels] or the BadInput naming its line) for each row, in order: a row that fails
-    does not stop the others."""
+    does not stop the others. `lidar`: see TileMap.cut."""
     box = check_range(point_cloud_range)
     for row in rows:
         try:
-            yield row, tiles.cut(row.pose, box, where=f"{name} line {row.line}")
+            yield row, tiles.cut(row.pose, box, where=f"{name} line {row.line}", lidar=lidar)
         except BadInput as err:
             yield row, err
 

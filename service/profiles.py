@@ -15,6 +15,10 @@ request (a query from another vehicle); a request's part replaces the map's, a p
   the same). Absent, the image is centre-cropped to the training camera's aspect ratio and then resized to the
   encoder's input as training resized its images (bilinear), so an image of the training camera's own size is
   encoded exactly as in training.
+- `virtual_lidar`: the scan pattern of the LiDAR the model was trained with (`beams`, `top_deg`, `bottom_deg`: the
+  vertical field of view of the evenly spaced beams, `azimuth_steps` a revolution), applied to georeferenced clouds
+  only (cuts of tile maps, and queries given their sensor pose; service/georef.py): a merged map holds every point
+  any pass saw, and the encoder, trained on single scans, needs what one LiDAR at the pose would have seen.
 """
 
 from __future__ import annotations
@@ -28,8 +32,9 @@ from PIL import Image
 
 from service.errors import BadInput
 
-PARTS = ("lidar_to_encoder", "camera")
+PARTS = ("lidar_to_encoder", "camera", "virtual_lidar")
 CAMERA_FIELDS = ("width", "height", "fx", "fy", "cx", "cy")
+VIRTUAL_LIDAR_FIELDS = ("beams", "top_deg", "bottom_deg", "azimuth_steps")
 ORTHONORMAL_TOLERANCE = 1e-4
 # The training view may be at most this much wider (padded black) or narrower (magnified) than a query image.
 MIN_VIEW, MAX_VIEW = 0.05, 4.0
@@ -58,6 +63,8 @@ def check_profile(profile: dict[str, Any], where: str = "profile") -> dict[str, 
         checked["lidar_to_encoder"] = _check_transform(profile["lidar_to_encoder"], f"{where}.lidar_to_encoder")
     if profile.get("camera") is not None:
         checked["camera"] = _check_camera(profile["camera"], f"{where}.camera")
+    if profile.get("virtual_lidar") is not None:
+        checked["virtual_lidar"] = _check_virtual_lidar(profile["virtual_lidar"], f"{where}.virtual_lidar")
     return checked
 
 
@@ -86,20 +93,38 @@ def _check_transform(value: Any, where: str) -> list[list[float]]:
     return matrix.tolist()
 
 
-def _check_camera(value: Any, where: str) -> dict[str, float]:
+def _numbers(value: Any, fields: tuple[str, ...], where: str) -> dict[str, float]:
+    """An object of exactly these finite numbers."""
     if not isinstance(value, dict):
-        raise BadInput(f"{where} must be an object with {list(CAMERA_FIELDS)}")
-    missing = [key for key in CAMERA_FIELDS if key not in value]
-    unknown = [key for key in value if key not in CAMERA_FIELDS]
+        raise BadInput(f"{where} must be an object with {list(fields)}")
+    missing = [key for key in fields if key not in value]
+    unknown = [key for key in value if key not in fields]
     if missing or unknown:
-        raise BadInput(f"{where} needs exactly {list(CAMERA_FIELDS)}" + (f"; missing {missing}" if missing else "")
+        raise BadInput(f"{where} needs exactly {list(fields)}" + (f"; missing {missing}" if missing else "")
                        + (f"; unknown {unknown}" if unknown else ""))
-    camera: dict[str, float] = {}
-    for key in CAMERA_FIELDS:
+    numbers: dict[str, float] = {}
+    for key in fields:
         number = value[key]
         if isinstance(number, bool) or not isinstance(number, int | float) or not math.isfinite(number):
             raise BadInput(f"{where}.{key} must be a finite number, got {number!r}")
-        camera[key] = number
+        numbers[key] = number
+    return numbers
+
+
+def _check_virtual_lidar(value: Any, where: str) -> dict[str, float]:
+    lidar = _numbers(value, VIRTUAL_LIDAR_FIELDS, where)
+    for key, low, high in (("beams", 1, 512), ("azimuth_steps", 8, 20_000)):
+        if lidar[key] != int(lidar[key]) or not low <= lidar[key] <= high:
+            raise BadInput(f"{where}.{key} must be a whole number from {low} to {high}, got {lidar[key]}")
+        lidar[key] = int(lidar[key])
+    if not -90 <= lidar["bottom_deg"] < lidar["top_deg"] <= 90:
+        raise BadInput(f"{where}: need -90 <= bottom_deg < top_deg <= 90, got {lidar['bottom_deg']} and"
+                       f" {lidar['top_deg']}")
+    return lidar
+
+
+def _check_camera(value: Any, where: str) -> dict[str, float]:
+    camera = _numbers(value, CAMERA_FIELDS, where)
     for key in ("width", "height"):
         if camera[key] != int(camera[key]) or camera[key] < 1:
             raise BadInput(f"{where}.{key} must be a positive whole number of pixels, got {camera[key]}")

@@ -190,7 +190,8 @@ class Retrieval:
                             manifest.image_height)
             descriptor, seconds = self.encoders.encode_image(rgb)
         else:
-            points = query_cloud(decoded, sensing.origin, manifest.point_cloud_range, name)
+            points = query_cloud(decoded, sensing.origin, manifest.point_cloud_range, name,
+                                 sensing.profile.get("virtual_lidar"))
             if sensing.origin is None:  # with an origin the pose defines the encoder's frame itself
                 points = to_encoder_frame(points, sensing.profile)
             descriptor, seconds = self.encoders.encode_cloud(points)

@@ -55,6 +55,17 @@ class Camera(BaseModel):
     cy: Annotated[ProfileNumber, Field(examples=[491.5])]
 
 
+class VirtualLidar(BaseModel):
+    """The scan pattern of the LiDAR the model was trained with: evenly spaced beams over a vertical field of view."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    beams: Annotated[int, Field(ge=1, le=512, examples=[32])]
+    top_deg: Annotated[ProfileNumber, Field(ge=-90, le=90, examples=[10.67])]
+    bottom_deg: Annotated[ProfileNumber, Field(ge=-90, le=90, examples=[-30.67])]
+    azimuth_steps: Annotated[int, Field(ge=8, le=20_000, examples=[1024])]
+
+
 class SensorProfile(BaseModel):
     """The sensor setup of a rig other than the training one (service/profiles.py); parts left out are the
     identity. Validated on arrival (a rigid transform, finite values) and applied before encoding."""
@@ -67,6 +78,9 @@ class SensorProfile(BaseModel):
               " into the encoder's (x forward, y left, z up), applied to every point.")] = None
     camera: Camera | None = Field(None, description="The query camera's intrinsics: images are resampled into the"
                                   " training camera's view. Absent: a centre crop to the training aspect ratio.")
+    virtual_lidar: VirtualLidar | None = Field(None, description="Georeferenced clouds (tile cuts, queries given"
+                                               " their origin) keep what this LiDAR at the pose would see: the"
+                                               " nearest point per beam and azimuth step. Absent: every point.")
 
 
 class MapCreate(BaseModel):

@@ -38,6 +38,7 @@ from service.georef import (
     read_trajectory,
     scan_bytes,
 )
+from service.profiles import check_profile
 from vxp.fsio import atomic_file
 
 TAR_MODES = {".tar": "w", ".tar.gz": "w:gz", ".tgz": "w:gz", ".tar.bz2": "w:bz2", ".tar.xz": "w:xz"}
@@ -56,6 +57,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                      help="artifact folder whose manifest's cloud_encoder.point_cloud_range is the cut's box")
     box.add_argument("--range", type=float, nargs=6, metavar=("X0", "Y0", "Z0", "X1", "Y1", "Z1"),
                      help="the cut's box in the LiDAR frame, metres (x_min y_min z_min x_max y_max z_max)")
+    parser.add_argument("--virtual-lidar", type=float, nargs=4, metavar=("BEAMS", "TOP_DEG", "BOTTOM_DEG", "AZIMUTH_STEPS"),
+                        help="keep what the LiDAR the model was trained with would see from each pose (the nearest"
+                             " point per beam and azimuth step), as a map's virtual_lidar profile does;"
+                             " e.g. 32 10.67 -30.67 1024 for the synthetic town's (default: every point)")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -75,11 +80,16 @@ def _run(args: argparse.Namespace) -> int:
         point_cloud_range = check_range(Manifest.read(args.artifacts).point_cloud_range)
     else:
         point_cloud_range = check_range(args.range)
+    lidar = None
+    if args.virtual_lidar is not None:
+        beams, top, bottom, steps = args.virtual_lidar
+        lidar = check_profile({"virtual_lidar": {"beams": beams, "top_deg": top, "bottom_deg": bottom,
+                                                 "azimuth_steps": steps}}, "--virtual-lidar")["virtual_lidar"]
     rows = read_trajectory(args.trajectory)
     tiles = load_tiles(tile_files(args.tiles))
     print(f"{len(tiles.tiles)} tile(s), {len(tiles)} points; cutting {len(rows)} scans in {list(point_cloud_range)}",
           file=sys.stderr)
-    written, failed = write_archive(args.out, mode, tiles, rows, point_cloud_range, str(args.trajectory))
+    written, failed = write_archive(args.out, mode, tiles, rows, point_cloud_range, str(args.trajectory), lidar)
     print(f"wrote {args.out}: {written} scan(s)" + (f", {failed} row(s) failed (above)" if failed else ""))
     return 0
 
@@ -117,7 +127,7 @@ def load_tiles(files: list[Path]) -> TileMap:
 
 
 def write_archive(out: Path, mode: str, tiles: TileMap, rows: list[TrajectoryRow], point_cloud_range: Sequence[float],
-                  trajectory_name: str) -> tuple[int, int]:
+                  trajectory_name: str, lidar: dict[str, float] | None = None) -> tuple[int, int]:
     """Write the cuts and places.csv to `out` atomically; (written, failed). VxpError, and `out` left as it was,
     when every row fails."""
     with_time = any(row.pose.timestamp is not None for row in rows)
@@ -130,7 +140,7 @@ def write_archive(out: Path, mode: str, tiles: TileMap, rows: list[TrajectoryRow
     out.parent.mkdir(parents=True, exist_ok=True)
     with (atomic_file(out) as handle, tarfile.open(fileobj=handle, mode=mode) as tar,
           tqdm(total=len(rows), desc="scans", unit="scan", file=sys.stderr) as bar):
-        for i, (row, cut) in enumerate(cut_trajectory(tiles, rows, point_cloud_range, trajectory_name)):
+        for i, (row, cut) in enumerate(cut_trajectory(tiles, rows, point_cloud_range, trajectory_name, lidar)):
             bar.update()
             if isinstance(cut, ServiceError):
                 tqdm.write(f"vxp georef: {cut.message}", file=sys.stderr)

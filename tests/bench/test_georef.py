@@ -23,15 +23,20 @@ def test_placing_a_scan_in_the_world_is_undone_by_the_cut_transform(town: Path) 
     np.testing.assert_allclose(back, scan, atol=1e-6)
 
 
-def test_the_benchmark_reports_both_maps_for_both_modes(town: Path, artifacts: Path, tmp_path: Path) -> None:
+def test_the_virtual_lidar_is_the_towns(town: Path) -> None:
+    lidar = georef.synthetic_lidar(read_dataset(town))
+    assert lidar["beams"] in (16, 32, 64) and lidar["top_deg"] > lidar["bottom_deg"] and lidar["azimuth_steps"] > 0
+
+
+def test_the_benchmark_reports_every_database_for_both_modes(town: Path, artifacts: Path, tmp_path: Path) -> None:
     out = tmp_path / "georef.md"
     args = argparse.Namespace(data=town, artifacts=artifacts, lidar_height=1.85, tile_size=100.0, threads=1, out=out)
     assert georef.run(args) == 0
     report = out.read_text()
-    rows = re.findall(r"^\| (2D-3D|3D-3D) \| (per-scan|georeferenced) \| ([\d.]+) \| ([\d.]+) \| ([\d.]+) \| (\d+) \|$",
-                      report, flags=re.M)
-    assert [(mode, kind) for mode, kind, *_ in rows] == [("2D-3D", "per-scan"), ("2D-3D", "georeferenced"),
-                                                          ("3D-3D", "per-scan"), ("3D-3D", "georeferenced")]
+    rows = re.findall(r"^\| (2D-3D|3D-3D) \| (per-scan|georeferenced|georeferenced \+ virtual LiDAR) \| ([\d.]+)"
+                      r" \| ([\d.]+) \| ([\d.]+) \| (\d+) \|$", report, flags=re.M)
+    kinds = ["per-scan", "georeferenced", "georeferenced + virtual LiDAR"]
+    assert [(mode, kind) for mode, kind, *_ in rows] == [(m, k) for m in ("2D-3D", "3D-3D") for k in kinds]
     evaluated = {int(row[-1]) for row in rows}
     assert len(evaluated) == 1 and evaluated.pop() > 0  # the same queries against either database
     assert all(0 <= float(value) <= 100 for row in rows for value in row[2:5])

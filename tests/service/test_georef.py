@@ -290,3 +290,26 @@ def test_a_georeferenced_query_is_recognised_and_moved_by_its_origin_pose() -> N
     f32 = decode(npy_of(world.astype(np.float32)), limits, "f.npy")
     with pytest.raises(BadInput, match="f.npy: its coordinates are stored with a step of 0.5 m"):
         query_cloud(f32, pose, RANGE, "f.npy")
+
+
+def test_the_virtual_lidar_keeps_the_nearest_point_per_beam_and_azimuth_step() -> None:
+    from service.georef import visible
+
+    lidar = {"beams": 3, "top_deg": 10.0, "bottom_deg": -10.0, "azimuth_steps": 360}
+    ahead = np.array([[10.0, 0.0, 0.0, 0.1], [20.0, 0.0, 0.0, 0.2],  # the same ray: the farther one is hidden
+                      [10.0, 0.0, 10 * math.tan(math.radians(10)), 0.3],  # the top beam
+                      [10.0, 0.0, 10 * math.tan(math.radians(30)), 0.4],  # above the field of view
+                      [0.0, 10.0, 0.0, 0.5], [0.0, 10.0, 0.5, 0.6]])  # to the left: 0 and 2.9 degrees up, one beam
+    kept = visible(ahead, lidar)
+    np.testing.assert_array_equal(kept[:, 3], [0.1, 0.3, 0.5])
+    assert visible(ahead, None) is ahead
+
+
+def test_a_cut_through_a_virtual_lidar_hides_what_the_pose_cannot_see(two_tiles) -> None:
+    _, _, tiles = two_tiles
+    lidar = {"beams": 32, "top_deg": 10.67, "bottom_deg": -30.67, "azimuth_steps": 1024}
+    everything = tiles.cut(POSE, RANGE)
+    seen = tiles.cut(POSE, RANGE, lidar=lidar)
+    assert 0 < len(seen) < len(everything)
+    kept = {tuple(row) for row in np.round(seen, 4).tolist()}
+    assert kept <= {tuple(row) for row in np.round(everything, 4).tolist()}  # a subset of the cut, not new points

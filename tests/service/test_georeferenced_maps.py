@@ -158,3 +158,32 @@ def test_headerless_scans_are_read_with_their_layout_or_refused(client) -> None:
     assert bad.status_code == 422
     image = client.post("/v1/encode", files={"file": ("a.png", png_bytes(0))}, data={"point_layout": "xyzir"})
     assert image.status_code == 200 and image.json()["point_layout"] is None
+
+
+def test_a_maps_virtual_lidar_is_applied_to_its_cuts_and_to_georeferenced_queries(client, world: np.ndarray) -> None:
+    from service.georef import TileMap, decode_tile, visible
+    from service.store import Pose
+
+    lidar = {"beams": 32, "top_deg": 10.67, "bottom_deg": -30.67, "azimuth_steps": 1024}
+    tile = las_bytes(world, "1.4", compress=True)
+    trajectory = (f"northing,easting,height,yaw\n{POSE['northing']},{POSE['easting']},{POSE['height']},"
+                  f"{POSE['yaw']}\n").encode()
+    body = {"name": "scanned", "modality": "cloud", "profile": {"virtual_lidar": lidar}}
+    assert client.post("/v1/maps", json=body, headers=admin()).status_code == 201
+    assert client.get("/v1/maps/scanned").json()["profile"]["virtual_lidar"] == lidar
+    job = client.post("/v1/maps/scanned/places/georeferenced", files={"archive": ("a.tar", _tar({"t.laz": tile,
+                      "trajectory.csv": trajectory}))}, headers=admin()).json()
+    assert _wait(client, job["id"])["added"] == 1
+    # The stored place is the encoding of what that LiDAR would see of the cut, computed here independently.
+    cut = TileMap([("t.laz", decode_tile(tile, "t.laz"))]).cut(Pose(**POSE), [0.0, -22.0, -4.0, 44.0, 22.0, 18.0])
+    seen = visible(cut, lidar)
+    assert 0 < len(seen) < len(cut)
+    buffer = io.BytesIO()
+    np.save(buffer, seen)
+    expected = _encode(client, buffer.getvalue(), "seen.npy")
+    hit = client.post("/v1/maps/scanned/query/descriptor", json={"descriptor": expected, "k": 1}).json()["results"][0]
+    assert hit["distance"] < 1e-4
+    # A georeferenced query given its origin goes through the map's virtual LiDAR too.
+    origin = {f"origin_{key}": str(value) for key, value in POSE.items()}
+    answer = client.post("/v1/maps/scanned/query", files={"file": ("map.laz", tile)}, data=origin).json()
+    assert answer["results"][0]["distance"] < 1e-3

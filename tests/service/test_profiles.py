@@ -39,6 +39,9 @@ def _gradient(width: int, height: int) -> np.ndarray:
     ({"camera": {"width": 100, "height": 50, "fx": 1}}, "missing \\['fy', 'cx', 'cy'\\]"),
     ({"camera": {"width": 10.5, "height": 50, "fx": 1, "fy": 1, "cx": 0, "cy": 0}}, "whole number"),
     ({"lens": "fisheye"}, "unknown parts \\['lens'\\]"),
+    ({"virtual_lidar": {"beams": 32, "top_deg": -30, "bottom_deg": 10, "azimuth_steps": 1024}}, "bottom_deg < top_deg"),
+    ({"virtual_lidar": {"beams": 0.5, "top_deg": 10, "bottom_deg": -30, "azimuth_steps": 1024}}, "whole number"),
+    ({"virtual_lidar": {"beams": 32, "top_deg": 10, "bottom_deg": -30}}, "missing \\['azimuth_steps'\\]"),
 ])
 def test_a_bad_profile_is_refused_naming_the_problem(profile: dict, message: str) -> None:
     with pytest.raises(BadInput, match=message):
@@ -112,9 +115,11 @@ def test_a_map_stores_and_shows_its_profile_and_layout(client) -> None:
     assert created.status_code == 201, created.text
     shown = client.get("/v1/maps/nusc").json()
     assert shown["point_layout"] == "xyzir"
-    assert shown["profile"] == {"lidar_to_encoder": [[float(v) for v in row] for row in NUSCENES_LIDAR], "camera": None}
+    assert shown["profile"] == {"lidar_to_encoder": [[float(v) for v in row] for row in NUSCENES_LIDAR], "camera": None,
+                                "virtual_lidar": None}
     plain = client.post("/v1/maps", json={"name": "plain", "modality": "image"}, headers=admin()).json()
-    assert plain["point_layout"] == "auto" and plain["profile"] == {"lidar_to_encoder": None, "camera": None}
+    assert plain["point_layout"] == "auto"
+    assert plain["profile"] == {"lidar_to_encoder": None, "camera": None, "virtual_lidar": None}
 
 
 def test_a_map_with_a_bad_profile_is_a_422_naming_it(client) -> None:

@@ -8,7 +8,9 @@ built through the service (the real app, in process, over a temporary store):
 - georeferenced: the run's scans moved into the world by their noise-free LiDAR poses, merged, written as LAZ tiles
   (LAS 1.4, 1 mm scale) at UTM-like coordinates (+500,000 m easting, +5,000,000 m northing), and cut again at the
   same poses by a georeferenced job (tiles + trajectory.csv; service/georef.py). A cut holds the points of every
-  scan that saw that stretch of street: denser than one scan, and with what the LiDAR could not see from there.
+  scan that saw that stretch of street: denser than one scan, and with what the LiDAR could not see from there;
+- georeferenced + virtual LiDAR: the same job on a map whose profile has the town's LiDAR as `virtual_lidar`
+  (read from the town's synth_config.yaml), so each cut keeps what that LiDAR would have seen from the pose.
 
 The images of every run are encoded by the service's /v1/encode. 2D-3D (image queries) and 3D-3D (per-scan cloud
 queries) are then evaluated against both kinds of database in the dataset's own protocol (model/eval/recall.py:
@@ -115,6 +117,23 @@ def _archives(dataset: PlaceDataset, run: str, lidar_height: float, tile_size: f
     return per_scan, georeferenced, stats
 
 
+def synthetic_lidar(dataset: PlaceDataset) -> dict[str, float]:
+    """The town's LiDAR scan pattern as a virtual_lidar profile part (its synth_config.yaml and beam layout)."""
+    import yaml
+
+    from model.synth.lidar import VERTICAL_FOV_DEG
+
+    lidar = yaml.safe_load((dataset.root / "synth_config.yaml").read_text())["lidar"]
+    top, bottom = VERTICAL_FOV_DEG[int(lidar["beams"])]
+    return {"beams": int(lidar["beams"]), "top_deg": top, "bottom_deg": bottom,
+            "azimuth_steps": int(lidar["azimuth_steps"])}
+
+
+# database kind -> (upload path, whether the map's profile has the town's LiDAR as virtual_lidar)
+KINDS = {"per-scan": ("bulk", False), "georeferenced": ("georeferenced", False),
+         "georeferenced + virtual LiDAR": ("georeferenced", True)}
+
+
 def _wait(client, job_id: str) -> dict:
     while (job := client.get(f"/v1/jobs/{job_id}").json())["status"] not in ("done", "failed"):
         time.sleep(0.2)
@@ -150,7 +169,8 @@ def run(args: argparse.Namespace) -> int:
     dataset = read_dataset(args.data)
     runs = {run: RunSamples.from_dataset(dataset, run) for run in dataset.runs}
     headers = {"Authorization": f"Bearer {TOKEN}"}
-    stats, seconds = {}, {"per-scan": 0.0, "georeferenced": 0.0}
+    stats, seconds = {}, dict.fromkeys(KINDS, 0.0)
+    lidar = synthetic_lidar(dataset)
     images: dict[str, np.ndarray] = {}
     with tempfile.TemporaryDirectory(prefix="vxp-bench-georef-") as tmp:
         settings = Settings(artifacts=args.artifacts, store=Path(tmp), admin_token=TOKEN, threads=args.threads)
@@ -160,10 +180,12 @@ def run(args: argparse.Namespace) -> int:
             dim = client.get("/v1/ready").json()["descriptor_dim"]
             for run in dataset.runs:
                 per_scan, georeferenced, stats[run] = _archives(dataset, run, args.lidar_height, args.tile_size)
-                for kind, archive, path in (("per-scan", per_scan, "bulk"), ("georeferenced", georeferenced,
-                                                                               "georeferenced")):
-                    name = f"{run}-{kind}"
-                    client.post("/v1/maps", json={"name": name, "modality": "cloud"}, headers=headers)
+                archives = {"bulk": per_scan, "georeferenced": georeferenced}
+                for k, (kind, (path, virtual)) in enumerate(KINDS.items()):
+                    name, archive = f"{run}-{k}", archives[path]
+                    profile = {"virtual_lidar": lidar} if virtual else {}
+                    client.post("/v1/maps", json={"name": name, "modality": "cloud", "profile": profile},
+                                headers=headers)
                     start = time.perf_counter()
                     job = client.post(f"/v1/maps/{name}/places/{path}", files={"archive": ("a.tar", archive)},
                                       headers=headers).json()
@@ -175,18 +197,13 @@ def run(args: argparse.Namespace) -> int:
                     answer = client.post("/v1/encode", files={"file": (path.name, path.read_bytes())})
                     rows.append(answer.json()["descriptor"])
                 images[run] = np.asarray(rows, dtype=np.float32)
-        maps = _map_descriptors(Path(tmp), [f"{r}-{k}" for r in dataset.runs for k in ("per-scan", "georeferenced")],
-                                dim)
-    per_scan = {run: maps[f"{run}-per-scan"] for run in dataset.runs}
-    merged = {run: maps[f"{run}-georeferenced"] for run in dataset.runs}
-    pairs = dataset.header.eval_pairs
-    results = {
-        ("2D-3D", "per-scan"): evaluate_run_pairs(images, per_scan, runs, dataset.header.eval, pairs=pairs),
-        ("2D-3D", "georeferenced"): evaluate_run_pairs(images, merged, runs, dataset.header.eval, pairs=pairs),
-        ("3D-3D", "per-scan"): evaluate_run_pairs(per_scan, per_scan, runs, dataset.header.eval, pairs=pairs),
-        ("3D-3D", "georeferenced"): evaluate_run_pairs(per_scan, merged, runs, dataset.header.eval, pairs=pairs),
-    }
-    report = _report(args, dataset, results, stats, seconds)
+        maps = _map_descriptors(Path(tmp), [f"{r}-{k}" for r in dataset.runs for k in range(len(KINDS))], dim)
+    databases = {kind: {run: maps[f"{run}-{k}"] for run in dataset.runs} for k, kind in enumerate(KINDS)}
+    queries = {"2D-3D": images, "3D-3D": databases["per-scan"]}  # images, and the scans as recorded
+    results = {(mode, kind): evaluate_run_pairs(queries[mode], database, runs, dataset.header.eval,
+                                                pairs=dataset.header.eval_pairs)
+               for mode in queries for kind, database in databases.items()}
+    report = _report(args, dataset, results, stats, seconds, lidar)
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(report)
     print(report)
@@ -194,7 +211,7 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _report(args: argparse.Namespace, dataset: PlaceDataset, results: dict[tuple[str, str], Evaluation],
-            stats: dict[str, dict], seconds: dict[str, float]) -> str:
+            stats: dict[str, dict], seconds: dict[str, float], lidar: dict[str, float]) -> str:
     import subprocess
 
     commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
@@ -222,8 +239,9 @@ def _report(args: argparse.Namespace, dataset: PlaceDataset, results: dict[tuple
         "|---|---|---|---|---|",
         *[f"| {run} | {s['scans']} | {s['points']:,} | {s['tiles']} | {s['laz_mb']:.1f} |" for run, s in stats.items()],
         "",
-        (f"Job time, upload to done, all runs: per-scan {seconds['per-scan']:.0f} s, georeferenced"
-        f" {seconds['georeferenced']:.0f} s (tile decoding, cutting and encoding; {args.threads} encoder threads)."),
+        ("Job time, upload to done, all runs (tile decoding, cutting and encoding; "
+         f"{args.threads} encoder threads): " + ", ".join(f"{kind} {t:.0f} s" for kind, t in seconds.items())
+         + f". Virtual LiDAR of the last kind: {lidar}."),
         "",
     ]
     return "\n".join(lines)

@@ -96,8 +96,7 @@ def decode(data: bytes, limits: Limits, name: str = "file", layout: str = "auto"
 
     `layout` (one of LAYOUTS) applies to headerless .bin files only; other formats use the fields they declare.
     """
-    if layout not in LAYOUTS:
-        raise BadInput(f"{name}: unknown point layout {layout!r}; expected one of {', '.join(LAYOUTS)}")
+    check_layout(layout, name)
     if not data:
         raise BadInput(f"{name} is empty")
     fmt = _magic(data)
@@ -116,6 +115,12 @@ def decode(data: bytes, limits: Limits, name: str = "file", layout: str = "auto"
         raise BadInput(f"{name} is not a valid {fmt.upper()} point cloud: {err}") from None
     points = check_cloud(points, limits.max_points, label)
     return Decoded("cloud", fmt, points, None, _precision(points, dtypes, step))
+
+
+def check_layout(layout: str, where: str = "point_layout") -> str:
+    if layout not in LAYOUTS:
+        raise BadInput(f"{where}: unknown point layout {layout!r}; expected one of {', '.join(LAYOUTS)}")
+    return layout
 
 
 def detect(data: bytes, name: str = "file") -> str:

@@ -38,11 +38,9 @@ whose pose falls outside the tiles or whose cut is empty fails alone.
 
 from __future__ import annotations
 
-import csv
 import io
 import math
 from collections.abc import Iterable, Iterator, Sequence
-from contextlib import closing
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -365,71 +363,27 @@ def scan_bytes(points: np.ndarray) -> bytes:
 
 
 def parse_trajectory(text: str, name: str = TRAJECTORY_NAME) -> list[TrajectoryRow]:
-    """Rows of a trajectory CSV; every problem names `name` and its line."""
-    reader = csv.DictReader(io.StringIO(text))
-    try:
-        check_columns(reader.fieldnames or [], TRAJECTORY_COLUMNS, TRAJECTORY_OPTIONAL, name)
-        rows = [_trajectory_row(raw, f"{name} line {reader.line_num}", reader.line_num) for raw in reader]
-    except csv.Error as err:  # line_num is the line before the bad record
-        raise BadInput(f"{name} line {reader.line_num + 1}: {err}") from None
-    if not rows:
-        raise BadInput(f"{name} has no rows")
-    return rows
+    """Rows of a trajectory CSV; every problem names `name` and its line (service.jobs.parse_csv)."""
+    from service.jobs import parse_csv
 
-
-def check_columns(columns: Sequence[str], required: Sequence[str], optional: Sequence[str], name: str) -> None:
-    """Refuse missing, unknown and repeated CSV columns (as service.jobs.parse_manifest does for places.csv)."""
-    missing = [c for c in required if c not in columns]
-    if missing:
-        raise BadInput(f"{name} lacks the columns {missing}; it needs {list(required)}")
-    known = tuple(required) + tuple(optional)
-    unknown = [c for c in columns if c not in known]
-    if unknown:
-        raise BadInput(f"{name} has unknown columns {unknown}; it may have {list(known)}")
-    twice = [c for c in known if list(columns).count(c) > 1]
-    if twice:
-        raise BadInput(f"{name} has the columns {twice} more than once")
+    return parse_csv(text, name, TRAJECTORY_COLUMNS, TRAJECTORY_OPTIONAL, _trajectory_row)
 
 
 def _trajectory_row(raw: dict[str, str | None], where: str, line: int) -> TrajectoryRow:
-    from service.jobs import parse_tags
-    from service.retrieval import check_pose
+    from service.jobs import parse_pose, parse_tags
 
-    if None in raw:  # DictReader keeps the fields past the header's columns under None
-        raise BadInput(f"{where}: the row has more fields than the header has columns")
-    values: dict[str, float | None] = {}
-    for column in (*TRAJECTORY_COLUMNS, "timestamp"):
-        text = (raw.get(column) or "").strip()
-        if not text:
-            if column in TRAJECTORY_COLUMNS:
-                raise BadInput(f"{where}: {column} is empty")
-            values[column] = None
-            continue
-        try:
-            values[column] = float(text)
-        except ValueError:
-            raise BadInput(f"{where}: {column} {text!r} is not a number") from None
-    try:
-        pose = check_pose(Pose(**values))  # type: ignore[arg-type]
-    except BadInput as err:  # NaN or infinite
-        raise BadInput(f"{where}: {err.message}") from None
-    return TrajectoryRow(line, pose, parse_tags(raw.get("tags"), where))
+    return TrajectoryRow(line, parse_pose(raw, where, TRAJECTORY_COLUMNS), parse_tags(raw.get("tags"), where))
 
 
 def read_trajectory(path: Path) -> list[TrajectoryRow]:
     """A trajectory CSV file's rows; errors name the file."""
+    from service.jobs import utf8_text
+
     try:
         data = path.read_bytes()
     except OSError as err:
         raise BadInput(f"{path}: cannot be read ({err.strerror or err})") from None
-    return parse_trajectory(_text(data, str(path)), str(path))
-
-
-def _text(data: bytes, name: str) -> str:
-    try:
-        return data.decode("utf-8-sig")
-    except UnicodeDecodeError:
-        raise BadInput(f"{name} is not UTF-8 text") from None
+    return parse_trajectory(utf8_text(data, str(path)), str(path))
 
 
 # --- bulk archives ---------------------------------------------------------------------------------------------
@@ -446,7 +400,7 @@ class GeorefArchive:
 def inspect_georef_archive(path: Path, max_members: int, max_unpacked: int) -> GeorefArchive:
     """Validate the archive's listing (service.jobs' limits and member checks), its trajectory.csv and that it has
     tiles; cheap enough for submission (no tile is decoded)."""
-    from service.jobs import list_members, read_members
+    from service.jobs import list_members, read_text_member
 
     members = list_members(path, max_members, max_unpacked)
     names = [m.name for m in members]
@@ -455,11 +409,7 @@ def inspect_georef_archive(path: Path, max_members: int, max_unpacked: int) -> G
     tiles = tuple(n for n in names if is_tile_name(n))
     if not tiles:
         raise BadInput(f"the archive has no tiles ({', '.join('*' + s for s in TILE_SUFFIXES)})")
-    with closing(read_members(path, {TRAJECTORY_NAME}, MAX_TRAJECTORY_BYTES, f"the limit for {TRAJECTORY_NAME}")) \
-            as reading:
-        _, read = next(reading)  # the listing has it; closing ends the pass there
-        text = _text(read(), TRAJECTORY_NAME)
-    return GeorefArchive(tiles, parse_trajectory(text))
+    return GeorefArchive(tiles, parse_trajectory(read_text_member(path, TRAJECTORY_NAME, MAX_TRAJECTORY_BYTES)))
 
 
 def load_georef_archive(path: Path, max_members: int, max_unpacked: int, max_tile_bytes: int,

@@ -34,12 +34,12 @@ import uuid
 import zipfile
 import zlib
 from collections import defaultdict
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Sequence
 from contextlib import closing
 from dataclasses import dataclass
 from functools import partial
 from pathlib import Path
-from typing import IO, BinaryIO
+from typing import IO, BinaryIO, TypeVar
 
 import numpy as np
 
@@ -54,7 +54,6 @@ MANIFEST_NAME = "places.csv"
 REQUIRED_COLUMNS = ("file", "northing", "easting")
 OPTIONAL_COLUMNS = ("height", "yaw", "timestamp", "tags")
 MAX_MANIFEST_BYTES = 64 << 20
-MANIFEST_LIMIT = f"the limit for {MANIFEST_NAME}"
 MAX_REPORTED_ERRORS = 100
 PROGRESS_EVERY = 10  # rows between progress writes to the record
 # What zipfile, tarfile and their decompressors raise on a damaged archive,
@@ -63,6 +62,7 @@ ARCHIVE_ERRORS = (zipfile.BadZipFile, tarfile.TarError, EOFError, OSError, zlib.
 MEMBER_ERRORS = (*ARCHIVE_ERRORS, NotImplementedError)
 
 log = logging.getLogger("vxp.service")
+T = TypeVar("T")
 
 
 @dataclass(frozen=True)
@@ -169,32 +169,47 @@ def _read(opener: Callable[[], IO[bytes] | None], name: str, max_bytes: int, lim
     return data
 
 
-def parse_manifest(text: str, members: set[str]) -> list[Row]:
-    """Rows of places.csv; every problem names its line."""
+def parse_csv(text: str, name: str, required: Sequence[str], optional: Sequence[str],
+              parse_row: Callable[[dict[str, str | None], str, int], T]) -> list[T]:
+    """The rows of a CSV with a header (places.csv, trajectory.csv), each parsed by parse_row(raw, where, line);
+    missing, unknown and repeated columns, extra fields and csv faults are refused, every problem naming its line."""
     reader = csv.DictReader(io.StringIO(text))
+    rows: list[T] = []
     try:
-        columns = reader.fieldnames or []
-        missing = [c for c in REQUIRED_COLUMNS if c not in columns]
-        if missing:
-            raise BadInput(f"{MANIFEST_NAME} lacks the columns {missing}; it needs {list(REQUIRED_COLUMNS)}")
-        unknown = [c for c in columns if c not in REQUIRED_COLUMNS + OPTIONAL_COLUMNS]
-        if unknown:
-            raise BadInput(f"{MANIFEST_NAME} has unknown columns {unknown}")
-        twice = [c for c in REQUIRED_COLUMNS + OPTIONAL_COLUMNS if columns.count(c) > 1]
-        if twice:
-            raise BadInput(f"{MANIFEST_NAME} has the columns {twice} more than once")
-        rows = [_row(raw, reader.line_num, members) for raw in reader]  # line_num: the line the row ends on
+        check_columns(reader.fieldnames or [], required, optional, name)
+        for raw in reader:
+            line = reader.line_num  # the line the row ends on
+            where = f"{name} line {line}"
+            if None in raw:  # DictReader keeps the fields past the header's columns under None
+                raise BadInput(f"{where}: the row has more fields than the header has columns")
+            rows.append(parse_row(raw, where, line))
     except csv.Error as err:  # e.g. a field over the csv module's size limit; line_num is the line before the record
-        raise BadInput(f"{MANIFEST_NAME} line {reader.line_num + 1}: {err}") from None
+        raise BadInput(f"{name} line {reader.line_num + 1}: {err}") from None
     if not rows:
-        raise BadInput(f"{MANIFEST_NAME} has no rows")
+        raise BadInput(f"{name} has no rows")
     return rows
 
 
-def _row(raw: dict[str, str | None], line: int, members: set[str]) -> Row:
-    where = f"{MANIFEST_NAME} line {line}"
-    if None in raw:  # DictReader keeps the fields past the header's columns under None
-        raise BadInput(f"{where}: the row has more fields than the header has columns")
+def check_columns(columns: Sequence[str], required: Sequence[str], optional: Sequence[str], name: str) -> None:
+    """Refuse missing, unknown and repeated CSV columns."""
+    missing = [c for c in required if c not in columns]
+    if missing:
+        raise BadInput(f"{name} lacks the columns {missing}; it needs {list(required)}")
+    known = tuple(required) + tuple(optional)
+    unknown = [c for c in columns if c not in known]
+    if unknown:
+        raise BadInput(f"{name} has unknown columns {unknown}; it may have {list(known)}")
+    twice = [c for c in known if list(columns).count(c) > 1]
+    if twice:
+        raise BadInput(f"{name} has the columns {twice} more than once")
+
+
+def parse_manifest(text: str, members: set[str]) -> list[Row]:
+    """Rows of places.csv; every problem names its line."""
+    return parse_csv(text, MANIFEST_NAME, REQUIRED_COLUMNS, OPTIONAL_COLUMNS, partial(_row, members=members))
+
+
+def _row(raw: dict[str, str | None], where: str, line: int, members: set[str]) -> Row:
     file = (raw.get("file") or "").strip()
     if not file:
         raise BadInput(f"{where}: file is empty")
@@ -205,15 +220,16 @@ def _row(raw: dict[str, str | None], line: int, members: set[str]) -> Row:
     if file not in members:
         directory = any(m.startswith(file + "/") for m in members)
         raise BadInput(f"{where}: file {file!r} is {'a directory' if directory else 'not in the archive'}")
-    return Row(line, file, _pose(raw, where), parse_tags(raw.get("tags"), where))
+    return Row(line, file, parse_pose(raw, where, REQUIRED_COLUMNS), parse_tags(raw.get("tags"), where))
 
 
-def _pose(raw: dict[str, str | None], where: str) -> Pose:
+def parse_pose(raw: dict[str, str | None], where: str, required: Sequence[str]) -> Pose:
+    """A CSV row's northing, easting, height, yaw and timestamp (those in `required` must be given), checked."""
     values: dict[str, float | None] = {}
     for name in ("northing", "easting", "height", "yaw", "timestamp"):
         text = (raw.get(name) or "").strip()
         if not text:
-            if name in REQUIRED_COLUMNS:
+            if name in required:
                 raise BadInput(f"{where}: {name} is empty")
             values[name] = None
             continue
@@ -248,14 +264,21 @@ def inspect_archive(path: Path, max_members: int, max_unpacked: int) -> list[Row
     names = {m.name for m in members}
     if MANIFEST_NAME not in names:
         raise BadInput(f"the archive has no {MANIFEST_NAME} at its root")
-    with closing(read_members(path, {MANIFEST_NAME}, MAX_MANIFEST_BYTES, MANIFEST_LIMIT)) as reading:
-        _, read = next(reading)  # the listing has it; closing ends the pass there
-        manifest = read()
+    return parse_manifest(read_text_member(path, MANIFEST_NAME, MAX_MANIFEST_BYTES), names - {MANIFEST_NAME})
+
+
+def read_text_member(path: Path, name: str, max_bytes: int) -> str:
+    """A member the listing has (a manifest) as UTF-8 text; the pass over the archive ends there."""
+    with closing(read_members(path, {name}, max_bytes, f"the limit for {name}")) as reading:
+        _, read = next(reading)
+        return utf8_text(read(), name)
+
+
+def utf8_text(data: bytes, name: str) -> str:
     try:
-        text = manifest.decode("utf-8-sig")
+        return data.decode("utf-8-sig")
     except UnicodeDecodeError:
-        raise BadInput(f"{MANIFEST_NAME} is not UTF-8 text") from None
-    return parse_manifest(text, names - {MANIFEST_NAME})
+        raise BadInput(f"{name} is not UTF-8 text") from None
 
 
 class JobRunner:

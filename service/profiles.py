@@ -58,14 +58,8 @@ def check_profile(profile: dict[str, Any], where: str = "profile") -> dict[str, 
     unknown = [key for key in profile if key not in PARTS]
     if unknown:
         raise BadInput(f"{where} has unknown parts {unknown}; it may have {list(PARTS)}")
-    checked: dict[str, Any] = {}
-    if profile.get("lidar_to_encoder") is not None:
-        checked["lidar_to_encoder"] = _check_transform(profile["lidar_to_encoder"], f"{where}.lidar_to_encoder")
-    if profile.get("camera") is not None:
-        checked["camera"] = _check_camera(profile["camera"], f"{where}.camera")
-    if profile.get("virtual_lidar") is not None:
-        checked["virtual_lidar"] = _check_virtual_lidar(profile["virtual_lidar"], f"{where}.virtual_lidar")
-    return checked
+    checks = {"lidar_to_encoder": _check_transform, "camera": _check_camera, "virtual_lidar": _check_virtual_lidar}
+    return {part: checks[part](value, f"{where}.{part}") for part, value in profile.items() if value is not None}
 
 
 def merge(base: dict[str, Any], override: dict[str, Any] | None) -> dict[str, Any]:

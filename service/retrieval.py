@@ -21,7 +21,7 @@ import numpy as np
 from service import metrics
 from service.encoders import Encoders
 from service.errors import BadInput, Conflict, NotFound, NotReady
-from service.formats import LAYOUTS, Decoded, Limits, decode
+from service.formats import Decoded, Limits, check_layout, decode
 from service.georef import query_cloud
 from service.index import INDEX_KINDS, MapIndex, exact_search
 from service.profiles import check_profile, fit_image, merge, to_encoder_frame
@@ -63,8 +63,8 @@ class Sensing:
     def of(cls, record: MapRecord | None, point_layout: str | None = None, profile: dict[str, Any] | None = None,
            origin: Pose | None = None) -> Sensing:
         """A request's settings over its map's: a given layout or profile part replaces the map's."""
-        if point_layout is not None and point_layout not in LAYOUTS:
-            raise BadInput(f"point_layout {point_layout!r} is not one of {list(LAYOUTS)}")
+        if point_layout is not None:
+            check_layout(point_layout)
         base_layout, base_profile = (record.point_layout, record.profile) if record else ("auto", {})
         return cls(point_layout or base_layout, merge(base_profile, check_profile(profile or {})), origin)
 
@@ -139,9 +139,7 @@ class Retrieval:
             raise BadInput(f"modality {modality!r} is not one of {list(MODALITIES)}")
         if index_kind not in INDEX_KINDS:
             raise BadInput(f"index kind {index_kind!r} is not one of {list(INDEX_KINDS)}")
-        if point_layout not in LAYOUTS:
-            raise BadInput(f"point_layout {point_layout!r} is not one of {list(LAYOUTS)}")
-        record = self.store.create_map(name, modality, index_kind, self.model_hash, self.dim, point_layout,
+        record = self.store.create_map(name, modality, index_kind, self.model_hash, self.dim, check_layout(point_layout),
                                        check_profile(profile or {}))
         index = MapIndex(record, self.store, self.index_folder)
         index.load()
@@ -217,12 +215,7 @@ class Retrieval:
         existing = self.store.find_place(record.id, digest)
         if existing is not None:  # a retried or resumed upload: no need to encode it again
             return existing, False
-        return self.record_place(record, digest, pose, tags, self.encode(decoded, sensing, name))
-
-    def record_place(
-        self, record: MapRecord, digest: str, pose: Pose, tags: dict[str, str], descriptor: np.ndarray
-    ) -> tuple[PlaceRecord, bool]:
-        """Durably record an encoded place, then add it to the map's index."""
+        descriptor = self.encode(decoded, sensing, name)
         place, created = self.store.add_place(record.id, digest, pose, tags, descriptor)
         index = self.index_of(record)
         index.add(place.id, descriptor)

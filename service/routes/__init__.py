@@ -93,9 +93,16 @@ def _profile(text: str | None) -> dict[str, Any] | None:
 
 def _origin(northing: float | None, easting: float | None, height: float | None, yaw: float | None) -> Pose | None:
     values = {"origin_northing": northing, "origin_easting": easting, "origin_height": height, "origin_yaw": yaw}
+    return Pose(northing, easting, height, yaw) if given_together(values, "a sensor origin") else None  # type: ignore[arg-type]
+
+
+def given_together(values: dict[str, float | None], what: str) -> bool:
+    """Whether form fields that only mean something together are given: all (True) or none (False); some of them
+    is a BadInput naming the missing ones."""
     missing = [name for name, value in values.items() if value is None]
     if len(missing) == len(values):
-        return None
+        return False
     if missing:
-        raise BadInput(f"a sensor origin needs all four of {list(values)}; missing {missing}")
-    return Pose(northing, easting, height, yaw)  # type: ignore[arg-type]
+        count = {3: "all three", 4: "all four"}.get(len(values), "all")
+        raise BadInput(f"{what} needs {count} of {list(values)}; missing {missing}")
+    return True

@@ -8,9 +8,19 @@ from fastapi import APIRouter, File, Form, UploadFile
 from pydantic import Field
 
 from service.deps import Reader, RetrievalDep, SettingsDep, read_upload
-from service.errors import BadInput, Conflict
+from service.errors import Conflict
 from service.retrieval import MAX_K, Prior
-from service.routes import BODY_ERROR, OPTIONAL_AUTH, READ_ERRORS, Absent, MapPath, OptionalForm, SensingFormDep, errors
+from service.routes import (
+    BODY_ERROR,
+    OPTIONAL_AUTH,
+    READ_ERRORS,
+    Absent,
+    MapPath,
+    OptionalForm,
+    SensingFormDep,
+    errors,
+    given_together,
+)
 from service.routes.places import UPLOAD_DOC
 from service.schemas import DescriptorQuery, EncodeOut, QueryOut
 
@@ -75,9 +85,5 @@ def query_descriptor(name: MapPath, body: DescriptorQuery, retrieval: RetrievalD
 
 
 def _prior(northing: float | None, easting: float | None, radius: float | None) -> Prior | None:
-    given = [v is not None for v in (northing, easting, radius)]
-    if not any(given):
-        return None
-    if not all(given):
-        raise BadInput("a prior needs all three of prior_northing, prior_easting and prior_radius")
-    return Prior(northing, easting, radius)  # type: ignore[arg-type]
+    values = {"prior_northing": northing, "prior_easting": easting, "prior_radius": radius}
+    return Prior(northing, easting, radius) if given_together(values, "a prior") else None  # type: ignore[arg-type]

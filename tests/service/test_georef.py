@@ -6,8 +6,6 @@ from __future__ import annotations
 
 import io
 import math
-import tarfile
-import zipfile
 from pathlib import Path
 
 import numpy as np
@@ -29,6 +27,7 @@ from service.georef import (
 )
 from service.store import Pose
 from tests.service.formats_util import npy_of, ply_bytes
+from tests.service.test_jobs import tar_archive, zip_archive
 
 E0, N0 = 500_000.0, 5_000_000.0  # UTM-like: LAS offsets, and the tiles' south-west corner
 RANGE = [0.0, -22.0, -4.0, 44.0, 22.0, 18.0]
@@ -209,12 +208,8 @@ def test_the_trajectory_csv_is_validated_line_by_line() -> None:
             parse_trajectory(text)
 
 
-def tar_archive(path: Path, members: dict[str, bytes]) -> Path:
-    with tarfile.open(path, "w") as tar:
-        for name, data in members.items():
-            info = tarfile.TarInfo(name)
-            info.size = len(data)
-            tar.addfile(info, io.BytesIO(data))
+def tar_file(path: Path, members: dict[str, bytes]) -> Path:
+    path.write_bytes(tar_archive(members, mode="w"))
     return path
 
 
@@ -229,12 +224,10 @@ def test_an_archive_of_tiles_and_a_trajectory_yields_each_rows_cut_or_error(two_
     members = {"tiles/2024/west.LAS": las_bytes(west), "east.laz": las_bytes(east, "1.4", compress=True),
                "README.txt": b"ignored", "trajectory.csv": TRAJECTORY}
     if kind == "tar":
-        path = tar_archive(tmp_path / "tiles.tar", members)
+        path = tar_file(tmp_path / "tiles.tar", members)
     else:
         path = tmp_path / "tiles.zip"
-        with zipfile.ZipFile(path, "w") as archive:
-            for name, data in members.items():
-                archive.writestr(name, data)
+        path.write_bytes(zip_archive(members))
     inspected = inspect_georef_archive(path, 100, 1 << 30)
     assert inspected.tiles == ("tiles/2024/west.LAS", "east.laz") and len(inspected.rows) == 3
     loaded, rows = load_georef_archive(path, 100, 1 << 30, max_tile_bytes=1 << 26)
@@ -263,7 +256,7 @@ def test_a_bad_archive_fails_as_a_whole_naming_the_tile_or_the_problem(tmp_path:
     }
     for name, (members, message) in cases.items():
         with pytest.raises(BadInput, match=message):
-            load_georef_archive(tar_archive(tmp_path / f"{name}.tar", members), 100, 1 << 30, 1 << 26)
+            load_georef_archive(tar_file(tmp_path / f"{name}.tar", members), 100, 1 << 30, 1 << 26)
     with pytest.raises(ServiceError, match="archive member 'ok.las' is larger than 1000 bytes"):
         load_georef_archive(tmp_path / "damaged.tar", 100, 1 << 30, 1000)
 

@@ -6,15 +6,14 @@ from __future__ import annotations
 
 import io
 import math
-import tarfile
 import time
-from pathlib import Path
 
 import numpy as np
 import pytest
 
 from tests.service.conftest import admin, png_bytes
 from tests.service.test_georef import las_bytes
+from tests.service.test_jobs import tar_archive
 from tests.service.test_layouts import kitti, nuscenes_like
 
 E0, N0 = 500_000.0, 5_000_000.0  # the LAS offsets of tests/service/test_georef.py
@@ -33,16 +32,6 @@ def to_world(scan: np.ndarray, pose: dict[str, float]) -> np.ndarray:
 @pytest.fixture(scope="module")
 def world() -> np.ndarray:
     return to_world(kitti(0), POSE)
-
-
-def _tar(members: dict[str, bytes]) -> bytes:
-    buffer = io.BytesIO()
-    with tarfile.open(fileobj=buffer, mode="w") as tar:
-        for name, data in members.items():
-            info = tarfile.TarInfo(name)
-            info.size = len(data)
-            tar.addfile(info, io.BytesIO(data))
-    return buffer.getvalue()
 
 
 def _wait(client, job_id: str) -> dict:
@@ -69,7 +58,7 @@ def test_tiles_and_a_trajectory_become_a_map_that_answers_queries(client, world:
                   f"{POSE['northing']},{POSE['easting']},{POSE['height']},{POSE['yaw']},\"{{\"\"run\"\": \"\"survey\"\"}}\"\n"
                   f"{N0 + 5000},{E0},100,0,\n"  # outside every tile
                   f"{POSE['northing']},{POSE['easting']},{POSE['height'] + 500},0,\n").encode()  # nothing in range
-    archive = _tar({"tiles/west.las": las_bytes(west, "1.2"), "tiles/east.laz": las_bytes(east, "1.4", compress=True),
+    archive = tar_archive({"tiles/west.las": las_bytes(west, "1.2"), "tiles/east.laz": las_bytes(east, "1.4", compress=True),
                     "trajectory.csv": trajectory})
     assert client.post("/v1/maps", json={"name": "survey", "modality": "cloud"}, headers=admin()).status_code == 201
     submitted = client.post("/v1/maps/survey/places/georeferenced", files={"archive": ("a.tar", archive)},
@@ -106,13 +95,13 @@ def test_georeferenced_jobs_are_refused_for_image_maps_and_bad_archives(client) 
     client.post("/v1/maps", json={"name": "photos", "modality": "image"}, headers=admin())
     client.post("/v1/maps", json={"name": "lidar", "modality": "cloud"}, headers=admin())
     trajectory = b"northing,easting,height,yaw\n0,0,0,0\n"
-    archive = _tar({"t.las": las_bytes(np.array([[E0, N0, 0.0, 0.5]])), "trajectory.csv": trajectory})
+    archive = tar_archive({"t.las": las_bytes(np.array([[E0, N0, 0.0, 0.5]])), "trajectory.csv": trajectory})
     answer = client.post("/v1/maps/photos/places/georeferenced", files={"archive": ("a.tar", archive)}, headers=admin())
     assert answer.status_code == 422 and "image places" in answer.json()["error"]
     cases = {
-        _tar({"trajectory.csv": trajectory}): "no tiles",
-        _tar({"t.las": las_bytes(np.array([[E0, N0, 0.0, 0.5]]))}): "no trajectory.csv",
-        _tar({"t.las": b"LASF", "trajectory.csv": b"northing,easting,yaw\n0,0,0\n"}): "lacks the columns ['height']",
+        tar_archive({"trajectory.csv": trajectory}): "no tiles",
+        tar_archive({"t.las": las_bytes(np.array([[E0, N0, 0.0, 0.5]]))}): "no trajectory.csv",
+        tar_archive({"t.las": b"LASF", "trajectory.csv": b"northing,easting,yaw\n0,0,0\n"}): "lacks the columns ['height']",
     }
     for data, message in cases.items():
         answer = client.post("/v1/maps/lidar/places/georeferenced", files={"archive": ("a.tar", data)}, headers=admin())
@@ -121,7 +110,7 @@ def test_georeferenced_jobs_are_refused_for_image_maps_and_bad_archives(client) 
 
 def test_a_damaged_tile_fails_the_job_naming_it(client) -> None:
     client.post("/v1/maps", json={"name": "lidar", "modality": "cloud"}, headers=admin())
-    archive = _tar({"good.las": las_bytes(np.array([[E0, N0, 0.0, 0.5]])), "bad.laz": b"LASF" + b"\0" * 300,
+    archive = tar_archive({"good.las": las_bytes(np.array([[E0, N0, 0.0, 0.5]])), "bad.laz": b"LASF" + b"\0" * 300,
                     "trajectory.csv": b"northing,easting,height,yaw\n0,0,0,0\n"})
     submitted = client.post("/v1/maps/lidar/places/georeferenced", files={"archive": ("a.tar", archive)},
                             headers=admin())
@@ -171,7 +160,7 @@ def test_a_maps_virtual_lidar_is_applied_to_its_cuts_and_to_georeferenced_querie
     body = {"name": "scanned", "modality": "cloud", "profile": {"virtual_lidar": lidar}}
     assert client.post("/v1/maps", json=body, headers=admin()).status_code == 201
     assert client.get("/v1/maps/scanned").json()["profile"]["virtual_lidar"] == lidar
-    job = client.post("/v1/maps/scanned/places/georeferenced", files={"archive": ("a.tar", _tar({"t.laz": tile,
+    job = client.post("/v1/maps/scanned/places/georeferenced", files={"archive": ("a.tar", tar_archive({"t.laz": tile,
                       "trajectory.csv": trajectory}))}, headers=admin()).json()
     assert _wait(client, job["id"])["added"] == 1
     # The stored place is the encoding of what that LiDAR would see of the cut, computed here independently.

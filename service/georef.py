@@ -103,6 +103,18 @@ def to_sensor_frame(points: np.ndarray, northing: float, easting: float, height:
     return out
 
 
+def to_world_frame(points: np.ndarray, northing: float, easting: float, height: float, yaw: float) -> np.ndarray:
+    """The inverse of to_sensor_frame: LiDAR-frame points [N, 3|4] of the pose in the world (E, N, Z[, ...]),
+    float64; E = easting + cos(yaw) x - sin(yaw) y, N = northing + sin(yaw) x + cos(yaw) y, Z = height + z."""
+    out = np.array(points, dtype=np.float64)  # float64 before adding large coordinates
+    x, y = out[:, 0].copy(), out[:, 1].copy()
+    c, s = math.cos(yaw), math.sin(yaw)
+    out[:, 0] = easting + c * x - s * y
+    out[:, 1] = northing + s * x + c * y
+    out[:, 2] += height
+    return out
+
+
 def visible(points: np.ndarray, lidar: dict[str, float] | None) -> np.ndarray:
     """What a LiDAR at the origin of `points` (sensor frame) would have returned: per beam (row of the vertical field
     of view, `beams` rows from top_deg to bottom_deg) and azimuth step, the nearest point; points outside the field

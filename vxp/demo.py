@@ -24,6 +24,7 @@ from typing import TYPE_CHECKING
 from model.errors import VxpError
 from service.errors import ConfigError
 from service.settings import Settings
+from vxp.fsio import add_tar_member
 
 if TYPE_CHECKING:  # model.data needs the training dependencies, which plain `vxp serve` must not import
     from model.data.format import Sample
@@ -58,10 +59,7 @@ def _seed_archive(town: Path, archive: Path) -> None:
             name = f"clouds/{s.cloud.name}"
             tar.add(s.cloud, arcname=name)
             writer.writerow([name, s.northing, s.easting, s.height, s.yaw, s.timestamp_us * 1e-6, json.dumps({"run": s.run, "condition": s.condition})])
-        data = rows.getvalue().encode()
-        info = tarfile.TarInfo("places.csv")
-        info.size = len(data)
-        tar.addfile(info, io.BytesIO(data))
+        add_tar_member(tar, "places.csv", rows.getvalue().encode())
     tmp.replace(archive)
 
 

@@ -19,7 +19,6 @@ import io
 import json
 import sys
 import tarfile
-import time
 from collections.abc import Iterator, Sequence
 from pathlib import Path
 
@@ -39,7 +38,7 @@ from service.georef import (
     scan_bytes,
 )
 from service.profiles import check_profile
-from vxp.fsio import atomic_file
+from vxp.fsio import add_tar_member, atomic_file
 
 TAR_MODES = {".tar": "w", ".tar.gz": "w:gz", ".tgz": "w:gz", ".tar.bz2": "w:bz2", ".tar.xz": "w:xz"}
 
@@ -147,7 +146,7 @@ def write_archive(out: Path, mode: str, tiles: TileMap, rows: list[TrajectoryRow
                 failed += 1
                 continue
             name = f"scans/{i:06d}.npy"  # the row's index in the trajectory
-            _add(tar, name, scan_bytes(cut))
+            add_tar_member(tar, name, scan_bytes(cut))
             pose = row.pose
             fields = [name, repr(pose.northing), repr(pose.easting), repr(pose.height), repr(pose.yaw)]
             if with_time:
@@ -158,13 +157,5 @@ def write_archive(out: Path, mode: str, tiles: TileMap, rows: list[TrajectoryRow
             written += 1
         if not written:  # leaves `out` as it was: atomic_file deletes its temporary file
             raise VxpError(f"every one of the {failed} trajectory row(s) failed (above); {out} was not written")
-        _add(tar, "places.csv", manifest.getvalue().encode())
+        add_tar_member(tar, "places.csv", manifest.getvalue().encode())
     return written, failed
-
-
-def _add(tar: tarfile.TarFile, name: str, data: bytes) -> None:
-    info = tarfile.TarInfo(name)
-    info.size = len(data)
-    info.mtime = int(time.time())
-    info.mode = 0o644
-    tar.addfile(info, io.BytesIO(data))

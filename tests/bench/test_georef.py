@@ -10,14 +10,14 @@ from pathlib import Path
 import numpy as np
 
 from model.data.format import load_cloud, read_dataset
-from service.georef import to_sensor_frame
+from service.georef import to_sensor_frame, to_world_frame
 from vxp.bench import georef
 
 
 def test_placing_a_scan_in_the_world_is_undone_by_the_cut_transform(town: Path) -> None:
     dataset = read_dataset(town)
     scan = load_cloud(dataset.samples[0].cloud)
-    world = georef._world(scan, 5_000_123.4, 500_456.7, 1.85, 2.5)
+    world = to_world_frame(scan, 5_000_123.4, 500_456.7, 1.85, 2.5)
     assert np.abs(world[:, 0] - 500_456.7).max() < 150  # placed around the pose
     back = to_sensor_frame(world, 5_000_123.4, 500_456.7, 1.85, 2.5)
     np.testing.assert_allclose(back, scan, atol=1e-6)
@@ -34,7 +34,7 @@ def test_the_benchmark_reports_every_database_for_both_modes(town: Path, artifac
     assert georef.run(args) == 0
     report = out.read_text()
     rows = re.findall(r"^\| (2D-3D|3D-3D) \| (per-scan|georeferenced|georeferenced \+ virtual LiDAR) \| ([\d.]+)"
-                      r" \| ([\d.]+) \| ([\d.]+) \| (\d+) \|$", report, flags=re.M)
+                      r" \| ([\d.]+) \| ([\d.]+) \| (\d+) \|$", report, flags=re.MULTILINE)
     kinds = ["per-scan", "georeferenced", "georeferenced + virtual LiDAR"]
     assert [(mode, kind) for mode, kind, *_ in rows] == [(m, k) for m in ("2D-3D", "3D-3D") for k in kinds]
     evaluated = {int(row[-1]) for row in rows}

@@ -5,12 +5,12 @@ and headerless scans are read with their layout or refused when it is ambiguous.
 from __future__ import annotations
 
 import io
-import math
 import time
 
 import numpy as np
 import pytest
 
+from service.georef import to_world_frame
 from tests.service.conftest import admin, png_bytes
 from tests.service.test_georef import las_bytes
 from tests.service.test_jobs import tar_archive
@@ -20,18 +20,10 @@ E0, N0 = 500_000.0, 5_000_000.0  # the LAS offsets of tests/service/test_georef.
 POSE = {"northing": N0 + 60.0, "easting": E0 + 80.0, "height": 101.73, "yaw": 0.7}
 
 
-def to_world(scan: np.ndarray, pose: dict[str, float]) -> np.ndarray:
-    """A LiDAR-frame scan placed at a pose: E = e + c x - s y, N = n + s x + c y, Z = h + z (yaw from grid east)."""
-    c, s = math.cos(pose["yaw"]), math.sin(pose["yaw"])
-    x, y = scan[:, 0].astype(np.float64), scan[:, 1].astype(np.float64)
-    world = np.column_stack([pose["easting"] + c * x - s * y, pose["northing"] + s * x + c * y,
-                             pose["height"] + scan[:, 2], scan[:, 3]])
-    return np.round(world, 3)  # on the tiles' 1 mm grid
-
-
 @pytest.fixture(scope="module")
 def world() -> np.ndarray:
-    return to_world(kitti(0), POSE)
+    placed = to_world_frame(kitti(0), POSE["northing"], POSE["easting"], POSE["height"], POSE["yaw"])
+    return np.round(placed, 3)  # on the tiles' 1 mm grid
 
 
 def _wait(client, job_id: str) -> dict:

@@ -23,7 +23,6 @@ import argparse
 import csv
 import io
 import json
-import math
 import tarfile
 import tempfile
 import time
@@ -34,7 +33,9 @@ from tqdm import tqdm
 
 from model.data.format import PlaceDataset, load_cloud, read_dataset
 from model.eval.recall import Evaluation, RunSamples, evaluate_run_pairs
+from service.georef import to_world_frame
 from vxp.bench import machine
+from vxp.fsio import add_tar_member
 
 OFFSET_EASTING, OFFSET_NORTHING = 500_000.0, 5_000_000.0
 TOKEN = "bench-georef"
@@ -58,13 +59,6 @@ def _truth(dataset: PlaceDataset, run: str) -> dict[int, tuple[float, float, flo
                                            float(row["scan_yaw"])) for row in csv.DictReader(handle)}
 
 
-def _world(points: np.ndarray, northing: float, easting: float, height: float, yaw: float) -> np.ndarray:
-    """A LiDAR-frame scan in the world (the inverse of service.georef.to_sensor_frame), at the tiles' offsets."""
-    c, s = math.cos(yaw), math.sin(yaw)
-    x, y = points[:, 0].astype(np.float64), points[:, 1].astype(np.float64)
-    return np.column_stack([easting + c * x - s * y, northing + s * x + c * y, height + points[:, 2], points[:, 3]])
-
-
 def _laz(points: np.ndarray) -> bytes:
     import laspy
 
@@ -82,9 +76,7 @@ def _tar(members: dict[str, bytes]) -> bytes:
     buffer = io.BytesIO()
     with tarfile.open(fileobj=buffer, mode="w") as tar:
         for name, data in members.items():
-            info = tarfile.TarInfo(name)
-            info.size = len(data)
-            tar.addfile(info, io.BytesIO(data))
+            add_tar_member(tar, name, data)
     return buffer.getvalue()
 
 
@@ -103,7 +95,7 @@ def _archives(dataset: PlaceDataset, run: str, lidar_height: float, tile_size: f
         northing, easting, yaw = truth[sample.timestamp_us]
         northing, easting = northing + OFFSET_NORTHING, easting + OFFSET_EASTING
         trajectory.append(f'{northing:.3f},{easting:.3f},{lidar_height},{yaw!r},"{tag}"')
-        world.append(_world(load_cloud(sample.cloud), northing, easting, lidar_height, yaw))
+        world.append(to_world_frame(load_cloud(sample.cloud), northing, easting, lidar_height, yaw))
     points = np.concatenate(world)
     cells = np.floor((points[:, :2] - [OFFSET_EASTING, OFFSET_NORTHING]) / tile_size).astype(np.int64)
     tiles = {}

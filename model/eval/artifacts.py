@@ -12,8 +12,8 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from model.data.format import PlaceDataset, load_cloud, load_image
-from model.data.loading import resize_image
+from model.data.format import PlaceDataset
+from model.data.loading import ImageCache, cloud_tensor
 from model.errors import VxpError
 
 MANIFEST_NAME = "manifest.json"
@@ -37,19 +37,15 @@ def artifact_descriptors(folder: Path, dataset: PlaceDataset, modality: str, pro
         session = onnxruntime.InferenceSession(str(Path(folder) / image["file"]), providers=["CPUExecutionProvider"])
 
         def encode(indices: np.ndarray) -> np.ndarray:
-            out = []
-            for start in range(0, len(indices), batch_size):
-                batch = np.stack([resize_image(load_image(dataset.samples[int(i)].image), image["width"],
-                                               image["height"]) for i in indices[start:start + batch_size]])
-                out.append(session.run([image["output"]], {image["input"]: batch})[0])
-            return np.concatenate(out)
+            images = ImageCache(dataset, indices, image["width"], image["height"], progress=False).images
+            return np.concatenate([session.run([image["output"]], {image["input"]: images[start:start + batch_size]})[0]
+                                   for start in range(0, len(images), batch_size)])
     else:
         module = torch.jit.load(str(Path(folder) / cloud["file"]), map_location="cpu").eval()
 
         def encode(indices: np.ndarray) -> np.ndarray:
             with torch.inference_mode():
-                return np.stack([module(torch.from_numpy(load_cloud(dataset.samples[int(i)].cloud))).numpy()
-                                 for i in indices])
+                return np.stack([module(cloud_tensor(dataset, i)).numpy() for i in indices])
 
     return {run: encode(dataset.run_indices(run)).astype(np.float32)
             for run in tqdm(dataset.runs, desc=f"{modality} descriptors", unit="run", disable=not progress)}

@@ -234,19 +234,26 @@ def held_out_lines(title: str, note: str, towns: dict[int, dict[str, dict[str, E
     vxp = [results["vxp"] for results in towns.values() if "vxp" in results]
     if vxp:
         lines += ["", f"VXP per condition pair, mean over {len(vxp)} town(s) (query -> database; R@1 / R@1%):", "",
-                  "| query -> database | " + " | ".join(MODES) + " |", "|---|" + "---|" * len(MODES)]
-        keys = sorted({k for e in vxp for m in MODES if m in e for k in e[m].by_condition})
-        for key in keys:
-            cells = []
-            for m in MODES:
-                found = [e[m].by_condition[key] for e in vxp if m in e and key in e[m].by_condition]
-                if not found:
-                    cells.append("-")
-                    continue
-                r1 = float(np.mean([r.recall_at[0] for r in found]))
-                r1p = float(np.mean([r.recall_at_1_percent for r in found]))
-                cells.append(f"{_pct(r1)} / {_pct(r1p)}")
-            lines.append(f"| {key[0]} -> {key[1]} | " + " | ".join(cells) + " |")
+                  *condition_rows(vxp)]
+    return lines
+
+
+def condition_rows(evaluations: list[dict[str, Evaluation]]) -> list[str]:
+    """A table of R@1 / R@1% per (query condition -> database condition) and mode, each cell the mean over the
+    evaluations (one run's, or one per town) that have that pair."""
+    modes = [m for m in MODES if any(m in e for e in evaluations)]
+    lines = ["| query -> database | " + " | ".join(modes) + " |", "|---|" + "---|" * len(modes)]
+    for key in sorted({k for e in evaluations for m in modes if m in e for k in e[m].by_condition}):
+        cells = []
+        for m in modes:
+            found = [e[m].by_condition[key] for e in evaluations if m in e and key in e[m].by_condition]
+            if not found:
+                cells.append("-")
+                continue
+            r1 = float(np.mean([r.recall_at[0] for r in found]))
+            r1p = float(np.mean([r.recall_at_1_percent for r in found]))
+            cells.append(f"{_pct(r1)} / {_pct(r1p)}")
+        lines.append(f"| {key[0]} -> {key[1]} | " + " | ".join(cells) + " |")
     return lines
 
 
@@ -290,16 +297,8 @@ def write_report(
             lines.append(f"| {variant} | mean of {len(runs_)} | " + " | ".join(_cells(*[results[n] for n, _ in runs_])) + " |")
     lines += list(held_out)
     if "vxp" in results:
-        lines += ["", "## VXP per condition pair (query condition -> database condition; R@1 / R@1%)", ""]
-        modes = list(results["vxp"])
-        lines += ["| query -> database | " + " | ".join(modes) + " |", "|---|" + "---|" * len(modes)]
-        keys = sorted({k for m in modes for k in results["vxp"][m].by_condition})
-        for key in keys:
-            cells = []
-            for m in modes:
-                r = results["vxp"][m].by_condition.get(key)
-                cells.append("-" if r is None else f"{_pct(r.recall_at[0])} / {_pct(r.recall_at_1_percent)}")
-            lines.append(f"| {key[0]} -> {key[1]} | " + " | ".join(cells) + " |")
+        lines += ["", "## VXP per condition pair (query condition -> database condition; R@1 / R@1%)", "",
+                  *condition_rows([results["vxp"]])]
     if fits:
         lines += ["", "## How well the cloud descriptor copies the image descriptor", "",
                   ("R^2 of each sample's cloud descriptor against its image descriptor (1: a copy, 0: no better than the"

@@ -67,21 +67,28 @@ EVAL = Thresholds(positive_m=20.0, yaw_rad=0.5, min_time_gap_s=10.0)
 # --------------------------------------------------------------------------------------------- file formats
 
 
-def parse_calib(path: Path) -> dict[str, np.ndarray]:
-    """A KITTI calibration file: lines "KEY: numbers" (odometry calib.txt or object-benchmark calib/*.txt)."""
+def parse_calib(path: Path, keys: dict[str, int] | None = None,
+                expected: str = "KITTI calibration (P0-P3 and Tr lines)") -> dict[str, np.ndarray]:
+    """A "KEY: numbers" calibration file (KITTI's calib.txt and calib/*.txt, KITTI-360's perspective.txt). With
+    `keys` (name -> count of numbers) only those lines are read, each count checked, and every other line (such as
+    KITTI-360's calib_time) is skipped; without, every non-empty line must be "KEY: numbers"."""
     values: dict[str, np.ndarray] = {}
-    for number, line in enumerate(
-        require_file(path, "KITTI calibration (P0-P3 and Tr lines)").read_text().splitlines(), 1
-    ):
-        if not line.strip():
-            continue
+    for number, line in enumerate(require_file(path, expected).read_text().splitlines(), 1):
         key, sep, rest = line.partition(":")
+        key = key.strip()
+        if not line.strip() or (keys is not None and (not sep or key not in keys)):
+            continue
         try:
             if not sep:
                 raise ValueError
-            values[key.strip()] = np.array([float(v) for v in rest.split()], dtype=np.float64)
+            values[key] = np.array([float(v) for v in rest.split()], dtype=np.float64)
         except ValueError:
             raise DatasetError(f"{path}:{number}: expected 'KEY: numbers', got {line[:60]!r}") from None
+        if keys is not None and values[key].size != keys[key]:
+            raise DatasetError(f"{path}:{number}: {key} has {values[key].size} numbers, expected {keys[key]}")
+    missing = [k for k in keys or {} if k not in values]
+    if missing:
+        raise DatasetError(f"{path}: no {', '.join(missing)} line")
     return values
 
 

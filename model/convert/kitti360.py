@@ -47,16 +47,8 @@ import numpy as np
 from PIL import Image
 from tqdm import tqdm
 
-from model.convert.common import (
-    Summary,
-    enclosing_region,
-    finish,
-    pinhole_calibration,
-    require_dir,
-    require_file,
-    sample_by_distance,
-)
-from model.convert.kitti import camera2_from_cam0, homogeneous, read_rows
+from model.convert.common import Summary, enclosing_region, finish, pinhole_calibration, require_dir, sample_by_distance
+from model.convert.kitti import camera2_from_cam0, homogeneous, parse_calib, read_rows
 from model.data.format import Calibration, Header, PlaceDataset, Sample, Thresholds
 from model.errors import DatasetError
 
@@ -87,32 +79,10 @@ def drive_id(text: str) -> str:
 # --------------------------------------------------------------------------------------------- calibration
 
 
-def read_keyed(path: Path, keys: dict[str, int]) -> dict[str, np.ndarray]:
-    """The `keys` (name -> count of numbers) of a "KEY: values" file; other lines, numeric or not, are skipped."""
-    found: dict[str, np.ndarray] = {}
-    text = require_file(path, "KITTI-360 calibration ('KEY: values' lines)").read_text()
-    for number, line in enumerate(text.splitlines(), 1):
-        key, sep, rest = line.partition(":")
-        if not sep or key.strip() not in keys:
-            continue
-        try:
-            values = np.array([float(v) for v in rest.split()], dtype=np.float64)
-        except ValueError:
-            raise DatasetError(f"{path}:{number}: {key.strip()}: not numbers: {rest.strip()[:60]!r}") from None
-        if values.size != keys[key.strip()]:
-            raise DatasetError(
-                f"{path}:{number}: {key.strip()} has {values.size} numbers, expected {keys[key.strip()]}"
-            )
-        found[key.strip()] = values
-    missing = [k for k in keys if k not in found]
-    if missing:
-        raise DatasetError(f"{path}: no {', '.join(missing)} line")
-    return found
-
-
 def read_calibration(raw: Path, width: int, height: int) -> Calibration:
     folder = require_dir(raw / "calibration", "perspective.txt and calib_cam_to_velo.txt")
-    perspective = read_keyed(folder / "perspective.txt", {"P_rect_00": 12, "R_rect_00": 9})
+    perspective = parse_calib(folder / "perspective.txt", {"P_rect_00": 12, "R_rect_00": 9},
+                              "KITTI-360 calibration ('KEY: values' lines)")
     P = perspective["P_rect_00"].reshape(3, 4)
     R_rect = homogeneous(perspective["R_rect_00"].reshape(3, 3))
     velo_path = folder / "calib_cam_to_velo.txt"

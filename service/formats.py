@@ -210,10 +210,7 @@ def _headerless(data: bytes, layout: str, max_points: int, name: str) -> Decoded
     size = 4 * _COLUMNS[layout]
     if len(data) % size:
         raise BadInput(f"{name}: {len(data)} bytes is not a whole number of {layout} points ({size} bytes each)")
-    count = len(data) // size
-    if count > max_points:
-        raise TooLarge(f"{label}: {count} points exceed the limit of {max_points} (VXP_MAX_POINTS)")
-    records = _records(data, layout)
+    records = _records(data, layout)  # a view of the bytes: check_cloud refuses too many points before copying
     points = check_cloud(records[:, :4], max_points, label)  # xyzir: the ring is dropped
     return Decoded("cloud", "bin", points, layout, _precision(points, [records.dtype] * 3))
 

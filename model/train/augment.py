@@ -4,6 +4,8 @@ Images (stage 1): ColorJitter(brightness 0.1, contrast 0.1, saturation 0.1, hue 
 RandomAffine(+-5 deg, translate 0.1), same semantics as torchvision's transforms.
 Clouds (stage 3): random rigid transform (+-1.5 m, yaw +-10 deg, pitch/roll +-2 deg), and the joint mirror of
 image and cloud with p = 0.5 (image horizontal flip, cloud y -> -y).
+Scans (stage 2, not in the reference; off unless a preset sets it): point dropout and intensity scaling, which
+leave every kept point where it was, so the voxels still project onto the pixels whose features they regress.
 All take an explicit torch.Generator so a run is reproducible.
 """
 
@@ -32,6 +34,18 @@ class CloudAugmentConfig:
     yaw_deg: float = 10.0
     pitch_roll_deg: float = 2.0
     mirror_p: float = 0.5
+
+
+@dataclass(frozen=True)
+class ScanAugmentConfig:
+    point_dropout: float = 0.0  # a scan keeps a share of its points drawn uniformly from [1 - point_dropout, 1]
+    intensity_scale: float = 0.0  # intensities times a factor drawn uniformly from [1 - s, 1 + s], per scan
+
+    def __post_init__(self) -> None:
+        if not 0.0 <= self.point_dropout < 1.0:
+            raise ValueError(f"point_dropout must be in [0, 1), got {self.point_dropout}")
+        if not 0.0 <= self.intensity_scale < 1.0:
+            raise ValueError(f"intensity_scale must be in [0, 1), got {self.intensity_scale}")
 
 
 def _uniform(g: torch.Generator, low: float, high: float, n: int | None = None) -> torch.Tensor:
@@ -137,3 +151,15 @@ def joint_mirror(image: torch.Tensor, points: torch.Tensor) -> tuple[torch.Tenso
     mirrored = points.clone()
     mirrored[:, 1] = -points[:, 1]
     return image.flip(-1), mirrored
+
+
+def augment_scan(points: torch.Tensor, cfg: ScanAugmentConfig, g: torch.Generator) -> torch.Tensor:
+    """N x 4 points (x, y, z, intensity): a random subset of them, their intensities scaled; positions untouched."""
+    out = points
+    if cfg.point_dropout > 0:
+        keep = float(_uniform(g, 1.0 - cfg.point_dropout, 1.0))
+        out = out[torch.rand(len(out), generator=g) < keep]
+    if cfg.intensity_scale > 0:
+        out = out.clone()
+        out[:, 3] *= float(_uniform(g, 1.0 - cfg.intensity_scale, 1.0 + cfg.intensity_scale))
+    return out

@@ -7,6 +7,7 @@ projected voxel (inverse-depth-weighted Smooth L1).
 
 from __future__ import annotations
 
+from functools import partial
 from pathlib import Path
 
 import numpy as np
@@ -15,12 +16,13 @@ import torch
 from model.data.format import PlaceDataset
 from model.data.geometry import train_test_split
 from model.data.loading import ImageCache, cloud_tensor
-from model.data.pipeline import prepared
+from model.data.pipeline import batch_generator, prepared
 from model.nets.cloud_network import CloudNetwork, CloudNetworkConfig
 from model.nets.image_network import ImageNetwork
 from model.nets.loaders import LOCAL_STAGE, cloud_checkpoint, load_image_network
 from model.nets.projection import PixelFeatures
 from model.nets.sparse_conv import SparseTensor
+from model.train.augment import ScanAugmentConfig, augment_scan
 from model.train.losses import local_loss
 from model.train.run_config import LocalTrainConfig
 from model.train.runner import StageRun, adam_with_step_decay, autocast, fit, shuffled_batches, use_sparse_backend
@@ -47,10 +49,12 @@ def encode_prepared(
 
 
 def prepare_local_batch(
-    dataset: PlaceDataset, images: ImageCache, net: CloudNetwork, batch: np.ndarray
+    dataset: PlaceDataset, images: ImageCache, net: CloudNetwork, augment: ScanAugmentConfig, rng: torch.Generator,
+    batch: np.ndarray,
 ) -> tuple[torch.Tensor, tuple[torch.Tensor, ...], int]:
-    """In the input pipeline, on the CPU: the batch's images and its voxelised clouds."""
-    return images.batch(batch), net.voxelize([cloud_tensor(dataset, i) for i in batch]), len(batch)
+    """In the input pipeline, on the CPU: the batch's images and its voxelised, augmented clouds."""
+    clouds = [augment_scan(cloud_tensor(dataset, i), augment, rng) for i in batch]
+    return images.batch(batch), net.voxelize(clouds), len(batch)
 
 
 def local_forward(
@@ -79,8 +83,8 @@ def train_local(
     net = CloudNetwork(calibration, cloud_cfg, cfg.sparse_backend).to(device)
     optimizer, scheduler = adam_with_step_decay(net.parameters(), cfg)
 
-    def load(position: int, batch: np.ndarray) -> tuple[torch.Tensor, tuple[torch.Tensor, ...], int]:
-        return prepare_local_batch(dataset, images, net, batch)
+    def load(epoch: int, position: int, batch: np.ndarray) -> tuple[torch.Tensor, tuple[torch.Tensor, ...], int]:
+        return prepare_local_batch(dataset, images, net, cfg.augment, batch_generator(seed, epoch, position), batch)
 
     def step(batch: tuple[torch.Tensor, tuple[torch.Tensor, ...], int]):
         projected, loss = local_forward(net, teacher, batch, cfg.precision, device)
@@ -88,7 +92,7 @@ def train_local(
 
     steps = fit(
         run, net, optimizer, scheduler, cfg.epochs,
-        lambda epoch: prepared(shuffled_batches(train_idx, cfg.batch_size, seed, epoch), load, workers, device),
+        lambda epoch: prepared(shuffled_batches(train_idx, cfg.batch_size, seed, epoch), partial(load, epoch), workers, device),
         step, "stage 2 local", progress, precision=cfg.precision,
     )
     run.finish(cloud_checkpoint(net, cloud_cfg, calibration), {"epochs": cfg.epochs, "steps": steps, "train_samples": len(train_idx)})

@@ -19,7 +19,7 @@ from model.nets.cloud_network import CloudNetworkConfig
 from model.nets.image_network import ImageNetworkConfig
 from model.nets.loaders import CONFIG_NAME, run_config_path
 from model.nets.voxel_network import SPARSE_BACKENDS
-from model.train.augment import CloudAugmentConfig
+from model.train.augment import CloudAugmentConfig, ScanAugmentConfig
 from model.train.image_stage import ImageTrainConfig
 from model.train.runner import OptimizerConfig, check_precision
 
@@ -34,6 +34,7 @@ class LocalTrainConfig(OptimizerConfig):
     """Stage 2 (reference: Adam lr 1e-4, weight decay 1e-6, batch 8, 30 epochs, x0.95 every 2 epochs)."""
 
     batch_size: int = 8
+    augment: ScanAugmentConfig = field(default_factory=ScanAugmentConfig)  # none by default, as the reference
     precision: str = "fp32"  # fp32 | bf16 | fp16: the cloud encoder under autocast (model/train/runner.py)
     sparse_backend: str = "torch"  # torch (this project's, exports to TorchScript) | spconv (where installed)
 

@@ -4,14 +4,17 @@ from __future__ import annotations
 
 import math
 
+import pytest
 import torch
 
 from model.train.augment import (
     CloudAugmentConfig,
     ImageAugmentConfig,
+    ScanAugmentConfig,
     _hsv_to_rgb,
     _rgb_to_hsv,
     augment_images,
+    augment_scan,
     joint_mirror,
     random_affine,
     random_rigid,
@@ -75,3 +78,26 @@ def test_rigid_transform_stays_within_bounds_and_keeps_distances() -> None:
     # A rotation of <= 10 deg about the origin moves the centroid by at most |c| * 2 sin(5 deg), plus 1.5 m per axis.
     bound = points[:, :3].mean(0).norm() * 2 * math.sin(math.radians(5.2)) + 1.5
     assert (centroid_shift <= bound + 1e-4).all()
+
+
+def test_scan_augmentation_keeps_positions_and_draws_per_seed() -> None:
+    points = torch.rand(2000, 4) * torch.tensor([40.0, 40.0, 5.0, 1.0])
+    cfg = ScanAugmentConfig(point_dropout=0.5, intensity_scale=0.3)
+    a = augment_scan(points, cfg, torch.Generator().manual_seed(1))
+    assert torch.equal(a, augment_scan(points, cfg, torch.Generator().manual_seed(1)))
+    assert not torch.equal(a, augment_scan(points, cfg, torch.Generator().manual_seed(2)))
+    assert 0.45 * len(points) < len(a) < len(points)
+    # every kept point is one of the scan's, at the same place, its intensity scaled by one factor in [0.7, 1.3]
+    match = (a[:, None, :3] == points[None, :, :3]).all(-1)
+    assert (match.sum(1) == 1).all()
+    ratio = a[:, 3] / points[match.int().argmax(1), 3]
+    assert torch.allclose(ratio, ratio[0].expand_as(ratio)) and 0.7 <= float(ratio[0]) <= 1.3
+
+
+def test_scan_augmentation_off_is_identity_and_bad_strengths_are_refused() -> None:
+    points = torch.rand(100, 4)
+    assert torch.equal(augment_scan(points, ScanAugmentConfig(), torch.Generator().manual_seed(0)), points)
+    with pytest.raises(ValueError, match="point_dropout"):
+        ScanAugmentConfig(point_dropout=1.0)
+    with pytest.raises(ValueError, match="intensity_scale"):
+        ScanAugmentConfig(intensity_scale=-0.1)

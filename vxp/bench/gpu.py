@@ -325,7 +325,7 @@ def cloud_stage_steps(
     local_scalers = grad_scalers(device)
 
     def local_load(position: int, batch: np.ndarray) -> tuple:
-        return prepare_local_batch(dataset, images, net, batch)
+        return prepare_local_batch(dataset, images, net, cfg.train_local.augment, batch_generator(cfg.seed, 0, position), batch)
 
     def local_output(batch: tuple, precision: str) -> tuple[torch.Tensor, torch.Tensor]:
         projected, loss = local_forward(net, teacher, batch, precision, device)

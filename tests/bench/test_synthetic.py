@@ -128,6 +128,19 @@ def test_held_out_towns_have_each_towns_row_their_mean_and_vxps_conditions() -> 
     assert held_out_lines("t", "n", {}) == []
 
 
+def test_condition_pairs_without_evaluated_queries_have_no_row() -> None:
+    from model.eval.recall import Evaluation, MeanRecall
+    from vxp.bench.synthetic import MODES, condition_rows
+
+    nan = np.array([np.nan, np.nan])
+    by_condition = {("day", "day"): MeanRecall(nan, float("nan"), 0, 0, 300),  # two towns' day runs: no shared place
+                    ("night", "day"): MeanRecall(np.array([10.0, 20.0]), 30.0, 1, 300, 0)}
+    evaluation = Evaluation(MeanRecall(np.array([10.0, 20.0]), 30.0, 1, 300, 0), by_condition)
+    text = "\n".join(condition_rows([{m: evaluation for m in MODES}]))
+    assert "| night -> day | 10.0 / 30.0 |" in text
+    assert "day -> day" not in text and "n/a" not in text
+
+
 def test_several_training_towns_are_merged_and_held_out_towns_evaluated_whole(town, trained, tmp_path) -> None:
     import argparse
     import shutil

@@ -240,20 +240,23 @@ def held_out_lines(title: str, note: str, towns: dict[int, dict[str, dict[str, E
 
 def condition_rows(evaluations: list[dict[str, Evaluation]]) -> list[str]:
     """A table of R@1 / R@1% per (query condition -> database condition) and mode, each cell the mean over the
-    evaluations (one run's, or one per town) that have that pair."""
+    evaluations (one run's, or one per town) that have that pair with queries evaluated. Pairs without (on merged
+    towns, the runs of two towns, which share no place) have no row."""
     modes = [m for m in MODES if any(m in e for e in evaluations)]
     lines = ["| query -> database | " + " | ".join(modes) + " |", "|---|" + "---|" * len(modes)]
     for key in sorted({k for e in evaluations for m in modes if m in e for k in e[m].by_condition}):
         cells = []
         for m in modes:
             found = [e[m].by_condition[key] for e in evaluations if m in e and key in e[m].by_condition]
+            found = [r for r in found if r.num_pairs]
             if not found:
                 cells.append("-")
                 continue
             r1 = float(np.mean([r.recall_at[0] for r in found]))
             r1p = float(np.mean([r.recall_at_1_percent for r in found]))
             cells.append(f"{_pct(r1)} / {_pct(r1p)}")
-        lines.append(f"| {key[0]} -> {key[1]} | " + " | ".join(cells) + " |")
+        if any(cell != "-" for cell in cells):
+            lines.append(f"| {key[0]} -> {key[1]} | " + " | ".join(cells) + " |")
     return lines
 
 

@@ -21,6 +21,7 @@ does to recall: benchmarks/validation.md.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from functools import partial
 from pathlib import Path
 
@@ -29,14 +30,16 @@ import torch
 from tqdm import tqdm
 
 from model.data.format import PlaceDataset
+from model.data.geometry import non_negatives
 from model.data.loading import ImageCache, cloud_tensor
 from model.data.pipeline import batch_generator, prepared
+from model.errors import VxpError
 from model.nets.cloud_network import CloudNetwork, CloudNetworkConfig
 from model.nets.image_network import ImageNetwork
 from model.nets.loaders import GLOBAL_STAGE, LOCAL_STAGE, checkpoint_path, cloud_checkpoint, load_cloud_network
 from model.train.augment import CloudAugmentConfig, joint_mirror, random_rigid
 from model.train.local_stage import encode_prepared, teacher_and_images
-from model.train.losses import global_loss
+from model.train.losses import cross_modal_contrast, global_loss
 from model.train.run_config import GlobalTrainConfig
 from model.train.runner import StageRun, adam_with_step_decay, fit, shuffled_batches, use_sparse_backend
 
@@ -56,16 +59,56 @@ def prepare_global_batch(
     return torch.stack([image for image, _ in pairs]), net.voxelize([cloud for _, cloud in pairs]), len(pairs)
 
 
+@dataclass(frozen=True)
+class ImageBank:
+    """The frozen teacher's descriptors of every training image: the other places of the contrast term."""
+
+    descriptors: torch.Tensor  # N x D, on the training device
+    xy: np.ndarray  # N x 2, their places
+    negative_m: float  # a bank row farther than this from a sample is not of its place
+    weight: float
+    temperature: float
+
+    def negatives(self, batch_xy: np.ndarray) -> torch.Tensor:
+        """B x N: which bank rows are of other places than each sample's (computed in the input pipeline)."""
+        mask = np.ones((len(batch_xy), len(self.xy)), dtype=bool)
+        for i, near in enumerate(non_negatives(batch_xy, self.xy, self.negative_m)):
+            mask[i, near] = False
+        return torch.from_numpy(mask)
+
+    def loss(self, descriptors: torch.Tensor, target: torch.Tensor, negatives: torch.Tensor) -> torch.Tensor:
+        bank_negatives = negatives.to(descriptors.device)
+        return self.weight * cross_modal_contrast(descriptors, target, self.descriptors, bank_negatives, self.temperature)
+
+
+def image_bank(
+    dataset: PlaceDataset, teacher: ImageNetwork, images: ImageCache, indices: np.ndarray, cfg: GlobalTrainConfig,
+    device: torch.device | str, progress: bool = True, batch_size: int = 64,
+) -> ImageBank:
+    negative_m = dataset.header.train.negative_m
+    if negative_m is None:
+        raise VxpError("train_global.contrast needs negative_m in the dataset header's train thresholds")
+    with torch.no_grad():
+        rows = [teacher(images.batch(indices[start : start + batch_size]).to(device))[1]
+                for start in tqdm(range(0, len(indices), batch_size), desc="stage 3 image bank", disable=not progress,
+                                  leave=False)]
+    return ImageBank(torch.cat(rows), dataset.positions(indices), negative_m, cfg.contrast, cfg.contrast_temperature)
+
+
 def global_forward(
-    net: CloudNetwork, teacher: ImageNetwork, batch: tuple[torch.Tensor, tuple[torch.Tensor, ...], int],
-    precision: str, device: torch.device | str,
+    net: CloudNetwork, teacher: ImageNetwork, batch: tuple, precision: str, device: torch.device | str,
+    bank: ImageBank | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """A prepared batch on the device: the teacher's descriptors, the cloud descriptors, the global loss."""
-    image_batch, voxelized, size = batch
+    """A prepared batch on the device: the teacher's descriptors, the cloud descriptors, the global loss (with
+    the contrast term against `bank` when given; the batch then ends with its B x N bank negatives)."""
+    image_batch, voxelized, size = batch[:3]
     with torch.no_grad():
         _, target = teacher(image_batch.to(device, non_blocking=True))
     descriptors = net.describe(net.project(encode_prepared(net, voxelized, size, precision, device)), size)
-    return descriptors, global_loss(descriptors, target)
+    loss = global_loss(descriptors, target)
+    if bank is not None:
+        loss = loss + bank.loss(descriptors, target, batch[3])
+    return descriptors, loss
 
 
 def train_global(
@@ -88,12 +131,14 @@ def train_global(
         # epoch 0's batches: the batch statistics the first steps will see
         least_squares_head(net, dataset, teacher, images, shuffled_batches(train_idx, cfg.batch_size, seed, 0), progress)
     optimizer, scheduler = adam_with_step_decay(net.parameters(), cfg)
+    bank = image_bank(dataset, teacher, images, train_idx, cfg, device, progress) if cfg.contrast else None
 
-    def load(epoch: int, position: int, batch: np.ndarray) -> tuple[torch.Tensor, tuple[torch.Tensor, ...], int]:
-        return prepare_global_batch(dataset, images, net, cfg.augment, batch_generator(seed, epoch, position), batch)
+    def load(epoch: int, position: int, batch: np.ndarray) -> tuple:
+        prepared = prepare_global_batch(dataset, images, net, cfg.augment, batch_generator(seed, epoch, position), batch)
+        return prepared if bank is None else (*prepared, bank.negatives(dataset.positions(batch)))
 
-    def step(batch: tuple[torch.Tensor, tuple[torch.Tensor, ...], int]):
-        _, loss = global_forward(net, teacher, batch, cfg.precision, device)
+    def step(batch: tuple):
+        _, loss = global_forward(net, teacher, batch, cfg.precision, device, bank)
         return loss, {"loss": float(loss.detach())}
 
     steps = fit(

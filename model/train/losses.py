@@ -131,3 +131,21 @@ def global_loss(cloud_descriptors: torch.Tensor, image_descriptors: torch.Tensor
             f"and {tuple(image_descriptors.shape)}"
         )
     return F.smooth_l1_loss(cloud_descriptors, image_descriptors.detach(), beta=beta)
+
+
+def cross_modal_contrast(
+    cloud_descriptors: torch.Tensor, image_descriptors: torch.Tensor, bank: torch.Tensor, negatives: torch.Tensor,
+    temperature: float,
+) -> torch.Tensor:
+    """Not in the paper: InfoNCE of each point-cloud descriptor g(P_i) against its own place's image descriptor
+    f(I_i) among the image descriptors of every other training place (`bank`, N x D; negatives[i, j]: bank row j
+    is not of sample i's place), logits the negative squared Euclidean distances over `temperature`, the
+    distance that retrieval ranks by. The regression of eq. 5 alone is indifferent to how a cloud descriptor's
+    error lies against other places; this term is the 3D-2D ranking itself."""
+    if negatives.shape != (cloud_descriptors.shape[0], bank.shape[0]) or negatives.dtype != torch.bool:
+        raise ValueError(f"negatives must be a B x N bool tensor for B = {cloud_descriptors.shape[0]} clouds and "
+                         f"N = {bank.shape[0]} bank rows, got {negatives.dtype} {tuple(negatives.shape)}")
+    own = -(cloud_descriptors - image_descriptors.detach()).pow(2).sum(1, keepdim=True)
+    others = -(cloud_descriptors.pow(2).sum(1, keepdim=True) - 2 * cloud_descriptors @ bank.T + bank.pow(2).sum(1))
+    logits = torch.cat([own, others.masked_fill(~negatives, float("-inf"))], 1) / temperature
+    return F.cross_entropy(logits, torch.zeros(len(logits), dtype=torch.long, device=logits.device))

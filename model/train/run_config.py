@@ -52,12 +52,17 @@ class GlobalTrainConfig(OptimizerConfig):
     features before fine-tuning (model/train/global_stage.py says why).
     recalibrate_bias: after the last epoch, shift the head's bias by the mean residual (teacher minus cloud
     descriptor) of the training samples as evaluation computes them (eval mode, no augmentation), the
-    least-squares bias for the trained weights. Not in the reference; model/train/global_stage.py says why."""
+    least-squares bias for the trained weights. Not in the reference; model/train/global_stage.py says why.
+    contrast: the weight of a cross-modal InfoNCE term beside eq. 5's regression (0: the paper's loss alone;
+    model/train/losses.py cross_modal_contrast), against every training image's descriptor, at
+    `contrast_temperature` (in squared descriptor distance)."""
 
     batch_size: int = 8
     init: Literal["local", "scratch"] = "local"
     head: Literal["random", "least_squares"] = "random"
     recalibrate_bias: bool = False
+    contrast: float = 0.0
+    contrast_temperature: float = 1.0
     augment: CloudAugmentConfig = field(default_factory=CloudAugmentConfig)
     precision: str = "fp32"  # as in LocalTrainConfig
     sparse_backend: str = "torch"  # as in LocalTrainConfig; the weights are the same whichever trained them
@@ -65,6 +70,9 @@ class GlobalTrainConfig(OptimizerConfig):
     def __post_init__(self) -> None:
         check_precision(self.precision, "train_global")
         check_sparse_backend(self.sparse_backend, "train_global")
+        if self.contrast < 0 or self.contrast_temperature <= 0:
+            raise VxpError(f"train_global.contrast must be >= 0 and contrast_temperature > 0, got {self.contrast} and "
+                           f"{self.contrast_temperature}")
 
 
 @dataclass(frozen=True)

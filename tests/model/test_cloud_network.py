@@ -147,3 +147,10 @@ def test_stage_precision_is_checked():
         GlobalTrainConfig(precision="half")
     with pytest.raises(VxpError, match="train_global.sparse_backend must be one of torch, spconv"):
         GlobalTrainConfig(sparse_backend="minkowski")
+
+
+def test_stage_three_contrast_settings_are_checked():
+    with pytest.raises(VxpError, match="train_global.contrast must be >= 0"):
+        GlobalTrainConfig(contrast=-0.1)
+    with pytest.raises(VxpError, match="contrast_temperature > 0"):
+        GlobalTrainConfig(contrast=0.1, contrast_temperature=0.0)

@@ -3,7 +3,7 @@ import math
 import pytest
 import torch
 
-from model.train.losses import batch_hard_triplet_loss, global_loss, local_loss
+from model.train.losses import batch_hard_triplet_loss, cross_modal_contrast, global_loss, local_loss
 
 
 def _masks(pos_pairs, neg_pairs, b):
@@ -147,3 +147,24 @@ def test_global_loss_value_and_frozen_target():
     assert image.grad is None and cloud.grad is not None
     with pytest.raises(ValueError, match="same shape"):
         global_loss(cloud, image[:1])
+
+
+def test_cross_modal_contrast_hand_computed_and_masked_bank_rows_ignored():
+    cloud = torch.tensor([[0.0, 0.0]], requires_grad=True)
+    own = torch.tensor([[1.0, 0.0]])  # squared distance 1
+    bank = torch.tensor([[0.0, 2.0], [1.0, 0.0], [0.0, 0.5]])  # 4; the same place as `own`; 0.25 (masked out)
+    negatives = torch.tensor([[True, False, False]])
+    loss = cross_modal_contrast(cloud, own, bank, negatives, temperature=2.0)
+    expected = -math.log(math.exp(-1 / 2) / (math.exp(-1 / 2) + math.exp(-4 / 2)))
+    assert float(loss) == pytest.approx(expected, rel=1e-6)
+    loss.backward()
+    assert cloud.grad is not None and float(cloud.grad[0, 0]) < 0  # pulled towards its own image descriptor
+
+
+def test_cross_modal_contrast_pushes_a_descriptor_off_another_places_image():
+    bank = torch.tensor([[1.0, 0.0], [0.0, 1.0]])
+    near_other = cross_modal_contrast(torch.tensor([[0.1, 0.9]]), bank[:1], bank, torch.tensor([[False, True]]), 1.0)
+    near_own = cross_modal_contrast(torch.tensor([[0.9, 0.1]]), bank[:1], bank, torch.tensor([[False, True]]), 1.0)
+    assert float(near_own) < float(near_other)
+    with pytest.raises(ValueError, match="B x N bool"):
+        cross_modal_contrast(torch.zeros(2, 2), torch.zeros(2, 2), bank, torch.ones(1, 2, dtype=torch.bool), 1.0)

@@ -122,6 +122,35 @@ def test_stages_two_and_three_train_in_bf16(trained: Path, town: Path, tmp_path:
     assert first != first_fp32 and abs(first - first_fp32) <= 0.05 * first_fp32
 
 
+def _first_loss(stage_dir: Path) -> float:
+    return float((stage_dir / "losses.csv").read_text().splitlines()[1].split(",")[2])
+
+
+def test_stage_two_augments_scans_and_stage_three_adds_the_contrast_term(trained: Path, town: Path, tmp_path: Path) -> None:
+    from model.train.global_stage import train_global
+    from model.train.local_stage import train_local
+
+    ds = read_dataset(town)
+    cfg = new_run_config(town, "cpu", [*TINY, "train_local.augment.point_dropout=0.5", "train_global.contrast=0.1"])
+    augmented = tmp_path / "augmented"
+    (augmented / "image").mkdir(parents=True)
+    for name in ("model.pt", "summary.json"):
+        (augmented / "image" / name).write_bytes((trained / "image" / name).read_bytes())
+    train_local(augmented, ds, cfg.cloud, cfg.train_local, cfg.seed, progress=False)
+    # the same weights and batch at the first step, fewer points: another loss
+    assert np.isfinite(_first_loss(augmented / "local")) and _first_loss(augmented / "local") != _first_loss(trained / "local")
+
+    contrast = tmp_path / "contrast"
+    for stage in ("image", "local"):
+        (contrast / stage).mkdir(parents=True)
+        for name in ("model.pt", "summary.json"):
+            (contrast / stage / name).write_bytes((trained / stage / name).read_bytes())
+    train_global(contrast, ds, cfg.cloud, cfg.train_global, cfg.seed, progress=False)
+    # the first step is the plain run's (same head, batch and augmentation) plus a positive InfoNCE term
+    assert _first_loss(contrast / "global") > _first_loss(trained / "global")
+    assert (contrast / "global" / "model.pt").is_file()
+
+
 def test_least_squares_head_minimises_the_squared_error(trained: Path, town: Path) -> None:
     """The stage-3 head init: fitted to train-mode features (what the first steps see), with BatchNorm's running
     statistics left as they were; no small change of the fitted head lowers its squared error on the samples

@@ -99,6 +99,17 @@ def test_cpu_wide_is_cpu_with_the_wider_cloud_network(tmp_path: Path) -> None:
     assert dataclasses.replace(wide, cloud=cpu.cloud) == cpu
 
 
+def test_cpu_towns_is_cpu_with_the_multi_town_epochs_and_the_contrast_term(tmp_path: Path) -> None:
+    from model.train.run_config import new_run_config
+
+    cpu, towns = (new_run_config(tmp_path, name) for name in ("cpu", "cpu-towns"))
+    assert (towns.train_image.epochs, towns.train_local.epochs, towns.train_global.epochs) == (14, 3, 3)
+    assert towns.train_global.contrast == 0.01 and cpu.train_global.contrast == 0.0
+    assert dataclasses.replace(
+        towns, train_image=cpu.train_image, train_local=cpu.train_local, train_global=cpu.train_global
+    ) == cpu
+
+
 def test_a_relative_pretrained_path_is_the_package_s_in_a_preset_and_the_working_folder_s_on_the_command_line(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:

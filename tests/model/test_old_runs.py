@@ -29,7 +29,9 @@ def _old_run(trained: Path, town: Path, dest: Path) -> Path:
 
 # Settings added since, each with the default that keeps an old run's behaviour: (section, line written).
 ADDED = {("train_image", "precision: fp32"), ("train_local", "sparse_backend: torch"),
-         ("train_global", "sparse_backend: torch")}
+         ("train_global", "sparse_backend: torch"), ("train_local", "augment:"), ("train_local", "point_dropout: 0.0"),
+         ("train_local", "intensity_scale: 0.0"), ("train_global", "contrast: 0.0"),
+         ("train_global", "contrast_temperature: 1.0")}
 
 
 def _lines_by_section(text: str) -> set[tuple[str, str]]:

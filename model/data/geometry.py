@@ -57,6 +57,15 @@ def non_negatives(query_xy: np.ndarray, db_xy: np.ndarray, negative_m: float) ->
     return [np.asarray(sorted(c), dtype=np.int64) for c in cKDTree(db_xy).query_ball_point(query_xy, r=negative_m)]
 
 
+def negative_mask(query_xy: np.ndarray, db_xy: np.ndarray, negative_m: float) -> np.ndarray:
+    """Q x N bool: which database entries are negatives of each query (farther than `negative_m`)."""
+    query_xy = np.asarray(query_xy, dtype=np.float64).reshape(-1, 2)
+    mask = np.ones((len(query_xy), len(np.asarray(db_xy).reshape(-1, 2))), dtype=bool)
+    for i, near in enumerate(non_negatives(query_xy, db_xy, negative_m)):
+        mask[i, near] = False
+    return mask
+
+
 def in_test_regions(xy: np.ndarray, regions: tuple[Region, ...] | list[Region]) -> np.ndarray:
     """Boolean mask: which (northing, easting) rows fall inside any test region."""
     xy = np.asarray(xy, dtype=np.float64).reshape(-1, 2)

@@ -30,7 +30,7 @@ import torch
 from tqdm import tqdm
 
 from model.data.format import PlaceDataset
-from model.data.geometry import non_negatives
+from model.data.geometry import negative_mask
 from model.data.loading import ImageCache, cloud_tensor
 from model.data.pipeline import batch_generator, prepared
 from model.errors import VxpError
@@ -71,10 +71,7 @@ class ImageBank:
 
     def negatives(self, batch_xy: np.ndarray) -> torch.Tensor:
         """B x N: which bank rows are of other places than each sample's (computed in the input pipeline)."""
-        mask = np.ones((len(batch_xy), len(self.xy)), dtype=bool)
-        for i, near in enumerate(non_negatives(batch_xy, self.xy, self.negative_m)):
-            mask[i, near] = False
-        return torch.from_numpy(mask)
+        return torch.from_numpy(negative_mask(batch_xy, self.xy, self.negative_m))
 
     def loss(self, descriptors: torch.Tensor, target: torch.Tensor, negatives: torch.Tensor) -> torch.Tensor:
         bank_negatives = negatives.to(descriptors.device)

@@ -17,7 +17,7 @@ import torch
 from torch.utils.data import Sampler
 
 from model.data.format import PlaceDataset, Thresholds
-from model.data.geometry import non_negatives, positives
+from model.data.geometry import negative_mask, positives
 from model.errors import VxpError
 from model.train.losses import TripletStats
 
@@ -80,10 +80,9 @@ def pair_masks(xy: np.ndarray, yaw: np.ndarray, thresholds: Thresholds) -> tuple
     xy = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
     b = len(xy)
     pos = np.zeros((b, b), dtype=bool)
-    neg = np.ones((b, b), dtype=bool)
-    for i, (p, near) in enumerate(zip(positives(xy, yaw, xy, yaw, t), non_negatives(xy, xy, t.negative_m))):
+    for i, p in enumerate(positives(xy, yaw, xy, yaw, t)):
         pos[i, p] = True
-        neg[i, near] = False
+    neg = negative_mask(xy, xy, t.negative_m)
     np.fill_diagonal(pos, False)
     np.fill_diagonal(neg, False)
     return torch.from_numpy(pos), torch.from_numpy(neg)

@@ -98,6 +98,19 @@ def test_a_second_training_process_on_a_run_folder_is_refused(trained: Path, cap
     assert (trained / "global" / "losses.csv").read_bytes() == before
 
 
+def _first_loss(stage_dir: Path) -> float:
+    return float((stage_dir / "losses.csv").read_text().splitlines()[1].split(",")[2])
+
+
+def _copy_stages(trained: Path, run: Path, stages: tuple[str, ...]) -> Path:
+    """A new run folder holding the finished `stages` of the trained run (their weights and summaries)."""
+    for stage in stages:
+        (run / stage).mkdir(parents=True)
+        for name in ("model.pt", "summary.json"):
+            (run / stage / name).write_bytes((trained / stage / name).read_bytes())
+    return run
+
+
 def test_stages_two_and_three_train_in_bf16(trained: Path, town: Path, tmp_path: Path) -> None:
     """precision bf16: the encoder under autocast, everything saved in fp32, losses close to the fp32 run's."""
     from model.train.global_stage import train_global
@@ -105,10 +118,7 @@ def test_stages_two_and_three_train_in_bf16(trained: Path, town: Path, tmp_path:
 
     ds = read_dataset(town)
     cfg = new_run_config(town, "cpu", [*TINY, "train_local.precision=bf16", "train_global.precision=bf16"])
-    run = tmp_path / "bf16"
-    (run / "image").mkdir(parents=True)
-    for name in ("model.pt", "summary.json"):
-        (run / "image" / name).write_bytes((trained / "image" / name).read_bytes())
+    run = _copy_stages(trained, tmp_path / "bf16", ("image",))
     train_local(run, ds, cfg.cloud, cfg.train_local, cfg.seed, progress=False)
     train_global(run, ds, cfg.cloud, cfg.train_global, cfg.seed, progress=False)
     for stage in ("local", "global"):
@@ -117,13 +127,8 @@ def test_stages_two_and_three_train_in_bf16(trained: Path, town: Path, tmp_path:
         losses = [float(row.split(",")[2]) for row in (run / stage / "losses.csv").read_text().splitlines()[1:]]
         assert losses and all(np.isfinite(losses))
     # stage 2's first step has the fp32 run's weights and batch: the losses differ by bf16 rounding only
-    first = float((run / "local" / "losses.csv").read_text().splitlines()[1].split(",")[2])
-    first_fp32 = float((trained / "local" / "losses.csv").read_text().splitlines()[1].split(",")[2])
+    first, first_fp32 = _first_loss(run / "local"), _first_loss(trained / "local")
     assert first != first_fp32 and abs(first - first_fp32) <= 0.05 * first_fp32
-
-
-def _first_loss(stage_dir: Path) -> float:
-    return float((stage_dir / "losses.csv").read_text().splitlines()[1].split(",")[2])
 
 
 def test_stage_two_augments_scans_and_stage_three_adds_the_contrast_term(trained: Path, town: Path, tmp_path: Path) -> None:
@@ -132,19 +137,12 @@ def test_stage_two_augments_scans_and_stage_three_adds_the_contrast_term(trained
 
     ds = read_dataset(town)
     cfg = new_run_config(town, "cpu", [*TINY, "train_local.augment.point_dropout=0.5", "train_global.contrast=0.1"])
-    augmented = tmp_path / "augmented"
-    (augmented / "image").mkdir(parents=True)
-    for name in ("model.pt", "summary.json"):
-        (augmented / "image" / name).write_bytes((trained / "image" / name).read_bytes())
+    augmented = _copy_stages(trained, tmp_path / "augmented", ("image",))
     train_local(augmented, ds, cfg.cloud, cfg.train_local, cfg.seed, progress=False)
     # the same weights and batch at the first step, fewer points: another loss
     assert np.isfinite(_first_loss(augmented / "local")) and _first_loss(augmented / "local") != _first_loss(trained / "local")
 
-    contrast = tmp_path / "contrast"
-    for stage in ("image", "local"):
-        (contrast / stage).mkdir(parents=True)
-        for name in ("model.pt", "summary.json"):
-            (contrast / stage / name).write_bytes((trained / stage / name).read_bytes())
+    contrast = _copy_stages(trained, tmp_path / "contrast", ("image", "local"))
     train_global(contrast, ds, cfg.cloud, cfg.train_global, cfg.seed, progress=False)
     # the first step is the plain run's (same head, batch and augmentation) plus a positive InfoNCE term
     assert _first_loss(contrast / "global") > _first_loss(trained / "global")

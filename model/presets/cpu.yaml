@@ -1,5 +1,5 @@
 # CPU preset: all three stages on the `small` synthetic town (1,200 samples) on 2 cores, under an hour. What it
-# changes from `paper`, and why (the studies behind each choice: benchmarks/validation.md, synthetic.md, training.md):
+# changes from `paper`, and why (the studies behind each choice: benchmarks/validation.md, synthetic-one-town.md, training.md):
 # - image network: ImageNet MobileNetV2 cut at stride 16 (96 channels, a 10 x 8 local map) at 160 x 128 instead of
 #   DINO ViT-S/8 at 224: no DINO weights offline, and ViT-S/8 is too slow for 2 cores (the paper's backbone ablation
 #   also swapped backbones). Stride 16 retrieved better than stride 8 in every mode on the validation split.

@@ -6,7 +6,7 @@ Augmentation: a random rigid transform of the cloud, and image and cloud mirrore
 
 The head is new in this stage. With a random head the first steps' gradients are large and mostly noise, and
 fine-tuning through them undoes what stage 2 taught the encoder: a linear fit on the stage-2 features alone copies
-the teacher's descriptors better than that fine-tuning ends with (benchmarks/synthetic.md). `head: least_squares`
+the teacher's descriptors better than that fine-tuning ends with (benchmarks/synthetic-one-town.md). `head: least_squares`
 therefore starts the head at the ridge regression on the encoder's pooled features, where the teacher's
 descriptors are: the "linear probe, then fine-tune" recipe.
 
@@ -167,7 +167,7 @@ def least_squares_head(
     The features are computed as the training steps will compute them, in train mode (BatchNorm on batch
     statistics): a network from scratch has running statistics that describe nothing yet, and a head fitted to
     eval-mode features would start the global-only ablation with a loss far above its mean-prediction loss
-    (benchmarks/synthetic.md). The running statistics those passes update are put back."""
+    (benchmarks/synthetic-one-town.md). The running statistics those passes update are put back."""
     device = net.head.weight.device
     buffers = {name: buffer.clone() for name, buffer in net.named_buffers()}
     was_training = net.training

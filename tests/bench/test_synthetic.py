@@ -43,9 +43,9 @@ def test_report_lists_each_cloud_seed_and_their_mean(tmp_path) -> None:
     out = tmp_path / "report.md"
     write_report(out, results, {}, seeds, tmp_path, "vxp bench synthetic", None, ["global-only-seed1"])
     text = out.read_text()
-    assert "| vxp | 20.0 / 40.0 |" in text  # the study seed's row in the main table
-    assert "| vxp | 1 | 30.0 / 50.0 |" in text and "| vxp | mean of 2 | 25.0 / 45.0 |" in text
-    assert "| global-only | mean" not in text  # one finished seed: no mean row
+    assert "| vxp | 2 | 25.0 / 45.0 |" in text  # the main table: the mean over the finished seeds
+    assert "| vxp | 0 | 20.0 / 40.0 |" in text and "| vxp | 1 | 30.0 / 50.0 |" in text  # each seed's row
+    assert "| global-only | 1 | 10.0 / 20.0 |" in text and "| global-only | 0 |" not in text  # one seed: no seed rows
     assert "Not trained yet (the study resumes where it stopped): global-only-seed1." in text
 
 
@@ -110,22 +110,47 @@ def test_pictures_compare_the_variants_and_copy_the_vxp_run(tmp_path, monkeypatc
     assert not (tmp_path / "empty").exists()
 
 
-def test_held_out_towns_have_each_towns_row_their_mean_and_vxps_conditions() -> None:
+def test_held_out_towns_have_each_variants_mean_each_town_and_seed_and_vxps_conditions() -> None:
     from model.eval.recall import Evaluation, MeanRecall
-    from vxp.bench.synthetic import MODES, held_out_lines
+    from vxp.bench.synthetic import MODES, _runs_of, held_out_lines
 
     def evaluation(r1: float) -> Evaluation:
         mean = MeanRecall(np.array([r1, r1 + 5]), r1 + 10, 12, 100, 0)
         return Evaluation(mean, {("night", "day"): MeanRecall(np.array([r1 / 2, r1]), r1, 3, 25, 0)})
 
-    towns = {100: {"vxp": {m: evaluation(20.0) for m in MODES}, "global-only": {m: evaluation(10.0) for m in MODES}},
-             101: {"vxp": {m: evaluation(40.0) for m in MODES}}}
-    text = "\n".join(held_out_lines("Held-out test towns", "note", towns))
-    assert "| vxp | 100 | 20.0 / 30.0 |" in text and "| vxp | 101 | 40.0 / 50.0 |" in text
-    assert "| vxp | mean of 2 | 30.0 / 40.0 |" in text
-    assert "| global-only | 100 | 10.0 / 20.0 |" in text and "| global-only | mean" not in text
-    assert "| night -> day | 15.0 / 30.0 |" in text  # VXP's condition pair, averaged over the two towns
-    assert held_out_lines("t", "n", {}) == []
+    seeds = {v: _runs_of(v, 0, [1]) for v in ("vxp", "global-only")}
+    towns = {100: {"vxp": {m: evaluation(20.0) for m in MODES}, "vxp-seed1": {m: evaluation(30.0) for m in MODES},
+                   "global-only": {m: evaluation(10.0) for m in MODES}},
+             101: {"vxp": {m: evaluation(40.0) for m in MODES}, "vxp-seed1": {m: evaluation(50.0) for m in MODES}}}
+    text = "\n".join(held_out_lines("Held-out test towns", "note", towns, seeds))
+    assert "| vxp | 2 x 2 | 35.0 / 45.0 |" in text  # the mean over both towns and both seeds
+    assert "| global-only | 1 x 1 | 10.0 / 20.0 |" in text
+    assert "| vxp | 0 | 100 | 20.0 / 30.0 |" in text and "| vxp | 1 | 101 | 50.0 / 60.0 |" in text
+    assert "| global-only | 0 | 100 | 10.0 / 20.0 |" in text and "| global-only | 0 | 101 |" not in text
+    assert "| night -> day | 17.5 / 35.0 |" in text  # VXP's condition pair, averaged over the four evaluations
+    assert held_out_lines("t", "n", {}, seeds) == []
+
+
+def test_held_out_picture_averages_towns_and_seeds(tmp_path, monkeypatch) -> None:
+    import vxp.bench.synthetic as bench
+    from vxp.bench.synthetic import MODES, _runs_of, write_pictures
+
+    drawn = {}
+    draw = bench.plot_recall_panels
+    monkeypatch.setattr(bench, "plot_recall_panels",
+                        lambda panels, path, *a: drawn.update({path.name: panels}) or draw(panels, path, *a))
+    seeds = {v: _runs_of(v, 0, [1]) for v in ("vxp", "global-only")}
+    results = {"vxp": {m: _evaluation(20.0, 40.0) for m in MODES}}
+    towns = {100: {"vxp": {m: _evaluation(10.0, 20.0) for m in MODES}, "vxp-seed1": {m: _evaluation(20.0, 30.0) for m in MODES},
+                   "global-only": {m: _evaluation(5.0, 10.0) for m in MODES}},
+             101: {"vxp": {m: _evaluation(30.0, 40.0) for m in MODES}}}
+    pictures = write_pictures(tmp_path / "synthetic", results, seeds, tmp_path / "runs", towns)
+    assert [p.name for p in pictures] == ["recall_by_variant.png", "recall_held_out.png"]
+    held_out = drawn["recall_held_out.png"]
+    assert held_out["2D-3D"]["vxp"][0] == pytest.approx(20.0)  # (10 + 20 + 30) / 3
+    assert held_out["2D-3D"]["global-only"][0] == pytest.approx(5.0)
+    assert held_out["2D-2D"]["vxp"][0] == pytest.approx(20.0)  # the study seed's image network over both towns
+    assert "global-only" not in held_out["2D-2D"]  # it reuses VXP's image network
 
 
 def test_condition_pairs_without_evaluated_queries_have_no_row() -> None:
@@ -160,7 +185,8 @@ def test_several_training_towns_are_merged_and_held_out_towns_evaluated_whole(to
     runs = tmp_path / "runs"
     shutil.copytree(trained, runs / "vxp")
     args = argparse.Namespace(data=data, seed=0, runs=runs)
-    results = evaluate_towns(args, [5], {"vxp": [("vxp", 0)]}, progress=False, device="cpu")
+    results = evaluate_towns(args, [5], {"vxp": [("vxp", 0), ("vxp-seed1", 1)]}, progress=False, device="cpu")
+    assert list(results[5]) == ["vxp"]  # the unfinished seed is not evaluated
     evaluation = results[5]["vxp"]["2D-3D"]
     # every sample of a run is a query: the queries evaluated are all samples with a positive in the other run
     in_regions = read_dataset(data)

@@ -55,7 +55,7 @@ VARIANTS: dict[str, tuple[list[str], tuple[str, ...], str | None]] = {
         ["image.backbone=vit", "image.pretrained=null", "image.vit_patch_size=16", "image.vit_embed_dim=192",
          "image.vit_depth=6", "image.vit_num_heads=3",
          # the reference's ViT learning rate: the preset's raised one collapsed the from-scratch ViT in an earlier
-         # study (benchmarks/synthetic.md)
+         # study (benchmarks/synthetic-one-town.md)
          "train_image.lr=1e-5"],
         ("image",),
         None,
@@ -192,24 +192,41 @@ VXP_PICTURES = {
 }
 
 
-def write_pictures(
-    folder: Path, results: dict[str, dict[str, Evaluation]], seeds: dict[str, list[tuple[str, int]]], runs: Path
-) -> list[Path]:
-    """Recall@K of every trained variant per mode (seed means), and the VXP run's own pictures, into `folder`."""
+def recall_panels(cross: dict[str, list[dict[str, Evaluation]]], image: dict[str, list[dict[str, Evaluation]]]
+                  ) -> dict[str, dict[str, np.ndarray]]:
+    """Mode -> variant -> mean Recall@K curve: the cross-modal and 3D-3D modes over `cross` (a variant's
+    evaluations: seeds, towns), 2D-2D over `image` and only for the variants that train the image network (the
+    others reuse VXP's, so their curve would be VXP's again)."""
     panels: dict[str, dict[str, np.ndarray]] = {}
-    for variant, runs_ in seeds.items():
-        done = [results[name] for name, _ in runs_ if name in results]
-        for mode in MODES:
-            # 2D-2D is the image network's: drawn once, by the variant that trains it (its other seeds reuse it)
-            curves = [e[mode].mean.recall_at for e in (done[:1] if mode == "2D-2D" else done) if mode in e]
+    for mode in MODES:
+        for variant, evaluations in (image if mode == "2D-2D" else cross).items():
+            curves = [e[mode].mean.recall_at for e in evaluations if mode in e]
             if curves and (mode != "2D-2D" or "image" in VARIANTS[variant][1]):
                 panels.setdefault(mode, {})[variant] = np.mean(curves, axis=0)
+    return panels
+
+
+def write_pictures(
+    folder: Path, results: dict[str, dict[str, Evaluation]], seeds: dict[str, list[tuple[str, int]]], runs: Path,
+    towns: dict[int, dict[str, dict[str, Evaluation]]] | None = None,
+) -> list[Path]:
+    """Recall@K of every trained variant per mode on the test regions (seed means) and, given `towns` (the
+    held-out test towns' evaluations per run), on those towns (means over towns and seeds); then the VXP run's
+    own pictures, into `folder`."""
+    colors = {variant: f"C{i}" for i, variant in enumerate(VARIANTS)}
     written = []
-    if panels:
-        panels = {mode: panels[mode] for mode in MODES if mode in panels}
-        colors = {variant: f"C{i}" for i, variant in enumerate(VARIANTS)}
-        title = "Recall@K on the test regions (cloud variants: mean over their cloud-stage seeds)"
-        written.append(plot_recall_panels(panels, folder / "recall_by_variant.png", title, colors))
+    in_town = recall_panels(
+        {v: [results[n] for n, _ in runs_ if n in results] for v, runs_ in seeds.items()},
+        {v: [results[v]] for v in seeds if v in results})  # 2D-2D: the study seed's image network
+    if in_town:
+        title = "Recall@K on the training towns' test regions (cloud variants: mean over their cloud-stage seeds)"
+        written.append(plot_recall_panels(in_town, folder / "recall_by_variant.png", title, colors))
+    held_out = recall_panels(
+        {v: [e[n] for e in (towns or {}).values() for n, _ in runs_ if n in e] for v, runs_ in seeds.items()},
+        {v: [e[v] for e in (towns or {}).values() if v in e] for v in seeds})
+    if held_out:
+        title = f"Recall@K on {len(towns)} held-out test town(s) (mean over the towns and the cloud-stage seeds)"
+        written.append(plot_recall_panels(held_out, folder / "recall_held_out.png", title, colors))
     for source, name in VXP_PICTURES.items():
         if (runs / "vxp" / source).is_file():
             folder.mkdir(parents=True, exist_ok=True)
@@ -217,24 +234,29 @@ def write_pictures(
     return written
 
 
-def held_out_lines(title: str, note: str, towns: dict[int, dict[str, dict[str, Evaluation]]]) -> list[str]:
-    """A report section: per variant the mean over the towns, each town's row, and VXP per condition pair (the
-    mean over towns of each pair's figures)."""
+def held_out_lines(title: str, note: str, towns: dict[int, dict[str, dict[str, Evaluation]]],
+                   seeds: dict[str, list[tuple[str, int]]]) -> list[str]:
+    """A report section: per variant the mean over every (town, cloud-stage seed) evaluated, then each one's row,
+    then VXP per condition pair (the mean over those evaluations of each pair's figures). `towns`: town seed ->
+    run name -> evaluation."""
     if not towns:
         return []
-    variants = [v for v in VARIANTS if any(v in results for results in towns.values())]
-    lines = ["", f"## {title}", "", note, "", "| variant | town seed | " + " | ".join(MODES) + " |",
+    done = {v: [(seed, town, results[name]) for name, seed in runs_ for town, results in towns.items() if name in results]
+            for v, runs_ in seeds.items()}
+    done = {v: rows for v, rows in done.items() if rows}
+    lines = ["", f"## {title}", "", note, "", "| variant | towns x seeds | " + " | ".join(MODES) + " |",
              "|---|---|" + "---|" * len(MODES)]
-    for variant in variants:
-        done = {seed: results[variant] for seed, results in towns.items() if variant in results}
-        for seed, evaluation in done.items():
-            lines.append(f"| {variant} | {seed} | " + " | ".join(_cells(evaluation)) + " |")
-        if len(done) > 1:
-            lines.append(f"| {variant} | mean of {len(done)} | " + " | ".join(_cells(*done.values())) + " |")
-    vxp = [results["vxp"] for results in towns.values() if "vxp" in results]
-    if vxp:
-        lines += ["", f"VXP per condition pair, mean over {len(vxp)} town(s) (query -> database; R@1 / R@1%):", "",
-                  *condition_rows(vxp)]
+    for variant, rows in done.items():
+        count = f"{len({t for _, t, _ in rows})} x {len({s for s, _, _ in rows})}"
+        lines.append(f"| {variant} | {count} | " + " | ".join(_cells(*[e for _, _, e in rows])) + " |")
+    lines += ["", "Each town and seed:", "", "| variant | seed | town seed | " + " | ".join(MODES) + " |",
+              "|---|---|---|" + "---|" * len(MODES)]
+    for variant, rows in done.items():
+        lines += [f"| {variant} | {seed} | {town} | " + " | ".join(_cells(e)) + " |" for seed, town, e in rows]
+    if "vxp" in done:
+        vxp = [e for _, _, e in done["vxp"]]
+        caption = f"VXP per condition pair, mean over {len(vxp)} town-and-seed evaluation(s) (query -> database; R@1 / R@1%):"
+        lines += ["", caption, "", *condition_rows(vxp)]
     return lines
 
 
@@ -281,27 +303,27 @@ def write_report(
         ("Protocol: queries are the query run's samples inside the training towns' test regions, the database is the whole other run;"
         " every ordered pair of different runs, averaged (model/eval/recall.py). Positives within 20 m and 0.5 rad."),
         "",
-        "## Mean over run pairs (R@1 / R@1%, percent)",
+        "## In-town: the training towns' test regions (mean over run pairs; R@1 / R@1%, percent)",
         "",
-        "| variant | " + " | ".join(MODES) + " |",
-        "|---|" + "---|" * len(MODES),
+        "Each variant's mean over its finished cloud-stage seeds (the seeds' own rows follow).",
+        "",
+        "| variant | seeds | " + " | ".join(MODES) + " |",
+        "|---|---|" + "---|" * len(MODES),
     ]
-    for variant in VARIANTS:
-        if variant in results:
-            lines.append(f"| {variant} | " + " | ".join(_cells(results[variant])) + " |")
-    repeated = {v: [(n, s) for n, s in runs_ if n in results] for v, runs_ in seeds.items()}
-    repeated = {v: r for v, r in repeated.items() if len(r) > 1}
+    finished = {v: [(n, s) for n, s in runs_ if n in results] for v, runs_ in seeds.items()}
+    for variant, runs_ in finished.items():
+        if runs_:
+            lines.append(f"| {variant} | {len(runs_)} | " + " | ".join(_cells(*[results[n] for n, _ in runs_])) + " |")
+    repeated = {v: r for v, r in finished.items() if len(r) > 1}
     if repeated:
-        lines += ["", "## Cloud-stage seeds (same image network; R@1 / R@1%)", "",
+        lines += ["", "In-town, each cloud-stage seed (same image network; R@1 / R@1%):", "",
                   "| variant | seed | " + " | ".join(MODES) + " |", "|---|---|" + "---|" * len(MODES)]
         for variant, runs_ in repeated.items():
-            for name, seed in runs_:
-                lines.append(f"| {variant} | {seed} | " + " | ".join(_cells(results[name])) + " |")
-            lines.append(f"| {variant} | mean of {len(runs_)} | " + " | ".join(_cells(*[results[n] for n, _ in runs_])) + " |")
-    lines += list(held_out)
+            lines += [f"| {variant} | {seed} | " + " | ".join(_cells(results[name])) + " |" for name, seed in runs_]
     if "vxp" in results:
-        lines += ["", "## VXP per condition pair (query condition -> database condition; R@1 / R@1%)", "",
+        lines += ["", "In-town, VXP per condition pair (query condition -> database condition; R@1 / R@1%):", "",
                   *condition_rows([results["vxp"]])]
+    lines += list(held_out)
     if fits:
         lines += ["", "## How well the cloud descriptor copies the image descriptor", "",
                   ("R^2 of each sample's cloud descriptor against its image descriptor (1: a copy, 0: no better than the"
@@ -333,17 +355,20 @@ def write_report(
 
 def evaluate_towns(args: argparse.Namespace, seeds: list[int], variants: dict[str, list[tuple[str, int]]],
                    progress: bool, device: torch.device) -> dict[int, dict[str, dict[str, Evaluation]]]:
-    """Per held-out town, every finished variant's evaluation on the whole town (the study seed's run only)."""
+    """Per held-out town, every finished run's evaluation on the whole town (every cloud-stage seed of each
+    variant), keyed by run name."""
     out: dict[int, dict[str, dict[str, Evaluation]]] = {}
     for seed in seeds:
         town, _ = ensure_town(town_folder(args.data, seed, args.seed), seed, progress)
         out[seed] = {}
-        for variant, (_, stages, _) in VARIANTS.items():
-            run_dir = args.runs / variant
-            if variant in variants and all(checkpoint_path(run_dir, stage).is_file() for stage in stages):
-                modes = ["2D-2D"] if stages == ("image",) else list(MODES)
-                out[seed][variant] = evaluate_run(run_dir, town, modes, run_dir / "eval" / f"town-seed{seed}",
-                                                  progress=progress, device=device, queries="all")
+        for variant, runs_ in variants.items():
+            stages = VARIANTS[variant][1]
+            for name, _ in runs_:
+                run_dir = args.runs / name
+                if all(checkpoint_path(run_dir, stage).is_file() for stage in stages):
+                    modes = ["2D-2D"] if stages == ("image",) else list(MODES)
+                    out[seed][name] = evaluate_run(run_dir, town, modes, run_dir / "eval" / f"town-seed{seed}",
+                                                   progress=progress, device=device, queries="all")
     return out
 
 
@@ -380,15 +405,17 @@ def run(args: argparse.Namespace) -> int:
                 results[name] = evaluate_run(run_dir, dataset, modes, progress=progress, device=device)
                 if stages != ("image",):
                     fits[name] = _fit_by_split(run_dir, dataset)
+    test_towns = evaluate_towns(args, args.test_towns, seeds, progress, device)
     sections = held_out_lines(
         "Held-out test towns (whole towns training never saw; R@1 / R@1%)",
         "Every sample of every run of the town is a query against every other run of it (ordered pairs, as"
-        " `vxp eval --dataset TOWN --queries all`); nothing was chosen on these towns.",
-        evaluate_towns(args, args.test_towns, seeds, progress, device))
+        " `vxp eval --dataset TOWN --queries all`); nothing was chosen on these towns. First each variant's mean"
+        " over its towns and cloud-stage seeds.",
+        test_towns, seeds)
     sections += held_out_lines(
         "Validation towns (whole towns training never saw, for choosing settings; R@1 / R@1%)",
         "The same protocol as the test towns, on towns kept for choosing settings (benchmarks/validation.md).",
-        evaluate_towns(args, args.val_towns, seeds, progress, device))
+        evaluate_towns(args, args.val_towns, seeds, progress, device), seeds)
     options = [("data", args.data), ("runs", args.runs), ("out", args.out), ("seed", args.seed)]
     if args.preset != "cpu":
         options.append(("preset", args.preset))
@@ -399,7 +426,7 @@ def run(args: argparse.Namespace) -> int:
             options.append((flag, " ".join(map(str, values))))
     command = "vxp bench synthetic " + " ".join(f"--{k} {v}" for k, v in options)
     missing = [n for runs_ in seeds.values() for n, _ in runs_ if n not in results]
-    pictures = write_pictures(args.out.with_suffix(""), results, seeds, args.runs)
+    pictures = write_pictures(args.out.with_suffix(""), results, seeds, args.runs, test_towns)
     write_report(args.out, results, fits, seeds, args.runs, command, synth_s, missing, args.preset, pictures, sections)
     print(f"wrote {args.out}")
     return 0

@@ -22,7 +22,7 @@ from model.nets.gem import GeM
 from model.nets.projection import OrthoProjection, PixelFeatures, VoxelPixelProjection
 from model.nets.sparse_conv import SparseTensor, with_features
 from model.nets.voxel_network import VoxelNetwork, VoxelNetworkConfig
-from model.nets.voxelize import VoxelConfig, Voxelizer
+from model.nets.voxelize import VoxelConfig, Voxelizer, as_cloud_list
 
 PROJECTIONS = ("perspective", "ortho")
 
@@ -67,7 +67,7 @@ class CloudNetwork(nn.Module):
     def encode(self, clouds: Union[Tensor, List[Tensor]]) -> SparseTensor:
         """V_out (paper eq. 2) for one cloud or a list of clouds (N_i x 3 | N_i x 4, LiDAR frame, metres), fp32
         features. The training stages may run this part alone in bf16 autocast (model/train/runner.py)."""
-        return self._encode(_as_list(clouds))
+        return self._encode(as_cloud_list(clouds))
 
     @torch.jit.export
     def project(self, encoded: SparseTensor, lidar_to_camera: Optional[Tensor] = None, intrinsics: Optional[Tensor] = None) -> PixelFeatures:
@@ -97,13 +97,13 @@ class CloudNetwork(nn.Module):
         intrinsics: Optional[Tensor] = None,
     ) -> Tensor:
         """Stage 3: B x descriptor_dim global descriptors (B = 1 for a single cloud)."""
-        batch = _as_list(clouds)
+        batch = as_cloud_list(clouds)
         return self.describe(self.project(self._encode(batch), lidar_to_camera, intrinsics), len(batch))
 
     def voxelize(self, clouds: List[Tensor]) -> Tuple[Tensor, Tensor, Tensor]:
         """The voxeliser alone (voxels, num_points, coords with the batch column), on the clouds' device: the
         training input pipeline runs it on the CPU ahead of the step (model/data/pipeline.py)."""
-        return self.voxelizer.batch(_as_list(clouds))
+        return self.voxelizer.batch(as_cloud_list(clouds))
 
     def encode_voxels(self, voxels: Tensor, num_points: Tensor, coords: Tensor, batch_size: int) -> SparseTensor:
         """V_out from the voxeliser's output, which must be on the network's device."""
@@ -116,15 +116,3 @@ class CloudNetwork(nn.Module):
         voxels, num_points, coords = self.voxelizer.batch(batch)
         return self.encode_voxels(voxels, num_points, coords, len(batch))
 
-
-def _as_list(clouds: Union[Tensor, List[Tensor]]) -> List[Tensor]:
-    """One cloud or a list -> a list of N x 3 float32 (x, y, z; the VFE uses coordinates only)."""
-    batch = [clouds] if isinstance(clouds, Tensor) else clouds
-    if len(batch) == 0:
-        raise VxpError("cloud network: expected at least one point cloud")
-    out: List[Tensor] = []
-    for cloud in batch:
-        if cloud.dim() != 2 or (cloud.size(1) != 3 and cloud.size(1) != 4):
-            raise VxpError("cloud network: a point cloud must be N x 3 or N x 4, got shape " + str(cloud.shape))
-        out.append(cloud[:, :3].to(torch.float32))
-    return out

@@ -15,7 +15,7 @@ Everything is tensor ops (no Python loop over points), so the module compiles wi
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import List, Tuple
+from typing import List, Tuple, Union
 
 import torch
 from torch import Tensor, nn
@@ -139,3 +139,16 @@ def _rank_within_group(group: Tensor) -> Tensor:
     slot = torch.empty_like(group)
     slot[order] = torch.arange(group.numel(), device=group.device) - starts[ordered]
     return slot
+
+
+def as_cloud_list(clouds: Union[Tensor, List[Tensor]]) -> List[Tensor]:
+    """The networks' input: one cloud or a list -> a list of N x 3 float32 (x, y, z; the VFE uses coordinates only)."""
+    batch = [clouds] if isinstance(clouds, Tensor) else clouds
+    if len(batch) == 0:
+        raise VxpError("cloud network: expected at least one point cloud")
+    out: List[Tensor] = []
+    for cloud in batch:
+        if cloud.dim() != 2 or (cloud.size(1) != 3 and cloud.size(1) != 4):
+            raise VxpError("cloud network: a point cloud must be N x 3 or N x 4, got shape " + str(cloud.shape))
+        out.append(cloud[:, :3].to(torch.float32))
+    return out

@@ -1,6 +1,8 @@
-"""The three VXP training losses: image triplet (stage 1), local voxel-pixel (stage 2), global (stage 3).
+"""The training losses: image triplet (stage 1), local voxel-pixel (stage 2), global (stage 3), and LIP-Loc's CLIP
+loss for that baseline.
 
-Every distance is Euclidean and every descriptor un-normalised, as the paper's retrieval is.
+VXP's distances are Euclidean and its descriptors un-normalised, as the paper's retrieval is; the CLIP loss compares
+embeddings by dot product, as LIP-Loc does.
 """
 
 from __future__ import annotations
@@ -149,3 +151,21 @@ def cross_modal_contrast(
     others = -(cloud_descriptors.pow(2).sum(1, keepdim=True) - 2 * cloud_descriptors @ bank.T + bank.pow(2).sum(1))
     logits = torch.cat([own, others.masked_fill(~negatives, float("-inf"))], 1) / temperature
     return F.cross_entropy(logits, torch.zeros(len(logits), dtype=torch.long, device=logits.device))
+
+
+def clip_loss(image_embeddings: torch.Tensor, cloud_embeddings: torch.Tensor, temperature: float = 1.0) -> torch.Tensor:
+    """LIP-Loc's loss (the CLIP symmetric cross-entropy with soft targets): row i of the batch is one image and the
+    scan of the same timestamp, its only positive. logits = cloud @ image^T / T; the targets are the softmax of
+    the mean same-modality similarity ((image @ image^T + cloud @ cloud^T) / 2 * T), which is near the identity
+    for distinct places and shares the weight between near-duplicates; cross-entropy both ways, averaged."""
+    if image_embeddings.dim() != 2 or image_embeddings.shape != cloud_embeddings.shape:
+        raise ValueError(f"embeddings must be two B x D tensors of one shape, got {tuple(image_embeddings.shape)} and "
+                         f"{tuple(cloud_embeddings.shape)}")
+    if temperature <= 0:
+        raise ValueError(f"temperature must be positive, got {temperature}")
+    logits = cloud_embeddings @ image_embeddings.T / temperature
+    similarity = (image_embeddings @ image_embeddings.T + cloud_embeddings @ cloud_embeddings.T) / 2
+    targets = F.softmax(similarity * temperature, dim=-1)
+    cloud_to_image = -(targets * F.log_softmax(logits, dim=-1)).sum(1)
+    image_to_cloud = -(targets.T * F.log_softmax(logits.T, dim=-1)).sum(1)
+    return ((cloud_to_image + image_to_cloud) / 2).mean()

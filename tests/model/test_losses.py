@@ -168,3 +168,28 @@ def test_cross_modal_contrast_pushes_a_descriptor_off_another_places_image():
     assert float(near_own) < float(near_other)
     with pytest.raises(ValueError, match="B x N bool"):
         cross_modal_contrast(torch.zeros(2, 2), torch.zeros(2, 2), bank, torch.ones(1, 2, dtype=torch.bool), 1.0)
+
+
+def test_clip_loss_matches_its_definition() -> None:
+    from model.train.losses import clip_loss
+
+    torch.manual_seed(0)
+    image, cloud = torch.randn(5, 8), torch.randn(5, 8)
+    # written out row by row: soft targets from the mean same-modality similarity, cross-entropy both ways
+    logits = cloud @ image.T / 0.5
+    targets = torch.softmax((image @ image.T + cloud @ cloud.T) / 2 * 0.5, dim=1)
+    rows = [-(targets[i] * torch.log_softmax(logits[i], 0)).sum() for i in range(5)]
+    columns = [-(targets.T[i] * torch.log_softmax(logits.T[i], 0)).sum() for i in range(5)]
+    expected = torch.stack([(r + c) / 2 for r, c in zip(rows, columns)]).mean()
+    assert torch.allclose(clip_loss(image, cloud, 0.5), expected, atol=1e-6)
+
+
+def test_clip_loss_is_small_for_matched_pairs_and_large_for_shuffled_ones() -> None:
+    from model.train.losses import clip_loss
+
+    pairs = 4.0 * torch.eye(6, 16)  # six places, far apart, each image equal to its scan
+    matched = float(clip_loss(pairs, pairs))
+    shuffled = float(clip_loss(pairs, pairs.roll(1, dims=0)))
+    assert matched < 1e-3 and shuffled > 10
+    with pytest.raises(ValueError, match="one shape"):
+        clip_loss(pairs, pairs[:3])

@@ -17,7 +17,7 @@ from torch import Tensor, nn
 
 from model.errors import VxpError
 from model.nets.netvlad import NetVLAD
-from model.nets.sparse_conv import densify
+from model.nets.sparse_conv import SparseTensor, densify, with_features
 from model.nets.voxel_network import VoxelNetwork, VoxelNetworkConfig
 from model.nets.voxelize import VoxelConfig, Voxelizer, as_cloud_list
 
@@ -87,15 +87,18 @@ class CattaneoNetwork(nn.Module):
         """The voxeliser alone, as VXP's CloudNetwork.voxelize (the training pipeline runs it ahead of the step)."""
         return self.voxelizer.batch(as_cloud_list(clouds))
 
+    def encode_voxels(self, voxels: Tensor, num_points: Tensor, coords: Tensor, batch_size: int) -> SparseTensor:
+        """The sparse encoder's output from the voxeliser's output (on the network's device), fp32 features."""
+        x = self.voxel_network(voxels, num_points, coords, batch_size)
+        return with_features(x, x.features.float())
+
     @torch.jit.export
-    def describe_voxels(self, voxels: Tensor, num_points: Tensor, coords: Tensor, batch_size: int) -> Tensor:
-        """Voxeliser output -> batch_size x descriptor_dim."""
-        volume = densify(self.voxel_network(voxels, num_points, coords, batch_size)).float()
-        return self.head(self.netvlad(self.aspp(self.front(front_view(volume)))))
+    def describe_encoded(self, encoded: SparseTensor, batch_size: int) -> Tensor:
+        """The encoder's output (of batch_size clouds) -> batch_size x descriptor_dim."""
+        return self.head(self.netvlad(self.aspp(self.front(front_view(densify(encoded))))))
 
     def forward(self, clouds: Union[Tensor, List[Tensor]]) -> Tensor:
         """B x descriptor_dim global descriptors (B = 1 for a single cloud)."""
         batch = as_cloud_list(clouds)
         voxels, num_points, coords = self.voxelizer.batch(batch)
-        return self.describe_voxels(voxels, num_points, coords, len(batch))
-
+        return self.describe_encoded(self.encode_voxels(voxels, num_points, coords, len(batch)), len(batch))

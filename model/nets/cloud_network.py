@@ -80,6 +80,12 @@ class CloudNetwork(nn.Module):
         return self.head(self.gem.pool_segments(projected.features, projected.batch, batch_size))
 
     @torch.jit.export
+    def describe_encoded(self, encoded: SparseTensor, batch_size: int) -> Tensor:
+        """V_out -> batch_size x descriptor_dim (projection, then `describe`): stage 3's path, shared with the
+        baselines' cloud networks."""
+        return self.describe(self.project(encoded, None, None), batch_size)
+
+    @torch.jit.export
     def local_features(
         self,
         clouds: Union[Tensor, List[Tensor]],

@@ -1,8 +1,11 @@
-"""VXP's image network (stage 1, the "teacher"): backbone local map -> GeM -> Linear global descriptor.
+"""The image network: backbone local map -> pooling -> head -> global descriptor. VXP's (stage 1, the "teacher")
+pools with GeM and ends with a Linear layer; the baselines reuse it with their own backbone, pooling and head
+(Cattaneo et al.: VGG16 + GeM + Linear; LIP-Loc: ResNet-50 + average pooling + its projection head, descriptors
+L2-normalised).
 
 Input: RGB in [0, 1], B x 3 x H x W. ImageNet mean/std normalisation happens inside the module so an exported
 graph (ONNX) carries it. Output: (local map B x D x h x w, descriptor B x 256). The local map is what stage 2
-projects voxels onto; the descriptor is NOT L2-normalised (the reference retrieves by Euclidean distance).
+projects voxels onto; VXP's descriptor is NOT L2-normalised (the reference retrieves by Euclidean distance).
 """
 
 from __future__ import annotations
@@ -10,6 +13,7 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass
 
 import torch
+import torch.nn.functional as F
 from torch import Tensor, nn
 
 from model.errors import VxpError
@@ -20,24 +24,52 @@ from model.nets.vit import VisionTransformer, load_dino_checkpoint
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
 BACKBONES = ("vit", "mobilenet")
+POOLS = ("gem", "avg")
+HEADS = ("linear", "projection")
+
+
+class ProjectionHead(nn.Module):
+    """LIP-Loc's (and CLIP's) projection head: Linear(E, P) -> GELU -> Linear(P, P) -> dropout -> + the first
+    Linear's output -> LayerNorm."""
+
+    def __init__(self, embedding_dim: int, projection_dim: int = 256, dropout: float = 0.1):
+        super().__init__()
+        self.projection = nn.Linear(embedding_dim, projection_dim)
+        self.fc = nn.Linear(projection_dim, projection_dim)
+        self.dropout = nn.Dropout(dropout)
+        self.norm = nn.LayerNorm(projection_dim)
+
+    def forward(self, x: Tensor) -> Tensor:
+        projected = self.projection(x)
+        return self.norm(self.dropout(self.fc(F.gelu(projected))) + projected)
 
 
 class ImageNetwork(nn.Module):
-    def __init__(self, backbone: nn.Module, feature_dim: int, descriptor_dim: int = 256):
+    def __init__(self, backbone: nn.Module, feature_dim: int, descriptor_dim: int = 256, pool: str = "gem",
+                 head: str = "linear", head_dropout: float = 0.1, normalize: bool = False):
         super().__init__()
         self.backbone = backbone
-        self.gem = GeM(p=3.0, eps=1e-6)
-        self.head = nn.Linear(feature_dim, descriptor_dim)
+        self.gem = GeM(p=3.0, eps=1e-6) if pool == "gem" else None  # else global average pooling
+        self.head = nn.Linear(feature_dim, descriptor_dim) if head == "linear" else ProjectionHead(
+            feature_dim, descriptor_dim, head_dropout)
+        self.normalize = normalize
         # Not persistent: constants of the method, not learned state, so checkpoints hold weights only.
         self.register_buffer("mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)
         self.register_buffer("std", torch.tensor(IMAGENET_STD).view(1, 3, 1, 1), persistent=False)
 
-    def forward(self, image: Tensor) -> tuple[Tensor, Tensor]:
-        """image B x 3 x H x W in [0, 1] -> (local map B x D x h x w, descriptor B x descriptor_dim)."""
+    def embed(self, image: Tensor) -> tuple[Tensor, Tensor]:
+        """image B x 3 x H x W in [0, 1] -> (local map B x D x h x w, the head's output, before any normalisation:
+        what LIP-Loc's loss compares)."""
         if image.dim() != 4 or image.size(1) != 3:
             raise ValueError("ImageNetwork expects a B x 3 x H x W RGB batch")
         local_map = self.backbone.forward_features((image - self.mean) / self.std)
-        return local_map, self.head(self.gem(local_map))
+        pooled = self.gem(local_map) if self.gem is not None else local_map.mean(dim=(2, 3))
+        return local_map, self.head(pooled)
+
+    def forward(self, image: Tensor) -> tuple[Tensor, Tensor]:
+        """image B x 3 x H x W in [0, 1] -> (local map B x D x h x w, descriptor B x descriptor_dim)."""
+        local_map, descriptor = self.embed(image)
+        return local_map, F.normalize(descriptor, dim=1) if self.normalize else descriptor
 
 
 @dataclass
@@ -54,6 +86,10 @@ class ImageNetworkConfig:
     mobilenet_stride: int = 8  # 8 (32 channels) or 16 (96 channels)
     pretrained: str | None = None  # DINO checkpoint (vit) or torchvision-layout weights (mobilenet); None = random
     descriptor_dim: int = 256
+    pool: str = "gem"  # "gem" (VXP, Cattaneo et al.) | "avg" (LIP-Loc)
+    head: str = "linear"  # "linear" (VXP, Cattaneo et al.) | "projection" (LIP-Loc's ProjectionHead)
+    head_dropout: float = 0.1  # the projection head's
+    normalize: bool = False  # L2-normalise the descriptor (LIP-Loc); VXP's is not
 
     def __post_init__(self) -> None:
         if self.backbone not in BACKBONES:
@@ -62,6 +98,9 @@ class ImageNetworkConfig:
             raise VxpError(
                 f"image network: mobilenet_stride must be one of {sorted(TRUNCATION)}, got {self.mobilenet_stride}"
             )
+        if self.pool not in POOLS or self.head not in HEADS:
+            raise VxpError(f"image network: pool must be one of {', '.join(POOLS)} and head one of {', '.join(HEADS)},"
+                           f" got {self.pool!r} and {self.head!r}")
         if min(self.image_height, self.image_width, self.descriptor_dim) <= 0:
             raise VxpError("image network: image size and descriptor_dim must be positive")
         if self.image_height % self.stride or self.image_width % self.stride:
@@ -101,4 +140,5 @@ def build_image_network(cfg: ImageNetworkConfig) -> ImageNetwork:
         backbone = MobileNetV2Features(stride=cfg.mobilenet_stride)
         if cfg.pretrained is not None:
             load_imagenet_weights(backbone, cfg.pretrained)
-    return ImageNetwork(backbone, cfg.feature_dim, cfg.descriptor_dim)
+    return ImageNetwork(backbone, cfg.feature_dim, cfg.descriptor_dim, cfg.pool, cfg.head, cfg.head_dropout,
+                        cfg.normalize)

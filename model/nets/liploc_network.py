@@ -1,57 +1,42 @@
-"""LIP-Loc (Shubodh et al., 2024): a CLIP-style pair of encoders, camera image and LiDAR range image, each an image
-backbone followed by a projection head into one 256-d embedding space (trained with the CLIP loss,
-model/train/losses.py clip_loss).
+"""LIP-Loc's LiDAR encoder (Shubodh et al., 2024): the scan's range image read by an image network.
 
-    ProjectionHead: Linear(E, 256) -> GELU -> Linear(256, 256) -> dropout 0.1 -> + the first Linear's output ->
-                    LayerNorm
-    LiDAR encoder:  points -> range image (model/nets/range_image.py, cropped to the camera's view) -> resized to
-                    the backbone's input -> backbone -> global average pool -> ProjectionHead
-Training compares the raw embeddings (`embed`); retrieval uses them L2-normalised (`forward`), so that Euclidean
-distance ranks as cosine similarity, the space the loss' dot products shape.
-The LiDAR encoder compiles with torch.jit.script, so the exported `cloud_encoder.pt` maps raw points to a
-descriptor as VXP's does.
+    points -> range image (model/nets/range_image.py, cropped to the camera's view) -> resized to the encoder's
+    input -> ImageNetwork (backbone -> global average pooling -> projection head, model/nets/image_network.py)
+Its image encoder is an ImageNetwork of the same kind on the camera image; the two are trained together with the
+CLIP loss (model/train/losses.py clip_loss) on their raw embeddings (`embed`) and retrieve with the L2-normalised
+ones (`forward`), so that Euclidean distance ranks as the cosine similarity the loss' dot products shape.
+The module compiles with torch.jit.script, so the exported `cloud_encoder.pt` maps raw points to a descriptor as
+VXP's does.
 """
 
-from typing import List, Tuple, Union
+from dataclasses import dataclass, field
+from typing import List, Union
 
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from model.nets.image_network import ImageNetwork, ImageNetworkConfig, build_image_network
 from model.nets.range_image import RangeImage, RangeImageConfig
 from model.nets.voxelize import as_cloud_list
 
-IMAGENET_MEAN = (0.485, 0.456, 0.406)
-IMAGENET_STD = (0.229, 0.224, 0.225)
 
-
-class ProjectionHead(nn.Module):
-    def __init__(self, embedding_dim: int, projection_dim: int = 256, dropout: float = 0.1):
-        super().__init__()
-        self.projection = nn.Linear(embedding_dim, projection_dim)
-        self.fc = nn.Linear(projection_dim, projection_dim)
-        self.dropout = nn.Dropout(dropout)
-        self.norm = nn.LayerNorm(projection_dim)
-
-    def forward(self, x: Tensor) -> Tensor:
-        projected = self.projection(x)
-        return self.norm(self.dropout(self.fc(F.gelu(projected))) + projected)
+@dataclass(frozen=True)
+class RangeImageNetworkConfig:
+    range_image: RangeImageConfig = field(default_factory=RangeImageConfig)
+    # image_height x image_width is the size the range image is resized to
+    encoder: ImageNetworkConfig = field(default_factory=lambda: ImageNetworkConfig(
+        backbone="mobilenet", image_height=128, image_width=160, mobilenet_stride=16, pool="avg", head="projection",
+        normalize=True))
 
 
 class RangeImageNetwork(nn.Module):
-    """LIP-Loc's LiDAR encoder on an image backbone (a module with forward_features: B x 3 x H x W -> B x E x h x w,
-    ImageNet-normalised input, as model/nets/mobilenet.py's)."""
-
-    def __init__(self, range_image: RangeImageConfig, backbone: nn.Module, feature_dim: int,
-                 input_size: Tuple[int, int], descriptor_dim: int = 256, dropout: float = 0.1):
+    def __init__(self, range_image: RangeImageConfig, encoder: ImageNetwork, input_height: int, input_width: int):
         super().__init__()
         self.range_image = RangeImage(range_image)
-        self.backbone = backbone
-        self.head = ProjectionHead(feature_dim, descriptor_dim, dropout)
-        self.input_height = int(input_size[0])
-        self.input_width = int(input_size[1])
-        self.register_buffer("mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)
-        self.register_buffer("std", torch.tensor(IMAGENET_STD).view(1, 3, 1, 1), persistent=False)
+        self.encoder = encoder
+        self.input_height = int(input_height)
+        self.input_width = int(input_width)
 
     @torch.jit.export
     def images(self, clouds: List[Tensor]) -> Tensor:
@@ -62,10 +47,14 @@ class RangeImageNetwork(nn.Module):
 
     @torch.jit.export
     def embed(self, images: Tensor) -> Tensor:
-        """Range images -> B x descriptor_dim raw embeddings (what the CLIP loss compares)."""
-        features = self.backbone.forward_features((images - self.mean) / self.std)
-        return self.head(features.mean(dim=(2, 3)))
+        """Range images -> B x D raw embeddings (what the CLIP loss compares)."""
+        return self.encoder.embed(images)[1]
 
     def forward(self, clouds: Union[Tensor, List[Tensor]]) -> Tensor:
-        """B x descriptor_dim L2-normalised descriptors (B = 1 for a single cloud)."""
-        return F.normalize(self.embed(self.images(as_cloud_list(clouds))), dim=1)
+        """B x D descriptors, L2-normalised when the encoder's are (B = 1 for a single cloud)."""
+        return self.encoder(self.images(as_cloud_list(clouds)))[1]
+
+
+def build_range_image_network(cfg: RangeImageNetworkConfig) -> RangeImageNetwork:
+    encoder = build_image_network(cfg.encoder)
+    return RangeImageNetwork(cfg.range_image, encoder, cfg.encoder.image_height, cfg.encoder.image_width)

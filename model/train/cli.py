@@ -1,4 +1,5 @@
-"""`vxp train image|local|global|all --run RUN_DIR`: the three VXP training stages on a place dataset.
+"""`vxp train image|local|global|liploc|all --run RUN_DIR`: the training stages of a run's method on a place dataset
+(VXP: image, local, global; Cattaneo et al.: image, global; LIP-Loc: liploc; model/train/run_config.py).
 
 The first stage of a new run folder needs `--dataset` (and optionally `--preset`, `--set key=value`); the run's
 resolved config.yaml then fixes every later stage. A finished stage is skipped; an interrupted one resumes from
@@ -20,15 +21,17 @@ from model.errors import VxpError
 from model.nets.loaders import CHECKPOINT_NAME, IMAGE_STAGE
 from model.train.global_stage import train_global
 from model.train.image_stage import train_image
+from model.train.liploc_stage import train_liploc
 from model.train.local_stage import train_local
 from model.train.run_config import CONFIG_NAME, RunConfig, new_run_config, read_run_config, save_run_config
 from model.train.runner import lock_run
 
-STAGES = ("image", "local", "global")
+STAGES = ("image", "local", "global", "liploc")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("stage", choices=[*STAGES, "all"], help="which stage to train ('all': the three in order)")
+    parser.add_argument("stage", choices=[*STAGES, "all"],
+                        help="which stage to train ('all': every stage of the run's method, in order)")
     parser.add_argument("--run", required=True, type=Path, help="run folder (created on first use)")
     parser.add_argument("--dataset", type=Path, help="place-dataset folder (needed when the run folder is new)")
     parser.add_argument("--preset", default="cpu", help="config preset name (paper, cpu) or a YAML file; new runs only")
@@ -73,11 +76,16 @@ def train_stage(
 ) -> Path:
     """Train (or resume, or skip when finished) one stage of a run on a device, its batches prepared by `workers`
     input-pipeline processes; returns its model.pt."""
+    if stage not in cfg.stages:
+        raise VxpError(f"{run_dir}: method {cfg.method} has no {stage} stage (its stages: {', '.join(cfg.stages)})")
     if stage == "image":
         return train_image(run_dir, dataset, cfg.image, cfg.train_image, cfg.seed, progress, device, workers)
     if stage == "local":
         return train_local(run_dir, dataset, cfg.cloud, cfg.train_local, cfg.seed, progress, device, workers)
-    return train_global(run_dir, dataset, cfg.cloud, cfg.train_global, cfg.seed, progress, device, workers)
+    if stage == "liploc":
+        return train_liploc(run_dir, dataset, cfg.image, cfg.liploc, cfg.train_liploc, cfg.seed, progress, device,
+                            workers)
+    return train_global(run_dir, dataset, cfg.cloud_network, cfg.train_global, cfg.seed, progress, device, workers)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -89,6 +97,6 @@ def run(args: argparse.Namespace) -> int:
         if args.image_from is not None:
             reuse_image_network(args.run, args.image_from, cfg)
         dataset = read_dataset(cfg.dataset)
-        for stage in STAGES if args.stage == "all" else (args.stage,):
+        for stage in cfg.stages if args.stage == "all" else (args.stage,):
             print(f"stage {stage}: {train_stage(args.run, dataset, cfg, stage, not args.quiet, device, args.workers)}")
     return 0

@@ -3,12 +3,14 @@
 The whole cloud network (initialised from stage 2, or from scratch for the global-only ablation) learns to give
 the frozen image network's descriptor of the same place: GeM over the projected voxels -> Linear -> Smooth L1.
 Augmentation: a random rigid transform of the cloud, and image and cloud mirrored together with p = 0.5.
+The baseline of Cattaneo et al. trains its student here the same way (from scratch, with its own network:
+model/nets/cattaneo_network.py), since its loss is this one.
 
 The head is new in this stage. With a random head the first steps' gradients are large and mostly noise, and
 fine-tuning through them undoes what stage 2 taught the encoder: a linear fit on the stage-2 features alone copies
-the teacher's descriptors better than that fine-tuning ends with (benchmarks/synthetic-one-town.md). `head: least_squares`
-therefore starts the head at the ridge regression on the encoder's pooled features, where the teacher's
-descriptors are: the "linear probe, then fine-tune" recipe.
+the teacher's descriptors better than that fine-tuning ends with (benchmarks/synthetic-one-town.md).
+`head: least_squares` therefore starts the head at the ridge regression on the encoder's pooled features, where
+the teacher's descriptors are: the "linear probe, then fine-tune" recipe.
 
 The trained network is used in eval mode on unaugmented clouds, while it was fitted in train mode (BatchNorm on
 batch statistics) on augmented ones with an L1-type loss; its cloud descriptors then sit off the image
@@ -34,9 +36,18 @@ from model.data.geometry import negative_mask
 from model.data.loading import ImageCache, cloud_tensor
 from model.data.pipeline import batch_generator, prepared
 from model.errors import VxpError
-from model.nets.cloud_network import CloudNetwork, CloudNetworkConfig
+from model.nets.cattaneo_network import CattaneoNetwork
+from model.nets.cloud_network import CloudNetwork
 from model.nets.image_network import ImageNetwork
-from model.nets.loaders import GLOBAL_STAGE, LOCAL_STAGE, checkpoint_path, cloud_checkpoint, load_cloud_network
+from model.nets.loaders import (
+    GLOBAL_STAGE,
+    LOCAL_STAGE,
+    CloudNetworkConfigs,
+    build_cloud_network,
+    checkpoint_path,
+    cloud_checkpoint,
+    load_cloud_network,
+)
 from model.train.augment import CloudAugmentConfig, joint_mirror, random_rigid
 from model.train.local_stage import encode_prepared, teacher_and_images
 from model.train.losses import cross_modal_contrast, global_loss
@@ -45,7 +56,8 @@ from model.train.runner import StageRun, adam_with_step_decay, fit, shuffled_bat
 
 
 def prepare_global_batch(
-    dataset: PlaceDataset, images: ImageCache, net: CloudNetwork, augment: CloudAugmentConfig, rng: torch.Generator,
+    dataset: PlaceDataset, images: ImageCache, net: CloudNetwork | CattaneoNetwork, augment: CloudAugmentConfig,
+    rng: torch.Generator,
     batch: np.ndarray,
 ) -> tuple[torch.Tensor, tuple[torch.Tensor, ...], int]:
     """In the input pipeline, on the CPU: each pair jointly augmented (rigid motion, mirror), the images stacked and
@@ -93,15 +105,15 @@ def image_bank(
 
 
 def global_forward(
-    net: CloudNetwork, teacher: ImageNetwork, batch: tuple, precision: str, device: torch.device | str,
-    bank: ImageBank | None = None,
+    net: CloudNetwork | CattaneoNetwork, teacher: ImageNetwork, batch: tuple, precision: str,
+    device: torch.device | str, bank: ImageBank | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """A prepared batch on the device: the teacher's descriptors, the cloud descriptors, the global loss (with
     the contrast term against `bank` when given; the batch then ends with its B x N bank negatives)."""
     image_batch, voxelized, size = batch[:3]
     with torch.no_grad():
         _, target = teacher(image_batch.to(device, non_blocking=True))
-    descriptors = net.describe(net.project(encode_prepared(net, voxelized, size, precision, device)), size)
+    descriptors = net.describe_encoded(encode_prepared(net, voxelized, size, precision, device), size)
     loss = global_loss(descriptors, target)
     if bank is not None:
         loss = loss + bank.loss(descriptors, target, batch[3])
@@ -109,7 +121,7 @@ def global_forward(
 
 
 def train_global(
-    run_dir: Path, dataset: PlaceDataset, cloud_cfg: CloudNetworkConfig, cfg: GlobalTrainConfig, seed: int,
+    run_dir: Path, dataset: PlaceDataset, cloud_cfg: CloudNetworkConfigs, cfg: GlobalTrainConfig, seed: int,
     progress: bool = True, device: torch.device | str = "cpu", workers: int = 0,
 ) -> Path:
     run = StageRun(run_dir, GLOBAL_STAGE, ["lr"], device)
@@ -122,7 +134,7 @@ def train_global(
     if cfg.init == "local":
         net = load_cloud_network(checkpoint_path(run_dir, LOCAL_STAGE), cfg.sparse_backend).train()
     else:
-        net = CloudNetwork(calibration, cloud_cfg, cfg.sparse_backend)
+        net = build_cloud_network(cloud_cfg, calibration, cfg.sparse_backend)
     net.to(device)
     if cfg.head == "least_squares" and not run.resumable:
         # epoch 0's batches: the batch statistics the first steps will see
@@ -194,7 +206,7 @@ def least_squares_head(
 
 
 def recalibrate_bias(
-    net: CloudNetwork,
+    net: CloudNetwork | CattaneoNetwork,
     dataset: PlaceDataset,
     teacher: ImageNetwork,
     images: ImageCache,

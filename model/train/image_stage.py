@@ -17,7 +17,7 @@ from model.data.geometry import train_test_split
 from model.data.loading import ImageCache
 from model.data.pipeline import batch_generator, prepared
 from model.nets.image_network import ImageNetwork, ImageNetworkConfig, build_image_network
-from model.nets.loaders import IMAGE_STAGE
+from model.nets.loaders import IMAGE_STAGE, image_checkpoint
 from model.train.augment import ImageAugmentConfig, augment_images
 from model.train.losses import TripletStats, batch_hard_triplet_loss
 from model.train.runner import OptimizerConfig, StageRun, adam_with_step_decay, autocast, check_precision, fit
@@ -104,7 +104,7 @@ def train_image(
         restore=restore, precision=cfg.precision,
     )
     run.finish(
-        {"state_dict": net.state_dict(), "config": net_cfg.to_dict()},
+        image_checkpoint(net, net_cfg),
         {"epochs": cfg.epochs, "steps": steps, "final_batch_size": sampler.batch_size, "train_samples": len(train_idx)},
     )
     return run.model_path

@@ -1,9 +1,16 @@
-"""The configuration of a VXP run: both networks and the three training stages, read from a preset.
+"""The configuration of a run: the method, its networks and its training stages, read from a preset.
 
 Presets live in model/presets/: `paper` holds every value of the reference; `cpu` is the CPU-sized variant that
 trains all three stages on the `small` synthetic town on 2 cores (what it shrinks is written in the file).
 The cloud network's output channels and feature-map size are not configured: they are derived from the image
 network (D and h x w of its local map), since stage 2 regresses exactly that map.
+
+`method` picks what is trained (METHOD_STAGES): VXP's three stages, or one of the paper's baselines, trained and
+evaluated the same way (issue 22): Cattaneo et al. (2020), the image network as a teacher and the `cattaneo`
+student regressing its descriptor in the global stage; LIP-Loc (2024), the image network and the `liploc`
+range-image encoder trained together by `train_liploc`. A run's checkpoints are laid out alike whatever the
+method (model/nets/loaders.py), so evaluation and export need not know it. The sections of the other methods are
+null.
 """
 
 from __future__ import annotations
@@ -15,9 +22,11 @@ from typing import Literal
 
 from model.config import config_from_file, load_config, parse_overrides, save_config
 from model.errors import VxpError
+from model.nets.cattaneo_network import CattaneoNetworkConfig
 from model.nets.cloud_network import CloudNetworkConfig
 from model.nets.image_network import ImageNetworkConfig
-from model.nets.loaders import CONFIG_NAME, run_config_path
+from model.nets.liploc_network import RangeImageNetworkConfig
+from model.nets.loaders import CONFIG_NAME, CloudNetworkConfigs, run_config_path
 from model.nets.voxel_network import SPARSE_BACKENDS
 from model.train.augment import CloudAugmentConfig, ScanAugmentConfig
 from model.train.image_stage import ImageTrainConfig
@@ -76,19 +85,69 @@ class GlobalTrainConfig(OptimizerConfig):
 
 
 @dataclass(frozen=True)
+class LipLocTrainConfig(OptimizerConfig):
+    """LIP-Loc's one stage: both encoders trained together with the CLIP loss on batches of image-scan pairs, the
+    pair of the same timestamp the only positive (model/train/liploc_stage.py)."""
+
+    batch_size: int = 32
+    temperature: float = 1.0
+    precision: str = "fp32"  # autocast of both encoders' forward: fp32 | bf16 | fp16
+
+    def __post_init__(self) -> None:
+        check_precision(self.precision, "train_liploc")
+        if self.batch_size < 2 or self.temperature <= 0:
+            raise VxpError(f"train_liploc: batch_size must be >= 2 and temperature > 0, got {self.batch_size} and "
+                           f"{self.temperature}")
+
+
+METHODS = ("vxp", "cattaneo", "liploc")
+METHOD_STAGES = {"vxp": ("image", "local", "global"), "cattaneo": ("image", "global"), "liploc": ("liploc",)}
+
+
+@dataclass(frozen=True)
 class RunConfig:
     dataset: str
     seed: int = 0
+    method: str = "vxp"
     image: ImageNetworkConfig = field(default_factory=ImageNetworkConfig)
     cloud: CloudNetworkConfig = field(default_factory=CloudNetworkConfig)
     train_image: ImageTrainConfig = field(default_factory=ImageTrainConfig)
     train_local: LocalTrainConfig = field(default_factory=LocalTrainConfig)
     train_global: GlobalTrainConfig = field(default_factory=GlobalTrainConfig)
+    cattaneo: CattaneoNetworkConfig | None = None  # method cattaneo: its student, trained by train_global
+    liploc: RangeImageNetworkConfig | None = None  # method liploc: its range-image encoder
+    train_liploc: LipLocTrainConfig | None = None
 
     def __post_init__(self) -> None:
+        if self.method not in METHODS:
+            raise VxpError(f"method must be one of {', '.join(METHODS)}, got {self.method!r}")
         # Derived from the image network (see the module docstring): whatever a file says is replaced.
         network = dataclasses.replace(self.cloud.network, out_channels=self.image.feature_dim)
         object.__setattr__(self, "cloud", dataclasses.replace(self.cloud, feature_map=self.image.grid, network=network))
+        if self.method == "cattaneo":
+            if self.cattaneo is None:
+                object.__setattr__(self, "cattaneo", CattaneoNetworkConfig())
+            if self.train_global.init != "scratch" or self.train_global.head != "random":
+                raise VxpError("method cattaneo trains its student from scratch: train_global.init must be scratch and"
+                               " train_global.head random")
+        if self.method == "liploc":
+            for name, default in (("liploc", RangeImageNetworkConfig), ("train_liploc", LipLocTrainConfig)):
+                if getattr(self, name) is None:
+                    object.__setattr__(self, name, default())
+        student = {"vxp": self.cloud, "cattaneo": self.cattaneo, "liploc": self.liploc and self.liploc.encoder}
+        if student[self.method].descriptor_dim != self.image.descriptor_dim:
+            raise VxpError(f"method {self.method}: the cloud descriptor must be as wide as the image descriptor "
+                           f"({self.image.descriptor_dim})")
+
+    @property
+    def stages(self) -> tuple[str, ...]:
+        """The training stages of the run's method, in order."""
+        return METHOD_STAGES[self.method]
+
+    @property
+    def cloud_network(self) -> CloudNetworkConfigs:
+        """The config of the cloud network the run's global stage trains (VXP's or the Cattaneo student)."""
+        return self.cattaneo if self.method == "cattaneo" else self.cloud
 
 
 # A relative `image.pretrained` in a preset names package data of `model` (model/nets/weights/).
@@ -96,21 +155,36 @@ MODEL_PACKAGE = Path(__file__).resolve().parents[1]
 
 
 def new_run_config(dataset: Path | str, preset: str = "cpu", overrides: list[str] | None = None) -> RunConfig:
-    """A preset (or YAML file) plus overrides, for a dataset. A relative `image.pretrained` path is relative to
-    the installed `model` package when a preset sets it, to the working folder when an override does; the run's
-    config.yaml records it absolute."""
+    """A preset (or YAML file) plus overrides, for a dataset. A relative `pretrained` path of an image network
+    (`image.pretrained`, `liploc.encoder.pretrained`) is relative to the installed `model` package when a preset
+    sets it, to the working folder when an override does; the run's config.yaml records it absolute."""
     extra = parse_overrides(overrides)
-    image = extra.get("image")
-    if isinstance(image, dict) and isinstance(image.get("pretrained"), str):
-        image["pretrained"] = str(Path(image["pretrained"]).resolve())
+    for section in _pretrained_sections(extra):
+        if isinstance(section.get("pretrained"), str):
+            section["pretrained"] = str(Path(section["pretrained"]).resolve())
     cfg = load_config(RunConfig, preset, {**extra, "dataset": str(Path(dataset).resolve())})
-    pretrained = cfg.image.pretrained
+    image = _with_weights_path(cfg.image, "image")
+    liploc = cfg.liploc and dataclasses.replace(cfg.liploc, encoder=_with_weights_path(cfg.liploc.encoder,
+                                                                                         "liploc.encoder"))
+    return dataclasses.replace(cfg, image=image, liploc=liploc)
+
+
+def _pretrained_sections(extra: dict) -> list[dict]:
+    """The override sections that configure an image network (whose `pretrained` names a weights file)."""
+    image, liploc = extra.get("image"), extra.get("liploc")
+    encoder = liploc.get("encoder") if isinstance(liploc, dict) else None
+    return [section for section in (image, encoder) if isinstance(section, dict)]
+
+
+def _with_weights_path(net: ImageNetworkConfig, where: str) -> ImageNetworkConfig:
+    """The image network with its `pretrained` path absolute (a relative one is inside the `model` package),
+    checked to exist."""
+    pretrained = net.pretrained
     if pretrained is not None and not Path(pretrained).is_absolute():
-        image = dataclasses.replace(cfg.image, pretrained=str((MODEL_PACKAGE / pretrained).resolve()))
-        cfg = dataclasses.replace(cfg, image=image)
-    if cfg.image.pretrained is not None and not Path(cfg.image.pretrained).is_file():
-        raise VxpError(f"image.pretrained: weights file {cfg.image.pretrained} not found")
-    return cfg
+        net = dataclasses.replace(net, pretrained=str((MODEL_PACKAGE / pretrained).resolve()))
+    if net.pretrained is not None and not Path(net.pretrained).is_file():
+        raise VxpError(f"{where}.pretrained: weights file {net.pretrained} not found")
+    return net
 
 
 def save_run_config(run_dir: Path, cfg: RunConfig) -> str:

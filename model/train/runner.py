@@ -146,7 +146,10 @@ def shuffled_batches(indices: np.ndarray, batch_size: int, seed: int, epoch: int
 class StageRun:
     """One stage's folder: appends loss rows, saves and restores checkpoints."""
 
-    def __init__(self, run_dir: Path, stage: str, columns: list[str], device: torch.device | str = "cpu"):
+    def __init__(self, run_dir: Path, stage: str, columns: list[str], device: torch.device | str = "cpu",
+                 model_path: Path | None = None):
+        """model_path: where the trained weights go, if not the stage folder's model.pt (a stage that trains the
+        networks of other stages' checkpoints, as LIP-Loc's does)."""
         self.dir = Path(run_dir) / stage
         self.device = str(device)  # recorded in each checkpoint and the summary: a run may resume on another
         self.dir.mkdir(parents=True, exist_ok=True)
@@ -155,7 +158,7 @@ class StageRun:
         self.columns = ["epoch", "step", "loss", *columns]
         self.csv_path = self.dir / "losses.csv"
         self.last_path = self.dir / "last.pt"
-        self.model_path = self.dir / CHECKPOINT_NAME
+        self.model_path = self.dir / CHECKPOINT_NAME if model_path is None else Path(model_path)
         self.started = time.time()
         self.elapsed_before = 0.0
 
@@ -202,9 +205,16 @@ class StageRun:
     def checkpoint(self, state: dict[str, Any]) -> None:
         atomic_torch_save({**state, "elapsed_s": self.elapsed(), "device": self.device}, self.last_path)
 
-    def finish(self, weights: dict[str, Any], summary: dict[str, Any]) -> None:
+    def finish(self, weights: dict[str, Any], summary: dict[str, Any], also: dict[Path, dict[str, Any]] | None = None,
+               ) -> None:
+        """Save the trained weights (and `also`, path -> weights of more networks, first: the stage is finished
+        once model_path exists), the loss curve and the summary."""
         from model.train.loss_curve import plot_loss_curve
 
+        for path, more in (also or {}).items():
+            Path(path).parent.mkdir(parents=True, exist_ok=True)
+            atomic_torch_save(on_cpu(more), Path(path))
+        self.model_path.parent.mkdir(parents=True, exist_ok=True)
         atomic_torch_save(on_cpu(weights), self.model_path)  # trained weights load anywhere, GPU or not
         if self.csv_path.exists():
             plot_loss_curve(self.csv_path, self.dir / "loss_curve.png")

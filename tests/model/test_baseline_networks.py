@@ -1,5 +1,5 @@
-"""The baselines' networks: NetVLAD, Cattaneo et al.'s point-cloud student and LIP-Loc's LiDAR encoder and
-projection head (model/nets/netvlad.py, cattaneo_network.py, liploc_network.py), on a real KITTI scan where a
+"""The baselines' networks: NetVLAD, Cattaneo et al.'s point-cloud student, LIP-Loc's projection head and LiDAR
+encoder (model/nets/netvlad.py, cattaneo_network.py, image_network.py, liploc_network.py), on a real KITTI scan where a
 scan is needed."""
 
 from __future__ import annotations
@@ -9,8 +9,8 @@ import pytest
 import torch
 
 from model.nets.cattaneo_network import CattaneoNetwork, CattaneoNetworkConfig, front_view
-from model.nets.liploc_network import ProjectionHead, RangeImageNetwork
-from model.nets.mobilenet import MobileNetV2Features
+from model.nets.image_network import ImageNetworkConfig, ProjectionHead
+from model.nets.liploc_network import RangeImageNetworkConfig, build_range_image_network
 from model.nets.netvlad import NetVLAD
 from model.nets.range_image import RangeImageConfig
 from model.nets.voxel_network import VoxelNetworkConfig
@@ -96,7 +96,9 @@ def test_projection_head_is_a_residual_mlp_under_layer_norm() -> None:
 
 def test_liploc_lidar_encoder_on_a_kitti_scan() -> None:
     torch.manual_seed(0)
-    net = RangeImageNetwork(RangeImageConfig(), MobileNetV2Features(stride=16), 96, (64, 160)).eval()
+    encoder = ImageNetworkConfig(backbone="mobilenet", image_height=64, image_width=160, mobilenet_stride=16,
+                                 pool="avg", head="projection", normalize=True)
+    net = build_range_image_network(RangeImageNetworkConfig(encoder=encoder)).eval()
     scan = _kitti_scan()
     images = net.images([scan])
     assert images.shape == (1, 3, 64, 160) and float(images.min()) >= 0 and float(images.max()) <= 1

@@ -31,7 +31,11 @@ def _old_run(trained: Path, town: Path, dest: Path) -> Path:
 ADDED = {("train_image", "precision: fp32"), ("train_local", "sparse_backend: torch"),
          ("train_global", "sparse_backend: torch"), ("train_local", "augment:"), ("train_local", "point_dropout: 0.0"),
          ("train_local", "intensity_scale: 0.0"), ("train_global", "contrast: 0.0"),
-         ("train_global", "contrast_temperature: 1.0")}
+         ("train_global", "contrast_temperature: 1.0"), ("image", "pool: gem"), ("image", "head: linear"),
+         ("image", "head_dropout: 0.1"), ("image", "normalize: false"),
+         # the method and the baselines' sections (issue 22): an old run is VXP's
+         ("method: vxp", "method: vxp"), ("cattaneo: null", "cattaneo: null"), ("liploc: null", "liploc: null"),
+         ("train_liploc: null", "train_liploc: null")}
 
 
 def _lines_by_section(text: str) -> set[tuple[str, str]]:

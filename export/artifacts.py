@@ -1,8 +1,10 @@
-"""`vxp export`: a trained VXP run -> the self-contained artifact folder the service loads (docs/artifacts.md).
+"""`vxp export`: a trained run -> the self-contained artifact folder the service loads (docs/artifacts.md).
 
-    image_encoder.onnx   stage-1 image network behind a uint8 NHWC input (ImageEncoder), ONNX opset 17
-    cloud_encoder.pt     stage-3 cloud network behind one N x 3 | N x 4 cloud (CloudEncoder), torch.jit.script
-    manifest.json        sizes, range, baked camera, source hashes and the parity figures measured here
+    image_encoder.onnx   the image network behind a uint8 NHWC input (ImageEncoder), ONNX opset 17
+    cloud_encoder.pt     the cloud network behind one N x 3 | N x 4 cloud (CloudEncoder), torch.jit.script
+    manifest.json        the method, sizes, range, baked camera, source hashes and the parity figures measured here
+Every method (VXP and the baselines, model/train/run_config.py) is exported alike: its run holds the image
+network in image/model.pt and the cloud network in global/model.pt, and the cloud checkpoint names its kind.
 
 Parity is measured on real samples of the run's dataset, with the exported files as the service will load them:
 every checked sample must reach cosine >= MIN_COSINE between exported and eager descriptors, and the top-k
@@ -31,19 +33,23 @@ from tqdm import tqdm
 from model.data.format import Calibration, PlaceDataset, read_dataset
 from model.data.loading import ImageCache, cloud_tensor
 from model.errors import VxpError
-from model.nets.cloud_network import CloudNetwork, CloudNetworkConfig
+from model.nets.cloud_network import CloudNetworkConfig
 from model.nets.image_network import ImageNetwork, ImageNetworkConfig
+from model.nets.liploc_network import RangeImageNetworkConfig
 from model.nets.loaders import (
     CONFIG_NAME,
     GLOBAL_STAGE,
     IMAGE_STAGE,
+    CloudNetworkConfigs,
     checkpoint_path,
+    cloud_network_name,
     load_cloud_checkpoint,
     load_image_network,
     run_dataset,
 )
 
-FORMAT = "vxp-artifacts/1"
+# 2 (issue 22): `method`, and the cloud encoder's preprocessing per method; the service reads 1 and 2
+FORMAT = "vxp-artifacts/2"
 IMAGE_FILE, CLOUD_FILE, MANIFEST_FILE = "image_encoder.onnx", "cloud_encoder.pt", "manifest.json"
 IMAGE_INPUT, IMAGE_OUTPUT = "image", "descriptor"
 OPSET = 17
@@ -68,10 +74,11 @@ class CloudEncoder(nn.Module):
 
     Bad shapes and non-float dtypes raise ValueError (a builtin, so a process that never imported `model` gets
     it as a plain torch.jit.Error with this message); non-finite and out-of-range points are dropped by the
-    voxeliser, and a cloud with no voxel left inside the image gets the head's bias (CloudNetwork's rule).
+    voxeliser, and a cloud with no voxel left inside the image gets the head's bias (CloudNetwork's rule). The
+    baselines' cloud networks take the same input (model/nets/cattaneo_network.py, liploc_network.py).
     """
 
-    def __init__(self, network: CloudNetwork):
+    def __init__(self, network: nn.Module):
         super().__init__()
         self.network = network
 
@@ -103,7 +110,7 @@ def export_image_encoder(network: ImageNetwork, height: int, width: int, path: P
         )
 
 
-def export_cloud_encoder(network: CloudNetwork, path: Path) -> None:
+def export_cloud_encoder(network: nn.Module, path: Path) -> None:
     torch.jit.script(CloudEncoder(network).eval()).save(str(path))
 
 
@@ -169,7 +176,7 @@ def parity_samples(dataset: PlaceDataset, count: int) -> np.ndarray:
 
 
 def check_parity(
-    image_net: ImageNetwork, image_cfg: ImageNetworkConfig, cloud_net: CloudNetwork, folder: Path,
+    image_net: ImageNetwork, image_cfg: ImageNetworkConfig, cloud_net: nn.Module, folder: Path,
     dataset: PlaceDataset, indices: np.ndarray, progress: bool = True, device: torch.device | str = "cpu",
 ) -> Parity:
     """Exported (the files in `folder`, loaded on the CPU as the service loads them) vs eager descriptors on
@@ -206,20 +213,36 @@ def sha256_of(*paths: Path) -> str:
     return digest.hexdigest()
 
 
-def build_manifest(
-    run_dir: Path, cloud_cfg: CloudNetworkConfig, image_cfg: ImageNetworkConfig, calibration: Calibration, folder: Path,
-    parity: Parity,
-) -> dict[str, object]:
+def cloud_encoder_entry(cloud_cfg: CloudNetworkConfigs) -> dict[str, object]:
+    """The manifest's cloud_encoder: the file and the preprocessing baked into it. `point_cloud_range` is the box
+    outside which no point reaches the network (the service refuses a cloud with no point inside it)."""
+    entry: dict[str, object] = {"file": CLOUD_FILE}
+    if isinstance(cloud_cfg, RangeImageNetworkConfig):
+        reach = cloud_cfg.range_image.max_range_m
+        entry["point_cloud_range"] = [-reach, -reach, -reach, reach, reach, reach]
+        entry["range_image"] = dataclasses.asdict(cloud_cfg.range_image)
+        return entry
     voxel = cloud_cfg.voxel
+    entry.update({"point_cloud_range": [*voxel.range_min, *voxel.range_max], "voxel_size": list(voxel.voxel_size),
+                  "max_points_per_voxel": voxel.max_points, "max_voxels": voxel.max_voxels})
+    if isinstance(cloud_cfg, CloudNetworkConfig):
+        entry["projection"] = cloud_cfg.projection
+    return entry
+
+
+def build_manifest(
+    run_dir: Path, cloud_cfg: CloudNetworkConfigs, image_cfg: ImageNetworkConfig, calibration: Calibration,
+    folder: Path, parity: Parity,
+) -> dict[str, object]:
     return {
         "format": FORMAT,
+        "method": cloud_network_name(cloud_cfg),
         "descriptor_dim": image_cfg.descriptor_dim,
         "metric": "l2",
+        "normalized": image_cfg.normalize,
         "image_encoder": {"file": IMAGE_FILE, "input": IMAGE_INPUT, "output": IMAGE_OUTPUT,
                           "width": image_cfg.image_width, "height": image_cfg.image_height},
-        "cloud_encoder": {"file": CLOUD_FILE, "point_cloud_range": [*voxel.range_min, *voxel.range_max],
-                          "voxel_size": list(voxel.voxel_size), "max_points_per_voxel": voxel.max_points,
-                          "max_voxels": voxel.max_voxels, "projection": cloud_cfg.projection},
+        "cloud_encoder": cloud_encoder_entry(cloud_cfg),
         "camera": {k: (list(map(list, v)) if k == "lidar_to_camera" else v) for k, v in dataclasses.asdict(calibration).items()},
         "model_hash": sha256_of(folder / IMAGE_FILE, folder / CLOUD_FILE),
         "source": {

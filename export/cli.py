@@ -10,7 +10,7 @@ from model.device import DEVICE_HELP, resolve_device
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("run", type=Path, help="a trained run folder (all three stages finished)")
+    parser.add_argument("run", type=Path, help="a trained run folder (every stage of its method finished)")
     parser.add_argument("--out", type=Path, required=True, help="artifact folder to write")
     parser.add_argument("--samples", type=int, default=16, help="dataset samples checked for parity (default 16)")
     parser.add_argument("--force", action="store_true", help="replace an existing artifact folder")

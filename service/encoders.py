@@ -17,11 +17,13 @@ import numpy as np
 from service.errors import BadInput, ConfigError
 from service.profiles import TrainingCamera
 
-ARTIFACT_FORMAT = "vxp-artifacts/1"
+# format -> the methods it can hold: 1 is VXP's alone (written before the baselines, issue 22), 2 names its method
+ARTIFACT_FORMATS = {"vxp-artifacts/1": ("vxp",), "vxp-artifacts/2": ("vxp", "cattaneo", "liploc")}
 
 
 @dataclass(frozen=True)
 class Manifest:
+    method: str  # vxp, or a baseline: cattaneo | liploc
     descriptor_dim: int
     metric: str
     image_file: str
@@ -39,12 +41,17 @@ class Manifest:
         path = folder / "manifest.json"
         try:
             raw = json.loads(path.read_text())
-            if raw.get("format") != ARTIFACT_FORMAT:
-                raise ConfigError(f"{path}: format is {raw.get('format')!r}, expected {ARTIFACT_FORMAT!r}")
+            methods = ARTIFACT_FORMATS.get(raw.get("format"))
+            if methods is None:
+                raise ConfigError(f"{path}: format is {raw.get('format')!r}, expected one of {', '.join(ARTIFACT_FORMATS)}")
+            method = raw.get("method", "vxp") if raw["format"] == "vxp-artifacts/1" else raw["method"]
+            if method not in methods:
+                raise ConfigError(f"{path}: method {method!r} is not one of {', '.join(methods)} ({raw['format']})")
             if raw["metric"] != "l2":
                 raise ConfigError(f"{path}: metric {raw['metric']!r} is not supported (only 'l2')")
             image, cloud = raw["image_encoder"], raw["cloud_encoder"]
             return cls(
+                method=method,
                 descriptor_dim=int(raw["descriptor_dim"]),
                 metric=raw["metric"],
                 image_file=image["file"],

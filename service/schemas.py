@@ -34,6 +34,8 @@ class Health(BaseModel):
 class Ready(BaseModel):
     ready: bool
     model_hash: str = Field(examples=[SHA256])
+    method: str = Field("", description="The method of the loaded encoders: vxp, or a baseline (cattaneo, liploc).",
+                        examples=["vxp"])
     descriptor_dim: int = Field(examples=[256])
     maps: int = Field(description="Maps whose index is loaded.", examples=[2])
 

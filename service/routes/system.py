@@ -26,6 +26,7 @@ def ready(request: Request) -> JSONResponse:
     body = Ready(
         ready=is_ready,
         model_hash=retrieval.model_hash if retrieval else "",
+        method=retrieval.encoders.manifest.method if retrieval else "",
         descriptor_dim=retrieval.dim if retrieval else 0,
         maps=len(retrieval.store.list_maps()) if is_ready else 0,
     )

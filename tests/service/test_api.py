@@ -24,6 +24,7 @@ def test_health_and_ready(client) -> None:
     assert client.get("/v1/health").json() == {"status": "ok"}
     ready = client.get("/v1/ready").json()
     assert ready["ready"] is True and ready["descriptor_dim"] == DIM and len(ready["model_hash"]) == 64
+    assert ready["method"] == "vxp"  # the test artifacts' manifest is format 1, VXP's
 
 
 def test_map_lifecycle(client) -> None:

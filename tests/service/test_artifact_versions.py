@@ -1,0 +1,51 @@
+"""The service reads every version of the artifact folder's manifest (docs/artifacts.md): format 1, written before
+the baselines existed (the committed demo artifacts are one), is VXP's; format 2 names its method."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import pytest
+
+from service.encoders import Manifest
+from service.errors import ConfigError
+
+DEMO_ARTIFACTS = Path(__file__).resolve().parents[2] / "demo" / "artifacts"
+
+
+def _with_manifest(artifacts: Path, dest: Path, **changes) -> Path:
+    shutil.copytree(artifacts, dest)
+    manifest = json.loads((dest / "manifest.json").read_text())
+    for key, value in changes.items():
+        if value is None:
+            manifest.pop(key, None)
+        else:
+            manifest[key] = value
+    (dest / "manifest.json").write_text(json.dumps(manifest))
+    return dest
+
+
+def test_format_1_is_vxp_and_the_committed_demo_artifacts_read() -> None:
+    demo = json.loads((DEMO_ARTIFACTS / "manifest.json").read_text())
+    assert demo["format"] == "vxp-artifacts/1" and "method" not in demo  # the fixture of the previous version
+    manifest = Manifest.read(DEMO_ARTIFACTS)
+    assert manifest.method == "vxp" and manifest.descriptor_dim == demo["descriptor_dim"]
+
+
+def test_format_2_names_its_method(artifacts: Path, tmp_path: Path) -> None:
+    folder = _with_manifest(artifacts, tmp_path / "liploc", format="vxp-artifacts/2", method="liploc")
+    assert Manifest.read(folder).method == "liploc"
+
+
+@pytest.mark.parametrize("changes, message", [
+    ({"format": "vxp-artifacts/2", "method": None}, "not a valid artifact manifest"),  # 2 must name it
+    ({"format": "vxp-artifacts/2", "method": "pointnetvlad"}, "method 'pointnetvlad' is not one of"),
+    ({"format": "vxp-artifacts/1", "method": "liploc"}, "method 'liploc' is not one of vxp"),  # 1 is VXP's only
+    ({"format": "vxp-artifacts/3"}, "expected one of vxp-artifacts/1, vxp-artifacts/2"),
+])
+def test_a_manifest_that_contradicts_its_version_is_refused(artifacts: Path, tmp_path: Path, changes, message) -> None:
+    folder = _with_manifest(artifacts, tmp_path / "bad", **changes)
+    with pytest.raises(ConfigError, match=message):
+        Manifest.read(folder)

@@ -19,11 +19,15 @@ from torch import Tensor, nn
 from model.errors import VxpError
 from model.nets.gem import GeM
 from model.nets.mobilenet import TRUNCATION, MobileNetV2Features, load_imagenet_weights
+from model.nets.resnet import ResNet50Features, load_resnet50_weights
+from model.nets.vgg import VGG16Features, load_vgg16_weights
 from model.nets.vit import VisionTransformer, load_dino_checkpoint
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
-BACKBONES = ("vit", "mobilenet")
+BACKBONES = ("vit", "mobilenet", "vgg16", "resnet50")
+# the CNN backbones other than MobileNetV2: stride and channels of their local map
+CNN_BACKBONES = {"vgg16": (16, 512), "resnet50": (32, 2048)}
 POOLS = ("gem", "avg")
 HEADS = ("linear", "projection")
 
@@ -76,7 +80,7 @@ class ImageNetwork(nn.Module):
 class ImageNetworkConfig:
     """Everything that fixes the image network's architecture and initial weights."""
 
-    backbone: str = "vit"  # "vit" | "mobilenet"
+    backbone: str = "vit"  # "vit" | "mobilenet" | "vgg16" (Cattaneo et al.) | "resnet50" (LIP-Loc)
     image_height: int = 224
     image_width: int = 224
     vit_patch_size: int = 8
@@ -84,7 +88,7 @@ class ImageNetworkConfig:
     vit_depth: int = 12
     vit_num_heads: int = 6
     mobilenet_stride: int = 8  # 8 (32 channels) or 16 (96 channels)
-    pretrained: str | None = None  # DINO checkpoint (vit) or torchvision-layout weights (mobilenet); None = random
+    pretrained: str | None = None  # DINO checkpoint (vit) or torchvision-layout weights (CNNs); None = random
     descriptor_dim: int = 256
     pool: str = "gem"  # "gem" (VXP, Cattaneo et al.) | "avg" (LIP-Loc)
     head: str = "linear"  # "linear" (VXP, Cattaneo et al.) | "projection" (LIP-Loc's ProjectionHead)
@@ -112,11 +116,15 @@ class ImageNetworkConfig:
     @property
     def stride(self) -> int:
         """Input pixels per local-map cell."""
+        if self.backbone in CNN_BACKBONES:
+            return CNN_BACKBONES[self.backbone][0]
         return self.vit_patch_size if self.backbone == "vit" else self.mobilenet_stride
 
     @property
     def feature_dim(self) -> int:
         """Channels D of the local map (= the voxel branch's output channels in stages 2 and 3)."""
+        if self.backbone in CNN_BACKBONES:
+            return CNN_BACKBONES[self.backbone][1]
         return self.vit_embed_dim if self.backbone == "vit" else TRUNCATION[self.mobilenet_stride][1]
 
     @property
@@ -136,9 +144,17 @@ def build_image_network(cfg: ImageNetworkConfig) -> ImageNetwork:
         )
         if cfg.pretrained is not None:
             load_dino_checkpoint(backbone, cfg.pretrained)
-    else:
+    elif cfg.backbone == "mobilenet":
         backbone = MobileNetV2Features(stride=cfg.mobilenet_stride)
         if cfg.pretrained is not None:
             load_imagenet_weights(backbone, cfg.pretrained)
+    elif cfg.backbone == "vgg16":
+        backbone = VGG16Features()
+        if cfg.pretrained is not None:
+            load_vgg16_weights(backbone, cfg.pretrained)
+    else:
+        backbone = ResNet50Features()
+        if cfg.pretrained is not None:
+            load_resnet50_weights(backbone, cfg.pretrained)
     return ImageNetwork(backbone, cfg.feature_dim, cfg.descriptor_dim, cfg.pool, cfg.head, cfg.head_dropout,
                         cfg.normalize)

@@ -123,3 +123,19 @@ def test_a_relative_pretrained_path_is_the_package_s_in_a_preset_and_the_working
     assert Path(cfg.image.pretrained) == tmp_path.resolve() / "mine.pt"
     with pytest.raises(VxpError, match="missing.pt not found"):
         new_run_config(tmp_path, "cpu", ["image.pretrained=missing.pt"])
+
+
+def test_a_methods_sections_are_filled_and_checked(tmp_path: Path) -> None:
+    from model.train.run_config import new_run_config
+
+    vxp, cattaneo, liploc = (new_run_config(tmp_path, name) for name in ("cpu", "cattaneo-cpu", "liploc-cpu"))
+    assert vxp.method == "vxp" and vxp.stages == ("image", "local", "global") and vxp.cattaneo is None
+    assert cattaneo.stages == ("image", "global") and cattaneo.cloud_network is cattaneo.cattaneo
+    assert cattaneo.image == vxp.image  # on the CPU its teacher is VXP's image network (one study trains it once)
+    assert liploc.stages == ("liploc",) and liploc.liploc.encoder.pretrained == vxp.image.pretrained
+    # a method without its section gets the section's defaults; a wrong method or a mismatched width is refused
+    assert new_run_config(tmp_path, "cpu", ["method=liploc"]).train_liploc.batch_size == 32
+    with pytest.raises(VxpError, match="method must be one of vxp, cattaneo, liploc"):
+        new_run_config(tmp_path, "cpu", ["method=pointnetvlad"])
+    with pytest.raises(VxpError, match="cloud descriptor must be as wide as the image descriptor"):
+        new_run_config(tmp_path, "liploc-cpu", ["liploc.encoder.descriptor_dim=128"])

@@ -167,3 +167,26 @@ def test_exports_to_onnx_with_the_normalisation_in_the_graph(backbone):
         assert not net.training
         np.testing.assert_allclose(out, net(batch)[1].numpy(), rtol=1e-4, atol=1e-5)
         torch.testing.assert_close(torch.jit.script(net)(batch)[1], net(batch)[1])
+
+
+@pytest.mark.parametrize("backbone, stride, channels", [("vgg16", 16, 512), ("resnet50", 32, 2048)])
+def test_the_baselines_backbones_set_the_local_map(backbone, stride, channels):
+    cfg = ImageNetworkConfig(backbone=backbone, image_height=64, image_width=96)
+    assert (cfg.stride, cfg.feature_dim, cfg.grid) == (stride, channels, (64 // stride, 96 // stride))
+    local_map, descriptor = build_image_network(cfg).eval()(torch.rand(1, 3, 64, 96))
+    assert local_map.shape == (1, channels, *cfg.grid) and descriptor.shape == (1, 256)
+
+
+def test_liploc_style_head_averages_projects_and_normalises():
+    torch.manual_seed(0)
+    cfg = ImageNetworkConfig(backbone="mobilenet", image_height=32, image_width=48, pool="avg", head="projection",
+                             normalize=True)
+    net = build_image_network(cfg).eval()
+    assert net.gem is None and not any(name.startswith("gem") for name in net.state_dict())
+    image = torch.rand(2, 3, 32, 48)
+    local_map, raw = net.embed(image)
+    assert torch.allclose(raw, net.head(local_map.mean(dim=(2, 3))), atol=1e-6)  # average pooling, then the head
+    _, descriptor = net(image)
+    assert torch.allclose(descriptor, raw / raw.norm(dim=1, keepdim=True), atol=1e-6)
+    with pytest.raises(VxpError, match="pool must be one of gem, avg"):
+        ImageNetworkConfig(pool="max")

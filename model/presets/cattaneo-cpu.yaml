@@ -29,3 +29,4 @@ train_global:
   init: scratch
   head: random
   recalibrate_bias: false
+  contrast: 0.0

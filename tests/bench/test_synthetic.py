@@ -193,3 +193,34 @@ def test_several_training_towns_are_merged_and_held_out_towns_evaluated_whole(to
     assert evaluation.mean.num_evaluated > 0
     assert (runs / "vxp" / "eval" / "town-seed5" / "results.json").is_file()
     assert results[5]["vxp"]["2D-3D"].mean.num_evaluated > len(in_regions.samples) // 4
+
+
+def test_each_baseline_trains_with_its_methods_preset_for_the_studys() -> None:
+    from model.errors import VxpError
+    from vxp.bench.synthetic import VARIANTS, variant_preset
+
+    assert variant_preset(VARIANTS["global-only"], "cpu-towns") == "cpu-towns"
+    assert variant_preset(VARIANTS["cattaneo"], "cpu") == "cattaneo-cpu"
+    assert variant_preset(VARIANTS["liploc"], "cpu-towns") == "liploc-cpu-towns"
+    assert variant_preset(VARIANTS["liploc"], "paper") == "liploc"
+    with pytest.raises(VxpError, match="expected model/presets/cattaneo-cpu-wide.yaml"):
+        variant_preset(VARIANTS["cattaneo"], "cpu-wide")
+
+
+def test_a_baseline_reuses_the_vxp_teacher_only_when_it_is_the_same(town, trained, tmp_path) -> None:
+    import shutil
+
+    from model.data.format import read_dataset
+    from tests.model.test_baselines import TINY_CATTANEO
+    from vxp.bench.synthetic import _train, own_image_network
+
+    runs = tmp_path / "runs"
+    shutil.copytree(trained, runs / "vxp")
+    dataset = read_dataset(town)
+    stages = ("image", "global")
+    _train(runs / "cattaneo", dataset, "cattaneo-cpu", TINY_CATTANEO, stages, runs / "vxp", town, 0, False, "cpu")
+    assert not own_image_network("cattaneo", runs)  # the same image network and schedule: VXP's, copied
+    shutil.rmtree(runs / "cattaneo")
+    other = [*TINY_CATTANEO, "train_image.epochs=1"]  # another schedule: its own teacher
+    _train(runs / "cattaneo", dataset, "cattaneo-cpu", other, stages, runs / "vxp", town, 0, False, "cpu")
+    assert own_image_network("cattaneo", runs) and (runs / "cattaneo" / "global" / "model.pt").is_file()

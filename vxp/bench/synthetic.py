@@ -6,9 +6,13 @@ a from-scratch small ViT, the backbone comparison), then with the preset's image
 - VXP: stage 2 (local) then stage 3 (global, initialised from stage 2),
 - global-only: stage 3 from scratch (the paper's first ablation),
 - Ortho-VXP: stages 2 and 3 with the orthographic projection (the paper's second ablation),
-and evaluate every variant in all four modes on the test regions. `--cloud-seeds` repeats the cloud stages of
-the cross-modal variants with other training seeds (on the same image network), since a single run of them
-moves by several points with float rounding alone. Finished stages are reused, so an interrupted study resumes.
+and the paper's baselines, each with its method's preset for the study's (model/presets/METHOD-PRESET.yaml):
+- cattaneo: Cattaneo et al. (2020), its student regressing the teacher's descriptor (the teacher is the VXP run's
+  image network where the presets give the same one, as on the CPU),
+- liploc: LIP-Loc (2024), both encoders trained together with the CLIP loss,
+and evaluate every variant in all four modes on the test regions. `--cloud-seeds` repeats the cross-modal
+variants with other training seeds (on the same image network, except LIP-Loc's, which trains its own), since a
+single run of them moves by several points with float rounding alone. Finished stages are reused, so an interrupted study resumes.
 Nothing is tuned on the test regions: every value comes from the preset (`cpu`, or `--preset`, e.g. `cpu-wide`,
 with `--set` overrides).
 
@@ -26,12 +30,13 @@ import json
 import shutil
 import time
 from collections.abc import Sequence
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import torch
 
-from model.config import read_preset
+from model.config import preset_names, read_preset
 from model.data.format import HEADER_NAME, PlaceDataset, read_dataset
 from model.data.geometry import train_test_split
 from model.data.merge import merge
@@ -46,21 +51,46 @@ from model.train.run_config import CONFIG_NAME, new_run_config, read_run_config,
 from model.train.runner import lock_run
 from vxp.bench import machine
 
-# variant -> (overrides of the preset, stages trained, run whose image network it reuses)
-VARIANTS: dict[str, tuple[list[str], tuple[str, ...], str | None]] = {
-    "vxp": ([], ("image", "local", "global"), None),
-    "global-only": (["train_global.init=scratch"], ("global",), "vxp"),
-    "ortho-vxp": (["cloud.projection=ortho"], ("local", "global"), "vxp"),
-    "vit-image": (
-        ["image.backbone=vit", "image.pretrained=null", "image.vit_patch_size=16", "image.vit_embed_dim=192",
+
+@dataclass(frozen=True)
+class Variant:
+    """How one variant of the study trains: `overrides` of the study's preset, the stages it trains, and the run
+    whose image network it reuses (when that network's config and schedule are its own). A baseline of the paper
+    (issue 22) trains with its method's own preset for the study's (`variant_preset`)."""
+
+    overrides: tuple[str, ...] = ()
+    stages: tuple[str, ...] = ("image", "local", "global")
+    image_from: str | None = None
+    method: str = "vxp"
+
+
+VARIANTS: dict[str, Variant] = {
+    "vxp": Variant(),
+    "global-only": Variant(("train_global.init=scratch",), ("global",), "vxp"),
+    "ortho-vxp": Variant(("cloud.projection=ortho",), ("local", "global"), "vxp"),
+    "vit-image": Variant(
+        ("image.backbone=vit", "image.pretrained=null", "image.vit_patch_size=16", "image.vit_embed_dim=192",
          "image.vit_depth=6", "image.vit_num_heads=3",
          # the reference's ViT learning rate: the preset's raised one collapsed the from-scratch ViT in an earlier
          # study (benchmarks/synthetic-one-town.md)
-         "train_image.lr=1e-5"],
+         "train_image.lr=1e-5"),
         ("image",),
-        None,
     ),
+    # Cattaneo et al.'s teacher is the VXP run's image network where its preset's is the same (on the CPU)
+    "cattaneo": Variant(stages=("image", "global"), image_from="vxp", method="cattaneo"),
+    "liploc": Variant(stages=("liploc",), method="liploc"),
 }
+
+
+def variant_preset(variant: Variant, preset: str) -> str:
+    """The preset a variant's runs start from: the study's, or for a baseline METHOD-PRESET (METHOD for `paper`)."""
+    if variant.method == "vxp":
+        return preset
+    name = variant.method if preset == "paper" else f"{variant.method}-{preset}"
+    if name not in preset_names():
+        raise VxpError(f"the {variant.method} baseline has no preset for the study's preset {preset!r} (expected "
+                       f"model/presets/{name}.yaml); leave it out with --variants")
+    return name
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -120,14 +150,20 @@ def training_data(data: Path, seeds: list[int], study_seed: int, progress: bool)
 
 def _train(run_dir: Path, dataset, preset: str, overrides: list[str], stages: tuple[str, ...], image_from: Path | None,
            data: Path, seed: int, progress: bool, device: torch.device) -> None:
+    """Train (or resume) a run's `stages`, first copying `image_from`'s image network when the run's method has an
+    image stage and the two runs' image network, its schedule and the dataset are the same (otherwise the image
+    stage, where it is one of `stages`, trains its own)."""
     if (run_dir / CONFIG_NAME).is_file():
         cfg = read_run_config(run_dir)
     else:
         cfg = new_run_config(data, preset, [f"seed={seed}", *overrides])
         save_run_config(run_dir, cfg)
     with lock_run(run_dir):
-        if image_from is not None:
-            reuse_image_network(run_dir, image_from, cfg)
+        if image_from is not None and "image" in cfg.stages:
+            source = read_run_config(image_from)
+            same = (source.image, source.train_image, source.dataset) == (cfg.image, cfg.train_image, cfg.dataset)
+            if same or "image" not in stages:  # a run that cannot train its own: reuse_image_network says why not
+                reuse_image_network(run_dir, image_from, cfg)
         for stage in stages:
             train_stage(run_dir, dataset, cfg, stage, progress, device)
 
@@ -153,10 +189,16 @@ def _fit_by_split(run_dir: Path, dataset: PlaceDataset) -> dict[str, tuple[float
     return out
 
 
+def finished(run_dir: Path, variant: str) -> bool:
+    """Whether a run's training is done: its image network, and for a cross-modal variant its cloud network."""
+    stages = ("image",) if VARIANTS[variant].stages == ("image",) else ("image", "global")
+    return all(checkpoint_path(run_dir, stage).is_file() for stage in stages)
+
+
 def _runs_of(variant: str, seed: int, cloud_seeds: list[int]) -> list[tuple[str, int]]:
     """(run folder name, training seed) of a variant: the study seed's run, then one per extra cloud-stage seed."""
     names = [(variant, seed)]
-    if VARIANTS[variant][1] != ("image",):
+    if VARIANTS[variant].stages != ("image",):
         names += [(f"{variant}-seed{s}", s) for s in cloud_seeds if s != seed]
     return names
 
@@ -195,15 +237,26 @@ VXP_PICTURES = {
 def recall_panels(cross: dict[str, list[dict[str, Evaluation]]], image: dict[str, list[dict[str, Evaluation]]]
                   ) -> dict[str, dict[str, np.ndarray]]:
     """Mode -> variant -> mean Recall@K curve: the cross-modal and 3D-3D modes over `cross` (a variant's
-    evaluations: seeds, towns), 2D-2D over `image` and only for the variants that train the image network (the
-    others reuse VXP's, so their curve would be VXP's again)."""
+    evaluations: seeds, towns), 2D-2D over `image` (only the variants with their own image network: the others'
+    curve would be VXP's again)."""
     panels: dict[str, dict[str, np.ndarray]] = {}
     for mode in MODES:
         for variant, evaluations in (image if mode == "2D-2D" else cross).items():
             curves = [e[mode].mean.recall_at for e in evaluations if mode in e]
-            if curves and (mode != "2D-2D" or "image" in VARIANTS[variant][1]):
+            if curves:
                 panels.setdefault(mode, {})[variant] = np.mean(curves, axis=0)
     return panels
+
+
+def own_image_network(variant: str, runs: Path) -> bool:
+    """Whether a variant's image network is its own, not the VXP run's (copied: the same checkpoint bytes)."""
+    spec = VARIANTS[variant]
+    if variant == "vxp" or spec.image_from is None:
+        return True
+    if "image" not in spec.stages:
+        return False
+    mine, theirs = checkpoint_path(runs / variant, "image"), checkpoint_path(runs / spec.image_from, "image")
+    return not (mine.is_file() and theirs.is_file() and mine.read_bytes() == theirs.read_bytes())
 
 
 def write_pictures(
@@ -217,13 +270,13 @@ def write_pictures(
     written = []
     in_town = recall_panels(
         {v: [results[n] for n, _ in runs_ if n in results] for v, runs_ in seeds.items()},
-        {v: [results[v]] for v in seeds if v in results})  # 2D-2D: the study seed's image network
+        {v: [results[v]] for v in seeds if v in results and own_image_network(v, runs)})  # the study seed's
     if in_town:
         title = "Recall@K on the training towns' test regions (cloud variants: mean over their cloud-stage seeds)"
         written.append(plot_recall_panels(in_town, folder / "recall_by_variant.png", title, colors))
     held_out = recall_panels(
         {v: [e[n] for e in (towns or {}).values() for n, _ in runs_ if n in e] for v, runs_ in seeds.items()},
-        {v: [e[v] for e in (towns or {}).values() if v in e] for v in seeds})
+        {v: [e[v] for e in (towns or {}).values() if v in e] for v in seeds if own_image_network(v, runs)})
     if held_out:
         title = f"Recall@K on {len(towns)} held-out test town(s) (mean over the towns and the cloud-stage seeds)"
         written.append(plot_recall_panels(held_out, folder / "recall_held_out.png", title, colors))
@@ -362,11 +415,10 @@ def evaluate_towns(args: argparse.Namespace, seeds: list[int], variants: dict[st
         town, _ = ensure_town(town_folder(args.data, seed, args.seed), seed, progress)
         out[seed] = {}
         for variant, runs_ in variants.items():
-            stages = VARIANTS[variant][1]
             for name, _ in runs_:
                 run_dir = args.runs / name
-                if all(checkpoint_path(run_dir, stage).is_file() for stage in stages):
-                    modes = ["2D-2D"] if stages == ("image",) else list(MODES)
+                if finished(run_dir, variant):
+                    modes = ["2D-2D"] if VARIANTS[variant].stages == ("image",) else list(MODES)
                     out[seed][name] = evaluate_run(run_dir, town, modes, run_dir / "eval" / f"town-seed{seed}",
                                                    progress=progress, device=device, queries="all")
     return out
@@ -383,27 +435,24 @@ def run(args: argparse.Namespace) -> int:
     data, synth_s = training_data(args.data, train_seeds, args.seed, progress)
     dataset = read_dataset(data)
     seeds = {variant: _runs_of(variant, args.seed, args.cloud_seeds) for variant in VARIANTS}
-    overrides = list(args.overrides)
-    for variant in [] if args.report_only else args.variants:
-        variant_overrides, stages, image_from = VARIANTS[variant]
+    training = [] if args.report_only else args.variants
+    presets = {variant: variant_preset(VARIANTS[variant], args.preset) for variant in training}  # fail before training
+    for variant in training:
+        spec = VARIANTS[variant]
         for name, seed in seeds[variant]:
-            if name == variant:
-                source = None if image_from is None else args.runs / image_from
-                _train(args.runs / name, dataset, args.preset, [*overrides, *variant_overrides], stages, source, data,
-                       seed, progress, device)
-            else:  # another seed of the cloud stages, on the study's image network
-                cloud_stages = tuple(stage for stage in stages if stage != "image")
-                _train(args.runs / name, dataset, args.preset, [*overrides, *variant_overrides], cloud_stages,
-                       args.runs / "vxp", data, seed, progress, device)
+            # the study seed's run reuses its variant's image source; another cloud-stage seed, that run's
+            source = spec.image_from if name == variant else variant
+            _train(args.runs / name, dataset, presets[variant], [*args.overrides, *spec.overrides], spec.stages,
+                   None if source is None else args.runs / source, data, seed, progress, device)
     results: dict[str, dict[str, Evaluation]] = {}
     fits: dict[str, dict[str, tuple[float, float]]] = {}
-    for variant, (_, stages, _) in VARIANTS.items():
+    for variant, spec in VARIANTS.items():
         for name, _ in seeds[variant]:
             run_dir = args.runs / name
-            if all(checkpoint_path(run_dir, stage).is_file() for stage in stages):
-                modes = ["2D-2D"] if stages == ("image",) else list(MODES)
+            if finished(run_dir, variant):
+                modes = ["2D-2D"] if spec.stages == ("image",) else list(MODES)
                 results[name] = evaluate_run(run_dir, dataset, modes, progress=progress, device=device)
-                if stages != ("image",):
+                if spec.stages != ("image",):
                     fits[name] = _fit_by_split(run_dir, dataset)
     test_towns = evaluate_towns(args, args.test_towns, seeds, progress, device)
     sections = held_out_lines(

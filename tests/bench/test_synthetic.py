@@ -224,3 +224,16 @@ def test_a_baseline_reuses_the_vxp_teacher_only_when_it_is_the_same(town, traine
     other = [*TINY_CATTANEO, "train_image.epochs=1"]  # another schedule: its own teacher
     _train(runs / "cattaneo", dataset, "cattaneo-cpu", other, stages, runs / "vxp", town, 0, False, "cpu")
     assert own_image_network("cattaneo", runs) and (runs / "cattaneo" / "global" / "model.pt").is_file()
+
+
+def test_encode_times_are_measured_and_reported(town, trained, tmp_path) -> None:
+    from model.data.format import read_dataset
+    from vxp.bench.synthetic import MODES, _runs_of, encode_times, write_report
+
+    image_ms, cloud_ms = encode_times(trained, read_dataset(town), samples=3)
+    assert 0 < image_ms < 5_000 and 0 < cloud_ms < 5_000
+    seeds = {"vxp": _runs_of("vxp", 0, [])}
+    out = tmp_path / "report.md"
+    write_report(out, {"vxp": {m: _evaluation(20.0, 40.0) for m in MODES}}, {}, seeds, tmp_path, "cmd", None, [],
+                 encode_ms={"vxp": (image_ms, cloud_ms)})
+    assert f"| vxp | {image_ms:.1f} | {cloud_ms:.1f} |" in out.read_text()

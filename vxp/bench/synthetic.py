@@ -39,13 +39,14 @@ import torch
 from model.config import preset_names, read_preset
 from model.data.format import HEADER_NAME, PlaceDataset, read_dataset
 from model.data.geometry import train_test_split
+from model.data.loading import ImageCache, cloud_tensor
 from model.data.merge import merge
 from model.device import DEVICE_HELP, resolve_device
 from model.errors import VxpError
 from model.eval.evaluate import MODES, evaluate_run, run_descriptors
 from model.eval.plots import plot_recall_panels
 from model.eval.recall import Evaluation
-from model.nets.loaders import checkpoint_path
+from model.nets.loaders import checkpoint_path, load_cloud_network, load_image_network
 from model.train.cli import reuse_image_network, train_stage
 from model.train.run_config import CONFIG_NAME, new_run_config, read_run_config, save_run_config
 from model.train.runner import lock_run
@@ -208,6 +209,30 @@ def _stage_time(run_dir: Path, stage: str) -> float | None:
     return json.loads(path.read_text())["wall_time_s"] if path.is_file() else None
 
 
+TIMED_STAGES = ("image", "local", "global", "liploc")
+ENCODE_SAMPLES = 20
+
+
+def encode_times(run_dir: Path, dataset: PlaceDataset, samples: int = ENCODE_SAMPLES) -> tuple[float, float]:
+    """Median milliseconds to encode one image and one scan with a run's trained networks (eager, CPU, batch 1),
+    over `samples` samples spread over the dataset."""
+    image_net, cfg = load_image_network(run_dir)
+    cloud_net = load_cloud_network(checkpoint_path(run_dir, "global"))
+    indices = np.unique(np.linspace(0, len(dataset.samples) - 1, samples).round().astype(np.int64))
+    images = ImageCache(dataset, indices, cfg.image_width, cfg.image_height, progress=False)
+    image_ms, cloud_ms = [], []
+    with torch.inference_mode():
+        for i in indices:
+            image, cloud = images.tensor(int(i))[None], cloud_tensor(dataset, int(i))
+            start = time.perf_counter()
+            image_net(image)
+            middle = time.perf_counter()
+            cloud_net(cloud)
+            image_ms.append(1e3 * (middle - start))
+            cloud_ms.append(1e3 * (time.perf_counter() - middle))
+    return float(np.median(image_ms)), float(np.median(cloud_ms))
+
+
 def _pct(x: float) -> str:
     return "n/a" if np.isnan(x) else f"{x:.1f}"
 
@@ -347,6 +372,7 @@ def write_report(
     preset: str = "cpu",
     pictures: Sequence[Path] = (),
     held_out: Sequence[str] = (),
+    encode_ms: dict[str, tuple[float, float]] | None = None,
 ) -> None:
     lines = [
         f"# Synthetic-town benchmark (`{preset}` preset)",
@@ -388,10 +414,17 @@ def write_report(
     lines += ["", "## Training time per stage (wall clock, seconds)", "",
               ("Each stage's time as it ran: runs trained side by side (`--variants` in several processes) shared the"
               " cores, and a stage reused from another run (global-only's and Ortho-VXP's image stage is VXP's) shows"
-              " that run's time."), "", "| run | image | local | global |", "|---|---|---|---|"]
+              " that run's time. LIP-Loc trains both its encoders in its one stage."), "",
+              "| run | " + " | ".join(TIMED_STAGES) + " |", "|---|" + "---|" * len(TIMED_STAGES)]
     for name in [n for runs_ in seeds.values() for n, _ in runs_]:
-        times = [_stage_time(runs / name, s) for s in ("image", "local", "global")]
+        times = [_stage_time(runs / name, s) for s in TIMED_STAGES]
         lines.append(f"| {name} | " + " | ".join("-" if t is None else f"{t:.0f}" for t in times) + " |")
+    if encode_ms:
+        lines += ["", "## Encode time (milliseconds per sample)", "",
+                  ("The trained networks in eager PyTorch on the CPU, one sample at a time, at this process's threads:"
+                   f" the median over {ENCODE_SAMPLES} samples of the training data (the exported encoders:"
+                   " `vxp bench encoders`)."), "", "| run | image | cloud |", "|---|---|---|"]
+        lines += [f"| {name} | {image:.1f} | {cloud:.1f} |" for name, (image, cloud) in encode_ms.items()]
     if synth_s is not None:
         lines += ["", f"Generating the town took {synth_s:.0f} s."]
     if missing:
@@ -476,6 +509,9 @@ def run(args: argparse.Namespace) -> int:
     command = "vxp bench synthetic " + " ".join(f"--{k} {v}" for k, v in options)
     missing = [n for runs_ in seeds.values() for n, _ in runs_ if n not in results]
     pictures = write_pictures(args.out.with_suffix(""), results, seeds, args.runs, test_towns)
-    write_report(args.out, results, fits, seeds, args.runs, command, synth_s, missing, args.preset, pictures, sections)
+    encode_ms = {variant: encode_times(args.runs / variant, dataset) for variant, spec in VARIANTS.items()
+                 if spec.stages != ("image",) and variant in results}
+    write_report(args.out, results, fits, seeds, args.runs, command, synth_s, missing, args.preset, pictures, sections,
+                 encode_ms)
     print(f"wrote {args.out}")
     return 0

@@ -1,4 +1,4 @@
-"""`vxp bench synthetic|training|encoders|service|georef|gpu`: the benchmarks, each a script that writes a report under benchmarks/.
+"""`vxp bench synthetic|training|encoders|service|georef|sensitivity|gpu`: the benchmarks, each a script that writes a report under benchmarks/.
 
 The drivers sit outside the runtime packages (they import whatever they measure); a driver's module is imported only
 when it is chosen, so `vxp bench service` never loads the training code.
@@ -17,6 +17,8 @@ BENCHMARKS: dict[str, tuple[str, str]] = {
     "encoders": ("vxp.bench.encoders", "CPU speed of the exported encoders: eager vs ONNX Runtime / TorchScript, int8, threads"),
     "service": ("vxp.bench.service", "FAISS search and HTTP query latency of the retrieval service"),
     "georef": ("vxp.bench.georef", "retrieval from a georeferenced LAZ map of a synthetic town vs per-scan maps"),
+    "sensitivity": ("vxp.bench.sensitivity", "cross-modal recall of trained runs vs the query/database sampling interval"
+                    " and the camera-LiDAR offset"),
     "gpu": ("vxp.bench.gpu", "GPU check: paper-preset training steps per stage, eval and TorchScript encoders, vs the paper"),
 }
 

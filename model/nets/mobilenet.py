@@ -15,7 +15,7 @@ import torch
 from torch import Tensor, nn
 
 from model.errors import VxpError
-from model.nets.vit import load_state_dict_strictly
+from model.nets.backbone import CNNBackbone, load_state_dict_strictly, read_state_dict, torchvision_init
 
 # (expansion t, output channels c, repeats n, first stride s): Table 2 of the MobileNetV2 paper.
 _INVERTED_RESIDUAL_SETTING = (
@@ -63,7 +63,7 @@ def _features() -> list[nn.Module]:
     return layers
 
 
-class MobileNetV2Features(nn.Module):
+class MobileNetV2Features(CNNBackbone):
     """MobileNetV2 cut at stride 8 (32 channels) or 16 (96 channels); forward_features -> B x C x H/s x W/s."""
 
     def __init__(self, stride: int = 8):
@@ -73,27 +73,10 @@ class MobileNetV2Features(nn.Module):
         keep, self.out_channels = TRUNCATION[stride]
         self.feature_stride = stride
         self.features = nn.Sequential(*_features()[:keep])
-        self._init_weights()
-
-    def _init_weights(self) -> None:
-        # torchvision's initialisation, used when training from scratch.
-        for m in self.modules():
-            if isinstance(m, nn.Conv2d):
-                nn.init.kaiming_normal_(m.weight, mode="fan_out")
-            elif isinstance(m, nn.BatchNorm2d):
-                nn.init.ones_(m.weight)
-                nn.init.zeros_(m.bias)
-
-    @property
-    def stride(self) -> int:
-        """Input pixels per local-map cell."""
-        return self.feature_stride
+        torchvision_init(self)
 
     @torch.jit.export
     def forward_features(self, x: Tensor) -> Tensor:
-        return self.features(x)
-
-    def forward(self, x: Tensor) -> Tensor:
         return self.features(x)
 
 
@@ -102,15 +85,7 @@ def load_imagenet_weights(model: MobileNetV2Features, path: str | Path) -> None:
 
     Every key of the kept blocks must be present with the right shape; anything else raises VxpError.
     """
-    path = Path(path)
-    if not path.is_file():
-        raise VxpError(f"{path}: MobileNetV2 weights not found")
-    try:
-        state = torch.load(path, map_location="cpu", weights_only=False)  # an old-style pickle
-    except Exception as err:  # torch.load raises many types (pickle, zip, EOF) for a corrupt file
-        raise VxpError(f"{path}: cannot read checkpoint: {err}") from None
-    if not isinstance(state, dict):
-        raise VxpError(f"{path}: not a state dict")
+    state = read_state_dict(path, "MobileNetV2")
     keep = len(model.features)
 
     def past_cut(key: str) -> bool:

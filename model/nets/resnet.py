@@ -14,8 +14,7 @@ from pathlib import Path
 import torch
 from torch import Tensor, nn
 
-from model.nets.vgg import read_state_dict
-from model.nets.vit import load_state_dict_strictly
+from model.nets.backbone import CNNBackbone, load_state_dict_strictly, read_state_dict, torchvision_init
 
 # (bottleneck width, blocks, first stride) of layer1 ... layer4.
 _LAYERS = ((64, 3, 1), (128, 4, 2), (256, 6, 2), (512, 3, 2))
@@ -55,7 +54,7 @@ def _layer(inplanes: int, width: int, blocks: int, stride: int) -> nn.Sequential
     return nn.Sequential(first, *rest)
 
 
-class ResNet50Features(nn.Module):
+class ResNet50Features(CNNBackbone):
     """ResNet-50 up to layer4; forward_features -> B x 2048 x H/32 x W/32."""
 
     def __init__(self):
@@ -72,29 +71,12 @@ class ResNet50Features(nn.Module):
             layers.append(_layer(inplanes, width, blocks, stride))
             inplanes = width * _EXPANSION
         self.layer1, self.layer2, self.layer3, self.layer4 = layers
-        self._init_weights()
-
-    def _init_weights(self) -> None:
-        # torchvision's initialisation (zero_init_residual=False), used when training from scratch.
-        for m in self.modules():
-            if isinstance(m, nn.Conv2d):
-                nn.init.kaiming_normal_(m.weight, mode="fan_out", nonlinearity="relu")
-            elif isinstance(m, nn.BatchNorm2d):
-                nn.init.ones_(m.weight)
-                nn.init.zeros_(m.bias)
-
-    @property
-    def stride(self) -> int:
-        """Input pixels per local-map cell."""
-        return self.feature_stride
+        torchvision_init(self)
 
     @torch.jit.export
     def forward_features(self, x: Tensor) -> Tensor:
         x = self.maxpool(self.relu(self.bn1(self.conv1(x))))
         return self.layer4(self.layer3(self.layer2(self.layer1(x))))
-
-    def forward(self, x: Tensor) -> Tensor:
-        return self.forward_features(x)
 
 
 def load_resnet50_weights(model: ResNet50Features, path: str | Path) -> None:

@@ -13,8 +13,7 @@ from pathlib import Path
 import torch
 from torch import Tensor, nn
 
-from model.errors import VxpError
-from model.nets.vit import load_state_dict_strictly
+from model.nets.backbone import CNNBackbone, load_state_dict_strictly, read_state_dict, torchvision_init
 
 # Configuration D: output channels of each 3x3 conv, "M" a 2x2 max-pool of stride 2.
 _VGG16_CONFIG: tuple[int | str, ...] = (
@@ -38,7 +37,7 @@ def _features() -> list[nn.Module]:
     return layers
 
 
-class VGG16Features(nn.Module):
+class VGG16Features(CNNBackbone):
     """VGG16 conv1_1 ... conv5_3 + ReLU; forward_features -> B x 512 x H/16 x W/16."""
 
     def __init__(self):
@@ -46,44 +45,11 @@ class VGG16Features(nn.Module):
         self.out_channels = 512
         self.feature_stride = 16
         self.features = nn.Sequential(*_features()[:KEPT_MODULES])
-        self._init_weights()
-
-    def _init_weights(self) -> None:
-        # torchvision's initialisation, used when training from scratch.
-        for m in self.modules():
-            if isinstance(m, nn.Conv2d):
-                nn.init.kaiming_normal_(m.weight, mode="fan_out", nonlinearity="relu")
-                if m.bias is not None:
-                    nn.init.zeros_(m.bias)
-
-    @property
-    def stride(self) -> int:
-        """Input pixels per local-map cell."""
-        return self.feature_stride
+        torchvision_init(self)
 
     @torch.jit.export
     def forward_features(self, x: Tensor) -> Tensor:
         return self.features(x)
-
-    def forward(self, x: Tensor) -> Tensor:
-        return self.features(x)
-
-
-def read_state_dict(path: str | Path, what: str) -> dict[str, Tensor]:
-    """A plain state dict of tensors from a local file; VxpError (naming the file) if absent or unreadable."""
-    path = Path(path)
-    if not path.is_file():
-        raise VxpError(f"{path}: {what} weights not found (they cannot be downloaded here; pass a local file)")
-    try:
-        state = torch.load(path, map_location="cpu", weights_only=False)  # a local file, read as mobilenet.py does
-    except Exception as err:  # torch.load raises many types (pickle, zip, EOF) for a corrupt file
-        raise VxpError(f"{path}: cannot read checkpoint: {err}") from None
-    if not isinstance(state, dict):
-        raise VxpError(f"{path}: not a state dict")
-    not_tensors = sorted(str(k) for k, v in state.items() if not isinstance(v, Tensor))
-    if not_tensors:
-        raise VxpError(f"{path}: not a state dict of tensors: {', '.join(not_tensors)}")
-    return state
 
 
 def load_vgg16_weights(model: VGG16Features, path: str | Path) -> None:

@@ -17,6 +17,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from model.errors import VxpError
+from model.nets.backbone import load_state_dict_strictly, read_checkpoint
 
 # Wrappers around the state dict in common checkpoint layouts (DINO's training checkpoints use "teacher").
 _WRAPPER_KEYS = ("state_dict", "model", "teacher")
@@ -185,23 +186,6 @@ def _square_grid(num_patches: int) -> tuple[int, int] | None:
     return (side, side) if side * side == num_patches else None
 
 
-def load_state_dict_strictly(model: nn.Module, state: Mapping[str, Tensor], source: str) -> None:
-    """Load every key or none: raise VxpError listing missing keys, unexpected keys and wrong shapes."""
-    expected = model.state_dict()
-    missing = sorted(set(expected) - set(state))
-    unexpected = sorted(set(state) - set(expected))
-    wrong = [
-        f"{k} (checkpoint {tuple(state[k].shape)}, model {tuple(expected[k].shape)})"
-        for k in sorted(set(expected) & set(state))
-        if state[k].shape != expected[k].shape
-    ]
-    if missing or unexpected or wrong:
-        parts = [f"{name}: {', '.join(keys)}" for name, keys in
-                 (("missing keys", missing), ("unexpected keys", unexpected), ("wrong shapes", wrong)) if keys]
-        raise VxpError(f"{source}: checkpoint does not match the model; " + "; ".join(parts))
-    model.load_state_dict(state, strict=True)
-
-
 def load_dino_checkpoint(model: VisionTransformer, path: str | Path) -> None:
     """Strictly load a DINO ViT checkpoint from a local file, resizing pos_embed to the model's patch grid.
 
@@ -210,13 +194,7 @@ def load_dino_checkpoint(model: VisionTransformer, path: str | Path) -> None:
     square grid (28 x 28 for ViT-S/8 at 224); another grid is resized, any other mismatch is an error.
     """
     path = Path(path)
-    if not path.is_file():
-        raise VxpError(f"{path}: DINO checkpoint not found (it cannot be downloaded here; pass a local file)")
-    try:
-        checkpoint = torch.load(path, map_location="cpu", weights_only=False)
-    except Exception as err:  # torch.load raises many types (pickle, zip, EOF) for a corrupt file
-        raise VxpError(f"{path}: cannot read checkpoint: {err}") from None
-    state = _unwrap(checkpoint, path)
+    state = _unwrap(read_checkpoint(path, "DINO"), path)
     pos = state.get("pos_embed")
     if pos is not None and pos.dim() == 3 and pos.shape[2] == model.embed_dim and pos.shape != model.pos_embed.shape:
         grid = _square_grid(pos.shape[1] - 1)

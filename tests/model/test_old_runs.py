@@ -31,7 +31,11 @@ def _old_run(trained: Path, town: Path, dest: Path) -> Path:
 ADDED = {("train_image", "precision: fp32"), ("train_local", "sparse_backend: torch"),
          ("train_global", "sparse_backend: torch"), ("train_local", "augment:"), ("train_local", "point_dropout: 0.0"),
          ("train_local", "intensity_scale: 0.0"), ("train_global", "contrast: 0.0"),
-         ("train_global", "contrast_temperature: 1.0")}
+         ("train_global", "contrast_temperature: 1.0"), ("image", "pool: gem"), ("image", "head: linear"),
+         ("image", "head_dropout: 0.1"), ("image", "normalize: false"),
+         # the method and the baselines' sections (issue 22): an old run is VXP's
+         ("method: vxp", "method: vxp"), ("cattaneo: null", "cattaneo: null"), ("liploc: null", "liploc: null"),
+         ("train_liploc: null", "train_liploc: null")}
 
 
 def _lines_by_section(text: str) -> set[tuple[str, str]]:
@@ -60,4 +64,5 @@ def test_an_old_run_resumes_evaluates_and_exports(trained: Path, town: Path, tmp
     assert figures["mean"]["num_evaluated"] > 0
     assert main(["export", str(run), "--out", str(tmp_path / "artifacts"), "--samples", "4", "--quiet"]) == 0
     manifest = json.loads((tmp_path / "artifacts" / "manifest.json").read_text())
-    assert manifest["format"] == "vxp-artifacts/1" and manifest["cloud_encoder"]["voxel_size"] == [0.8, 0.8, 0.4]
+    assert manifest["format"] == "vxp-artifacts/2" and manifest["cloud_encoder"]["voxel_size"] == [0.8, 0.8, 0.4]
+    assert manifest["method"] == "vxp"  # an old run is VXP's

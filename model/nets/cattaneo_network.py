@@ -4,7 +4,7 @@ embedding space", ICRA 2020), as the VXP authors re-implemented it for their com
     points -> voxels (0.75 m, x [0, 50], y and z [-25, 25]) -> VFE (32, 128) -> sparse 3D encoder (this project's
     VoxelNetwork stack) -> dense volume collapsed along x (forward) into a front view (channels x depth become
     channels) -> 1x1 conv -> ASPP (rates 6 / 12 / 18, DeepLabv3) -> NetVLAD (64 clusters) -> Linear -> 256
-It regresses its teacher's (the image network's) global descriptor with Smooth L1 (model/train/cattaneo_stage.py);
+It regresses its teacher's (the image network's) global descriptor with Smooth L1 (model/train/global_stage.py);
 no camera model enters the network. It compiles with torch.jit.script, as VXP's cloud network does, so that the
 exported `cloud_encoder.pt` maps raw points to a descriptor.
 """

@@ -26,7 +26,7 @@ from model.data.format import PlaceDataset, read_dataset
 from model.data.geometry import positives
 from model.errors import VxpError
 from model.eval.evaluate import MODES, evaluate_run, run_descriptors
-from model.eval.recall import RunSamples, evaluate_retrieval
+from model.eval.recall import RunSamples, retrieval_recall
 from model.figures import save_png
 from vxp.bench import machine
 
@@ -91,11 +91,10 @@ def sampling_study(run_dir: Path, dataset: PlaceDataset, intervals: list[float],
                 for k, found in enumerate(truth):
                     counts.append(len(found))
                     distances += list(np.linalg.norm(ds.positions[di][found] - qs.positions[qi][k], axis=1))
-                for mode in CROSS_MODAL:
+                for mode in CROSS_MODAL:  # the positives above serve both modes
                     query_modality, database_modality = MODES[mode]
-                    r = evaluate_retrieval(descriptors[query_modality][q][qi], qs.positions[qi], qs.yaws[qi],
-                                           descriptors[database_modality][d][di], ds.positions[di], ds.yaws[di],
-                                           thresholds, qs.times_s[qi], ds.times_s[di])
+                    r = retrieval_recall(descriptors[query_modality][q][qi], descriptors[database_modality][d][di],
+                                         truth)
                     if r.num_evaluated:
                         recall[mode].append((float(r.recall_at[0]), float(r.recall_at_1_percent)))
         rows.append(SamplingRow(

@@ -9,7 +9,9 @@ offset (issue 22).
     (the paper's table: a shorter interval gives more positives, and nearer ones).
 (b) Offset: the runs evaluated whole on towns generated with a growing `vxp synth --scan-offset` (each sample's
     scan is taken up to that far along the route from its image), read from each town's synth_config.yaml.
-Nothing is trained: the descriptors are the runs' own (cached by `vxp eval`).
+A method is one or more trained runs (`LABEL=RUN,RUN`: its training seeds); its figures are the mean over its runs
+and, in (a), over the towns, with the lowest and highest of those in the pictures. Nothing is trained: the
+descriptors are the runs' own (cached by `vxp eval`).
 """
 
 from __future__ import annotations
@@ -34,9 +36,10 @@ CROSS_MODAL = ("2D-3D", "3D-2D")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--runs", nargs="+", type=Path, required=True, help="trained run folders (any method)")
-    parser.add_argument("--dataset", type=Path, required=True,
-                        help="the town the sampling study evaluates on (a town training never saw, whole)")
+    parser.add_argument("--runs", nargs="+", required=True, metavar="[LABEL=]RUN[,RUN...]",
+                        help="trained run folders (any method); several after one label (its seeds) are averaged")
+    parser.add_argument("--dataset", nargs="+", type=Path, required=True, metavar="TOWN",
+                        help="the towns the sampling study evaluates on (towns training never saw, whole; averaged)")
     parser.add_argument("--intervals", nargs="+", type=float, default=[5.0, 10.0, 20.0, 40.0], metavar="M",
                         help="sampling intervals in metres travelled (default 5 10 20 40)")
     parser.add_argument("--database-offset", type=float, default=5.0, metavar="M",
@@ -45,6 +48,21 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="towns generated with growing --scan-offset, for study (b)")
     parser.add_argument("--out", type=Path, default=Path("benchmarks/sensitivity.md"), help="report to write")
     parser.add_argument("--quiet", action="store_true", help="no progress bars")
+
+
+def method_runs(specs: list[str]) -> dict[str, list[Path]]:
+    """`--runs` as label -> run folders: `LABEL=RUN,RUN` (a method's seeds) or a bare RUN (labelled by its name)."""
+    out: dict[str, list[Path]] = {}
+    for spec in specs:
+        label, _, folders = spec.rpartition("=")
+        runs = [Path(f) for f in folders.split(",") if f]
+        if not runs:
+            raise VxpError(f"--runs {spec!r}: expected RUN or LABEL=RUN[,RUN...]")
+        label = label or runs[0].name
+        if label in out:
+            raise VxpError(f"--runs: the label {label!r} is given twice (give each method one label)")
+        out[label] = runs
+    return out
 
 
 def thinned(xy: np.ndarray, interval_m: float, start_m: float = 0.0) -> np.ndarray:
@@ -127,15 +145,28 @@ def offset_study(run_dir: Path, towns: list[Path], progress: bool = True
     return out
 
 
-def plot_curves(curves: dict[str, dict[float, dict[str, tuple[float, float]]]], xlabel: str, path: Path) -> Path:
-    """One panel per cross-modal mode, R@1 (solid) and R@1% (dashed) of each run against the x values."""
+Curve = dict[float, dict[str, list[tuple[float, float]]]]  # x -> mode -> (R@1, R@1%) of each run (and town)
+
+
+def mean_cells(values: list[tuple[float, float]]) -> str:
+    r1, r1p = np.mean(values, axis=0)
+    return f"{r1:.1f} / {r1p:.1f}"
+
+
+def plot_curves(curves: dict[str, Curve], xlabel: str, path: Path) -> Path:
+    """One panel per cross-modal mode: each method's mean R@1 (solid) and R@1% (dashed) against the x values, the
+    band between its lowest and highest run (and town) where it has several."""
     fig = Figure(figsize=(12, 4.5))
     for i, mode in enumerate(CROSS_MODAL):
         ax = fig.add_subplot(1, 2, i + 1)
         for j, (name, by_x) in enumerate(curves.items()):
             xs = sorted(by_x)
-            ax.plot(xs, [by_x[x][mode][0] for x in xs], "-o", color=f"C{j}", label=f"{name} R@1")
-            ax.plot(xs, [by_x[x][mode][1] for x in xs], "--s", color=f"C{j}", label=f"{name} R@1%")
+            for k, (style, what) in enumerate((("-o", "R@1"), ("--s", "R@1%"))):
+                values = [np.array([v[k] for v in by_x[x][mode]]) for x in xs]
+                ax.plot(xs, [v.mean() for v in values], style, color=f"C{j}", label=f"{name} {what}")
+                if max(len(v) for v in values) > 1:
+                    ax.fill_between(xs, [v.min() for v in values], [v.max() for v in values], color=f"C{j}",
+                                    alpha=0.12, linewidth=0)
         ax.set_xlabel(xlabel)
         ax.set_ylabel("recall (%)")
         ax.set_title(mode)
@@ -147,45 +178,55 @@ def plot_curves(curves: dict[str, dict[float, dict[str, tuple[float, float]]]], 
 
 def run(args: argparse.Namespace) -> int:
     progress = not args.quiet
-    dataset = read_dataset(args.dataset)
-    names = [Path(r).name for r in args.runs]
-    if len(set(names)) != len(names):
-        raise VxpError("--runs: give run folders with distinct names (the report labels each by its name)")
-    sampling = {name: sampling_study(r, dataset, args.intervals, args.database_offset, progress)
-                for name, r in zip(names, args.runs)}
-    offsets = {name: offset_study(r, args.offset_towns, progress) for name, r in zip(names, args.runs)} \
-        if args.offset_towns else {}
+    methods = method_runs(args.runs)
+    towns = [read_dataset(t) for t in args.dataset]
+    # (a): per method and interval, every (run, town) study's row
+    sampling: dict[str, dict[float, list[SamplingRow]]] = {}
+    for name, runs in methods.items():
+        for run_dir in runs:
+            for town in towns:
+                for row in sampling_study(run_dir, town, args.intervals, args.database_offset, progress):
+                    sampling.setdefault(name, {}).setdefault(row.interval_m, []).append(row)
+    offsets: dict[str, Curve] = {}
+    for name, runs in methods.items():
+        for run_dir in runs if args.offset_towns else []:
+            for offset, recall in offset_study(run_dir, args.offset_towns, progress).items():
+                for mode in CROSS_MODAL:
+                    offsets.setdefault(name, {}).setdefault(offset, {}).setdefault(mode, []).append(recall[mode])
     pictures = args.out.with_suffix("")
-    lines = ["# Sensitivity to sampling and to the camera-LiDAR offset", "",
-             f"Command: `vxp bench sensitivity --runs {' '.join(map(str, args.runs))} --dataset {args.dataset}"
-             f" --intervals {' '.join(f'{i:g}' for i in args.intervals)} --database-offset {args.database_offset:g}"
-             + (f" --offset-towns {' '.join(map(str, args.offset_towns))}" if args.offset_towns else "")
-             + f" --out {args.out}`", f"Machine: {machine()}.", "",
-             "## (a) Query and database sampling interval", "",
-             (f"`{args.dataset}`, every run thinned to one sample per interval travelled, database runs starting"
-              f" {args.database_offset:g} m later; every kept query-run sample a query; R@1 / R@1%, mean over ordered"
-              " run pairs. Positives: their nearest and farthest distance over all queries, and their mean number per"
-              " query."), "",
-             "| run | interval (m) | 2D-3D | 3D-2D | positives' range (m) | positives per query |",
-             "|---|---|---|---|---|---|"]
-    for name, rows in sampling.items():
-        for row in rows:
-            cells = [f"{row.recall[m][0]:.1f} / {row.recall[m][1]:.1f}" for m in CROSS_MODAL]
-            low, high = row.positive_range_m
-            lines.append(f"| {name} | {row.interval_m:g} | {' | '.join(cells)} | {low:.1f} - {high:.1f} |"
-                         f" {row.positives_per_query:.1f} |")
-    curves = {name: {row.interval_m: row.recall for row in rows} for name, rows in sampling.items()}
+    command = ("vxp bench sensitivity --runs " + " ".join(args.runs) + " --dataset " + " ".join(map(str, args.dataset))
+               + f" --intervals {' '.join(f'{i:g}' for i in args.intervals)} --database-offset {args.database_offset:g}"
+               + (f" --offset-towns {' '.join(map(str, args.offset_towns))}" if args.offset_towns else "")
+               + f" --out {args.out}")
+    lines = ["# Sensitivity to sampling and to the camera-LiDAR offset", "", f"Command: `{command}`",
+             f"Machine: {machine()}.", "", "Methods (each the mean over its runs, its training seeds):", ""]
+    lines += [f"- {name}: {', '.join(map(str, runs))}" for name, runs in methods.items()]
+    lines += ["", "## (a) Query and database sampling interval", "",
+              (f"{', '.join(f'`{t}`' for t in args.dataset)}, every run thinned to one sample per interval travelled,"
+               f" database runs starting {args.database_offset:g} m later; every kept query-run sample a query; R@1 /"
+               " R@1%, mean over ordered run pairs, then over the towns and the method's runs. Positives (the same"
+               " for every method): their nearest and farthest distance over all queries of all towns, and their"
+               " mean number per query. R@1% is R@1 where the thinned database holds fewer than 150 samples."), "",
+              "| method | interval (m) | 2D-3D | 3D-2D | positives' range (m) | positives per query |",
+              "|---|---|---|---|---|---|"]
+    for name, by_interval in sampling.items():
+        for interval, rows in by_interval.items():
+            cells = [mean_cells([r.recall[m] for r in rows]) for m in CROSS_MODAL]
+            low, high = min(r.positive_range_m[0] for r in rows), max(r.positive_range_m[1] for r in rows)
+            per_query = np.mean([r.positives_per_query for r in rows])
+            lines.append(f"| {name} | {interval:g} | {' | '.join(cells)} | {low:.1f} - {high:.1f} | {per_query:.1f} |")
+    curves = {name: {x: {m: [r.recall[m] for r in rows] for m in CROSS_MODAL} for x, rows in by_interval.items()}
+              for name, by_interval in sampling.items()}
     picture = plot_curves(curves, "sampling interval (m)", pictures / "sampling.png")
     lines += ["", f"![sampling]({picture.relative_to(args.out.parent).as_posix()})"]
     if offsets:
         lines += ["", "## (b) Camera-LiDAR offset of the rig", "",
                   "Each town generated with `vxp synth --scan-offset M` (a sample's scan up to M m along the route from"
-                  " its image), evaluated whole; R@1 / R@1%.", "", "| run | scan offset (m) | 2D-3D | 3D-2D |",
-                  "|---|---|---|---|"]
+                  " its image), evaluated whole (every sample a query against every other run); R@1 / R@1%, mean"
+                  " over the method's runs.", "", "| method | scan offset (m) | 2D-3D | 3D-2D |", "|---|---|---|---|"]
         for name, by_offset in offsets.items():
-            for offset, recall in by_offset.items():
-                cells = [f"{recall[m][0]:.1f} / {recall[m][1]:.1f}" for m in CROSS_MODAL]
-                lines.append(f"| {name} | {offset:g} | {' | '.join(cells)} |")
+            for offset, recall in sorted(by_offset.items()):
+                lines.append(f"| {name} | {offset:g} | {' | '.join(mean_cells(recall[m]) for m in CROSS_MODAL)} |")
         picture = plot_curves(offsets, "scan offset (m)", pictures / "offset.png")
         lines += ["", f"![offset]({picture.relative_to(args.out.parent).as_posix()})"]
     args.out.parent.mkdir(parents=True, exist_ok=True)

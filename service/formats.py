@@ -43,7 +43,7 @@ from __future__ import annotations
 import io
 import math
 import warnings
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Literal
 
@@ -53,6 +53,8 @@ from PIL import Image, UnidentifiedImageError
 from service.errors import BadInput, TooLarge, UnsupportedFormat
 
 Modality = Literal["image", "cloud"]
+# Given an image's width and height in the file, the smallest width and height its user needs (see decode).
+ImageSize = Callable[[int, int], tuple[int, int]]
 Layout = Literal["auto", "xyzi", "xyzir", "xyz"]
 LAYOUTS: tuple[Layout, ...] = ("auto", "xyzi", "xyzir", "xyz")
 
@@ -75,7 +77,8 @@ class Decoded:
     """An uploaded file as an array: image uint8 [H, W, 3] RGB, or cloud float64 [N, 3|4] (x, y, z[, intensity]).
 
     `layout` is the point layout used for a headerless .bin (else None); `precision` the worst-case coordinate
-    step of the file in its units (0 for images).
+    step of the file in its units (0 for images). An image's `source_size` is its width and height in the file and
+    `scale` the array's pixels per file pixel: 1, or 1/2, 1/4, 1/8 for a JPEG decoded at a reduced DCT scale.
     """
 
     modality: Modality
@@ -83,6 +86,8 @@ class Decoded:
     array: np.ndarray
     layout: str | None = None
     precision: float = 0.0
+    source_size: tuple[int, int] | None = None
+    scale: float = 1.0
 
 
 @dataclass(frozen=True)
@@ -91,17 +96,22 @@ class Limits:
     max_image_pixels: int
 
 
-def decode(data: bytes, limits: Limits, name: str = "file", layout: str = "auto") -> Decoded:
+def decode(data: bytes, limits: Limits, name: str = "file", layout: str = "auto",
+           image_size: ImageSize | None = None) -> Decoded:
     """Detect the format of `data` from its content and parse it; errors name `name` and the problem.
 
     `layout` (one of LAYOUTS) applies to headerless .bin files only; other formats use the fields they declare.
+    `image_size`, given, says how small a JPEG may be decoded: libjpeg then scales it in the DCT (draft mode) by the
+    largest of 1/2, 1/4, 1/8 that keeps both sides at or above the size it returns for the file's size, several
+    times cheaper than a full decode of a photo far larger than the encoder's input. Other images decode whole.
     """
     check_layout(layout, name)
     if not data:
         raise BadInput(f"{name} is empty")
     fmt = _magic(data)
     if fmt in ("jpeg", "png"):
-        return Decoded("image", fmt, _image(data, limits, name))
+        rgb, source_size, scale = _image(data, limits, name, image_size if fmt == "jpeg" else None)
+        return Decoded("image", fmt, rgb, source_size=source_size, scale=scale)
     if fmt is None:
         chosen = _choose_layout(data, limits.max_points, name) if layout == "auto" else layout
         return _headerless(data, chosen, limits.max_points, name)
@@ -167,16 +177,18 @@ def _magic(data: bytes) -> str | None:
 # --- images ---------------------------------------------------------------------------------------------------
 
 
-def _image(data: bytes, limits: Limits, name: str) -> np.ndarray:
+def _image(data: bytes, limits: Limits, name: str, image_size: ImageSize | None
+           ) -> tuple[np.ndarray, tuple[int, int], float]:
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("error", Image.DecompressionBombWarning)
-            return _decode_image(data, limits, name)
+            return _decode_image(data, limits, name, image_size)
     except (Image.DecompressionBombError, Image.DecompressionBombWarning) as err:
         raise TooLarge(f"{name}: {err}") from None
 
 
-def _decode_image(data: bytes, limits: Limits, name: str) -> np.ndarray:
+def _decode_image(data: bytes, limits: Limits, name: str, image_size: ImageSize | None
+                  ) -> tuple[np.ndarray, tuple[int, int], float]:
     try:
         with Image.open(io.BytesIO(data)) as image:
             # The header's size is checked before decoding, so a small file cannot expand into a huge bitmap.
@@ -186,12 +198,17 @@ def _decode_image(data: bytes, limits: Limits, name: str) -> np.ndarray:
                     f"{name}: {width} x {height} pixels exceed the limit of {limits.max_image_pixels}"
                     " (VXP_MAX_IMAGE_PIXELS)"
                 )
+            scale = 1.0
+            if image_size is not None and width and height:
+                drafted = image.draft("RGB", image_size(width, height))
+                if drafted is not None:  # the file's extent in the reduced image's pixels: (0, 0, W / k, H / k)
+                    scale = drafted[1][2] / width
             rgb = np.asarray(image.convert("RGB"))
     except (UnidentifiedImageError, OSError, SyntaxError, ValueError) as err:
         raise BadInput(f"{name} could not be decoded as an image: {err}") from None
     if rgb.shape[0] == 0 or rgb.shape[1] == 0:
         raise BadInput(f"{name}: the image has no pixels")
-    return rgb
+    return rgb, (width, height), scale
 
 
 # --- headerless .bin ------------------------------------------------------------------------------------------

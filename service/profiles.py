@@ -140,22 +140,42 @@ def to_encoder_frame(points: np.ndarray, profile: dict[str, Any]) -> np.ndarray:
     return moved
 
 
-def fit_image(rgb: np.ndarray, profile: dict[str, Any], camera: TrainingCamera, width: int, height: int) -> np.ndarray:
-    """An H x W x 3 uint8 image as the encoder's height x width input: the part of the image the training camera
-    would see (through the profile's camera intrinsics, else the centred crop of the training aspect ratio),
-    resized as training resized (bilinear, antialiased); parts outside the image are black."""
+def view_box(width: int, height: int, profile: dict[str, Any], camera: TrainingCamera
+             ) -> tuple[float, float, float, float]:
+    """The box of a width x height query image (continuous pixel coordinates, possibly beyond the image) that the
+    training camera would see: through the profile's camera intrinsics, else the centred crop of the training
+    aspect ratio."""
     intrinsics = profile.get("camera")
-    if intrinsics is not None:
-        if (rgb.shape[1], rgb.shape[0]) != (intrinsics["width"], intrinsics["height"]):
-            raise BadInput(f"the image is {rgb.shape[1]} x {rgb.shape[0]} pixels; the profile's camera is"
-                           f" {intrinsics['width']} x {intrinsics['height']}")
-        box = _training_view(intrinsics, camera)
-        ratio = (box[2] - box[0]) / rgb.shape[1], (box[3] - box[1]) / rgb.shape[0]
-        if not (MIN_VIEW <= ratio[0] <= MAX_VIEW and MIN_VIEW <= ratio[1] <= MAX_VIEW):
-            raise BadInput(f"through the profile's camera the training camera sees {ratio[0]:.3g} x {ratio[1]:.3g}"
-                           f" times this image (allowed {MIN_VIEW} to {MAX_VIEW}): check fx, fy (pixels)")
-    else:
-        box = _centre_crop(rgb.shape[1], rgb.shape[0], camera.image_width / camera.image_height)
+    if intrinsics is None:
+        return _centre_crop(width, height, camera.image_width / camera.image_height)
+    if (width, height) != (intrinsics["width"], intrinsics["height"]):
+        raise BadInput(f"the image is {width} x {height} pixels; the profile's camera is"
+                       f" {intrinsics['width']} x {intrinsics['height']}")
+    box = _training_view(intrinsics, camera)
+    ratio = (box[2] - box[0]) / width, (box[3] - box[1]) / height
+    if not (MIN_VIEW <= ratio[0] <= MAX_VIEW and MIN_VIEW <= ratio[1] <= MAX_VIEW):
+        raise BadInput(f"through the profile's camera the training camera sees {ratio[0]:.3g} x {ratio[1]:.3g}"
+                       f" times this image (allowed {MIN_VIEW} to {MAX_VIEW}): check fx, fy (pixels)")
+    return box
+
+
+def decode_size(width: int, height: int, profile: dict[str, Any], camera: TrainingCamera, input_width: int,
+                input_height: int) -> tuple[int, int]:
+    """The smallest size a width x height image may be decoded at (formats.decode's `image_size`) for fit_image to
+    still resize its view box down, never up, to the encoder's input_width x input_height."""
+    box = view_box(width, height, profile, camera)
+    scale = min(1.0, max(input_width / (box[2] - box[0]), input_height / (box[3] - box[1])))
+    return math.ceil(width * scale), math.ceil(height * scale)
+
+
+def fit_image(rgb: np.ndarray, profile: dict[str, Any], camera: TrainingCamera, width: int, height: int,
+              source_size: tuple[int, int] | None = None, scale: float = 1.0) -> np.ndarray:
+    """An H x W x 3 uint8 image as the encoder's height x width input: the part of the image the training camera
+    would see (view_box), resized as training resized (bilinear, antialiased); parts outside the image are black.
+    `source_size` and `scale`: the image's size in its file and the decoded array's pixels per file pixel, for an
+    image decoded smaller than its file (formats.Decoded); the view box is that of the file's size, scaled."""
+    box = view_box(*(source_size or (rgb.shape[1], rgb.shape[0])), profile, camera)
+    box = tuple(v * scale for v in box) if scale != 1.0 else box
     if box == (0, 0, rgb.shape[1], rgb.shape[0]) and (rgb.shape[1], rgb.shape[0]) == (width, height):
         return rgb
     image, box = _padded(Image.fromarray(rgb), box)

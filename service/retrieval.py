@@ -24,7 +24,7 @@ from service.errors import BadInput, Conflict, NotFound, NotReady
 from service.formats import Decoded, Limits, check_layout, decode
 from service.georef import query_cloud
 from service.index import INDEX_KINDS, MapIndex, exact_search
-from service.profiles import check_profile, fit_image, merge, to_encoder_frame
+from service.profiles import check_profile, decode_size, fit_image, merge, to_encoder_frame
 from service.settings import Settings
 from service.store import MapRecord, PlaceRecord, Pose, Store, check_map_name
 from vxp.fsio import remove_temporaries
@@ -175,7 +175,15 @@ class Retrieval:
     # --- places -----------------------------------------------------------------------------------------------
 
     def decode(self, data: bytes, name: str = "file", sensing: Sensing | None = None) -> Decoded:
-        return decode(data, self.limits, name, (sensing or Sensing()).point_layout)
+        """An upload as an array; a JPEG no larger than encode's fit to the encoder's input needs (jpeg_draft)."""
+        sensing = sensing or Sensing()
+        manifest = self.encoders.manifest
+
+        def image_size(width: int, height: int) -> tuple[int, int]:
+            return decode_size(width, height, sensing.profile, manifest.camera, manifest.image_width,
+                               manifest.image_height)
+
+        return decode(data, self.limits, name, sensing.point_layout, image_size if self.settings.jpeg_draft else None)
 
     def encode(self, decoded: Decoded, sensing: Sensing | None = None, name: str = "file") -> np.ndarray:
         """The descriptor of a decoded upload, once its sensing is applied: an image fitted to the encoder's input,
@@ -185,7 +193,7 @@ class Retrieval:
         manifest = self.encoders.manifest
         if decoded.modality == "image":
             rgb = fit_image(decoded.array, sensing.profile, manifest.camera, manifest.image_width,
-                            manifest.image_height)
+                            manifest.image_height, decoded.source_size, decoded.scale)
             descriptor, seconds = self.encoders.encode_image(rgb)
         else:
             points = query_cloud(decoded, sensing.origin, manifest.point_cloud_range, name,

@@ -31,6 +31,7 @@ class Settings:
     max_tile_bytes: int = 2048 * MIB  # one georeferenced tile in an archive
     max_georeferenced_points: int = 100_000_000  # points of all tiles of one georeferenced job (32 bytes each)
     threads: int = 4  # intra-op threads of onnxruntime and torch
+    jpeg_draft: bool = True  # JPEG decoded at the smallest DCT scale that still fills the encoder's input; false: whole
     index_save_seconds: float = 2.0  # how often changed FAISS indexes are written back (they are derived data)
     seed_archive: Path | None = None  # a bulk archive (places.csv + files) to fill `seed_map` on first start
     seed_map: str = "demo"
@@ -58,6 +59,10 @@ def _parse(name: str, raw: str, default: object) -> object:
     """Convert one environment value to the type of its default; a bad number is a configuration error."""
     if default is MISSING or default is None or isinstance(default, str | Path):
         return raw
+    if isinstance(default, bool):
+        if raw.lower() not in ("true", "false", "1", "0"):
+            raise ConfigError(f"{name}={raw!r} is not a boolean (true or false)")
+        return raw.lower() in ("true", "1")
     try:
         value = type(default)(raw)
     except ValueError:

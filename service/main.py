@@ -25,6 +25,7 @@ from service.jobs import JobRunner
 from service.retrieval import Retrieval
 from service.routes import jobs, maps, places, query, system
 from service.settings import Settings
+from service.timing import ServerTiming
 
 log = logging.getLogger("vxp.service")
 
@@ -204,4 +205,5 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     install_error_handlers(app)
     app.add_middleware(BodyLimit, settings=settings)
     app.add_middleware(Metrics)
+    app.add_middleware(ServerTiming)  # outermost: its total spans the other middleware too
     return app

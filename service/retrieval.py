@@ -25,6 +25,7 @@ from service.formats import Decoded, Limits, check_layout, decode
 from service.georef import query_cloud
 from service.index import INDEX_KINDS, MapIndex, exact_search
 from service.profiles import check_profile, decode_size, fit_image, merge, to_encoder_frame
+from service.timing import stage
 from service.settings import Settings
 from service.store import MapRecord, PlaceRecord, Pose, Store, check_map_name
 from vxp.fsio import remove_temporaries
@@ -183,7 +184,9 @@ class Retrieval:
             return decode_size(width, height, sensing.profile, manifest.camera, manifest.image_width,
                                manifest.image_height)
 
-        return decode(data, self.limits, name, sensing.point_layout, image_size if self.settings.jpeg_draft else None)
+        with stage("decode"):
+            return decode(data, self.limits, name, sensing.point_layout,
+                          image_size if self.settings.jpeg_draft else None)
 
     def encode(self, decoded: Decoded, sensing: Sensing | None = None, name: str = "file") -> np.ndarray:
         """The descriptor of a decoded upload, once its sensing is applied: an image fitted to the encoder's input,
@@ -192,15 +195,19 @@ class Retrieval:
         sensing = sensing or Sensing()
         manifest = self.encoders.manifest
         if decoded.modality == "image":
-            rgb = fit_image(decoded.array, sensing.profile, manifest.camera, manifest.image_width,
-                            manifest.image_height, decoded.source_size, decoded.scale)
-            descriptor, seconds = self.encoders.encode_image(rgb)
+            with stage("decode"):  # the encoder's input, from the decoded image
+                rgb = fit_image(decoded.array, sensing.profile, manifest.camera, manifest.image_width,
+                                manifest.image_height, decoded.source_size, decoded.scale)
+            with stage("encode"):
+                descriptor, seconds = self.encoders.encode_image(rgb)
         else:
-            points = query_cloud(decoded, sensing.origin, manifest.point_cloud_range, name,
-                                 sensing.profile.get("virtual_lidar"))
-            if sensing.origin is None:  # with an origin the pose defines the encoder's frame itself
-                points = to_encoder_frame(points, sensing.profile)
-            descriptor, seconds = self.encoders.encode_cloud(points)
+            with stage("decode"):
+                points = query_cloud(decoded, sensing.origin, manifest.point_cloud_range, name,
+                                     sensing.profile.get("virtual_lidar"))
+                if sensing.origin is None:  # with an origin the pose defines the encoder's frame itself
+                    points = to_encoder_frame(points, sensing.profile)
+            with stage("encode"):
+                descriptor, seconds = self.encoders.encode_cloud(points)
         metrics.ENCODE_SECONDS.observe(seconds, modality=decoded.modality)
         return descriptor
 
@@ -254,14 +261,15 @@ class Retrieval:
         index = self.index_of(record)
         if not index.loaded:
             raise NotReady(f"the index of map {record.name!r} is still loading; retry in a moment")
-        start = time.perf_counter()
-        if prior is None:
-            distances, ids = index.search(descriptor, k)
-        else:
-            distances, ids = self._prior_search(record, descriptor, k, prior)
-        metrics.SEARCH_SECONDS.observe(time.perf_counter() - start, kind="prior" if prior else record.index_kind)
-        found = [(float(d), int(i)) for d, i in zip(distances, ids) if i >= 0]
-        places = self.store.places_by_id(record.id, [i for _, i in found])
+        with stage("search"):
+            start = time.perf_counter()
+            if prior is None:
+                distances, ids = index.search(descriptor, k)
+            else:
+                distances, ids = self._prior_search(record, descriptor, k, prior)
+            metrics.SEARCH_SECONDS.observe(time.perf_counter() - start, kind="prior" if prior else record.index_kind)
+            found = [(float(d), int(i)) for d, i in zip(distances, ids) if i >= 0]
+            places = self.store.places_by_id(record.id, [i for _, i in found])
         # A place deleted between the search and this read is dropped rather than returned half-known.
         return [Hit(places[i], d) for d, i in found if i in places]
 

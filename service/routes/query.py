@@ -23,6 +23,7 @@ from service.routes import (
 )
 from service.routes.places import UPLOAD_DOC
 from service.schemas import DescriptorQuery, EncodeOut, QueryOut
+from service.timing import handler, stage
 
 router = APIRouter(tags=["query"])
 FILE_ERRORS = errors(BODY_ERROR, *READ_ERRORS, 409, 413, 415)
@@ -35,12 +36,15 @@ def encode(
     retrieval: RetrievalDep, settings: SettingsDep, file: Annotated[UploadFile, File(description=UPLOAD_DOC)],
     sensing: SensingFormDep,
 ) -> EncodeOut:
-    how = sensing.over(None)
-    name = file.filename or "file"
-    decoded = retrieval.decode(read_upload(file, settings.max_body_bytes), name, how)
-    descriptor = retrieval.encode(decoded, how, name)
-    return EncodeOut(modality=decoded.modality, format=decoded.format, point_layout=decoded.layout,
-                     dim=descriptor.shape[0], descriptor=descriptor.tolist(), model_hash=retrieval.model_hash)
+    with handler():
+        how = sensing.over(None)
+        name = file.filename or "file"
+        with stage("read"):
+            data = read_upload(file, settings.max_body_bytes)
+        decoded = retrieval.decode(data, name, how)
+        descriptor = retrieval.encode(decoded, how, name)
+        return EncodeOut(modality=decoded.modality, format=decoded.format, point_layout=decoded.layout,
+                         dim=descriptor.shape[0], descriptor=descriptor.tolist(), model_hash=retrieval.model_hash)
 
 
 @router.post(
@@ -61,27 +65,32 @@ def query_file(
     prior_easting: OptionalForm = None,
     prior_radius: Annotated[Radius | Absent, Form(allow_inf_nan=False)] = None,
 ) -> QueryOut:
-    record = retrieval.get_map(name)
-    retrieval.check_model(record)
-    prior = _prior(prior_northing, prior_easting, prior_radius)
-    how = sensing.over(record)
-    filename = file.filename or "file"
-    decoded = retrieval.decode(read_upload(file, settings.max_body_bytes), filename, how)
-    hits = retrieval.query(record, retrieval.encode(decoded, how, filename), k, prior)
-    return QueryOut.of(record.name, decoded.modality, decoded.format, k, hits, decoded.layout)
+    with handler():
+        record = retrieval.get_map(name)
+        retrieval.check_model(record)
+        prior = _prior(prior_northing, prior_easting, prior_radius)
+        how = sensing.over(record)
+        filename = file.filename or "file"
+        with stage("read"):
+            data = read_upload(file, settings.max_body_bytes)
+        decoded = retrieval.decode(data, filename, how)
+        hits = retrieval.query(record, retrieval.encode(decoded, how, filename), k, prior)
+        return QueryOut.of(record.name, decoded.modality, decoded.format, k, hits, decoded.layout)
 
 
 @router.post("/v1/maps/{name}/query/descriptor", response_model=QueryOut, dependencies=Reader,
              responses=errors(BODY_ERROR, *READ_ERRORS, 409), openapi_extra=OPTIONAL_AUTH,
              summary="Top-k places of a map for a descriptor")
 def query_descriptor(name: MapPath, body: DescriptorQuery, retrieval: RetrievalDep) -> QueryOut:
-    record = retrieval.get_map(name)
-    if body.model_hash is not None and body.model_hash.removeprefix("sha256:") != retrieval.model_hash:
-        raise Conflict(f"the descriptor comes from model {body.model_hash[:12]}; the loaded model is {retrieval.model_hash[:12]}")
-    descriptor = retrieval.check_descriptor(body.descriptor)
-    prior = Prior(body.prior.northing, body.prior.easting, body.prior.radius) if body.prior else None
-    hits = retrieval.query(record, descriptor, body.k, prior)
-    return QueryOut.of(record.name, "descriptor", "json", body.k, hits)
+    with handler():
+        record = retrieval.get_map(name)
+        if body.model_hash is not None and body.model_hash.removeprefix("sha256:") != retrieval.model_hash:
+            raise Conflict(f"the descriptor comes from model {body.model_hash[:12]}; the loaded model is"
+                           f" {retrieval.model_hash[:12]}")
+        descriptor = retrieval.check_descriptor(body.descriptor)
+        prior = Prior(body.prior.northing, body.prior.easting, body.prior.radius) if body.prior else None
+        hits = retrieval.query(record, descriptor, body.k, prior)
+        return QueryOut.of(record.name, "descriptor", "json", body.k, hits)
 
 
 def _prior(northing: float | None, easting: float | None, radius: float | None) -> Prior | None:

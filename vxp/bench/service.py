@@ -1,10 +1,11 @@
 """`vxp bench service`: retrieval-service speed, written to benchmarks/service.md.
 
-Two parts. (1) FAISS search time per query (one query at a time, as the service searches) for maps of synthetic
-descriptors, exact vs HNSW vs IVF as the service builds them, and their recall@1 against exact, for the service's
-search breadth (efSearch, nprobe) and a sweep around it from the same index, which is how those defaults are chosen.
-(2) With --artifacts: end-to-end HTTP query latency (p50/p95) for image and cloud queries and the throughput of
-concurrent clients, against a server started on loopback over a temporary store.
+Two parts (with --http instead: the load test of vxp/bench/load.py). (1) FAISS search time per query (one query at
+a time, as the service searches) for maps of synthetic descriptors, exact vs HNSW vs IVF as the service builds them,
+and their recall@1 against exact, for the service's search breadth (efSearch, nprobe) and a sweep around it from the
+same index, which is how those defaults are chosen. (2) With --artifacts: end-to-end HTTP query latency (p50/p95)
+for image and cloud queries and the throughput of concurrent clients, against a server started on loopback over a
+temporary store.
 
 Synthetic descriptors are clustered (places seen again look alike): 1 centre per 20 places plus noise, and each
 query is a stored descriptor perturbed by noise, like a revisit.
@@ -29,7 +30,11 @@ import faiss
 import numpy as np
 from tqdm import tqdm
 
+from model.errors import VxpError
 from service.index import HNSW_EF_SEARCH, INDEX_KINDS, IVF_NPROBE, build_index, set_search_parameters
+from vxp.bench import machine
+from vxp.bench.load import KINDS, PATHS, bare_encode_ms, fill_map, image_size, local_server, measure, query_files
+from vxp.bench.load import report as load_report
 
 PLACES_PER_CLUSTER = 20
 EF_SEARCH_SWEEP = (64, 128, 256, 512)
@@ -44,7 +49,21 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--artifacts", type=Path, help="artifact folder; with it, HTTP latency is measured too")
     parser.add_argument("--http-queries", type=int, default=100, help="HTTP queries per modality")
     parser.add_argument("--clients", type=int, default=8, help="concurrent HTTP clients for the throughput run")
-    parser.add_argument("--out", type=Path, default=Path("benchmarks/service.md"))
+    parser.add_argument("--out", type=Path, help="report (default benchmarks/service.md; --http: service-load.md)")
+    load = parser.add_argument_group("load test (--http)")
+    load.add_argument("--http", action="store_true",
+                      help="load-test the service over HTTP instead: a server per --paths on loopback (--artifacts),"
+                      " or the running one at --url")
+    load.add_argument("--url", help="a running service to drive (with --map: a map of it to query)")
+    load.add_argument("--map", default="bench", help="the map queried (created and filled when the server is ours)")
+    load.add_argument("--paths", nargs="+", choices=list(PATHS), default=list(PATHS),
+                      help="service settings to compare: new (the defaults), old (whole JPEG decode)")
+    load.add_argument("--kinds", nargs="+", choices=list(KINDS), default=list(KINDS), help="query kinds")
+    load.add_argument("--seconds", type=float, default=60.0, help="seconds of load per path and kind")
+    load.add_argument("--lone", type=int, default=30, help="requests one at a time per path and kind, first")
+    load.add_argument("--image-size", type=image_size, default=(1600, 900), metavar="WxH",
+                      help="size of the JPEG photo queries (default 1600x900)")
+    load.add_argument("--places", type=int, default=100, help="cloud places in the map the server is filled with")
 
 
 def synthetic(n: int, dim: int, queries: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
@@ -222,7 +241,62 @@ def report(faiss_table: list[dict[str, object]], http_table: list[dict[str, obje
     return "\n".join(lines) + "\n"
 
 
+def run_http(args: argparse.Namespace) -> int:
+    """The load test: per path a fresh server (or the one at --url), the same inputs, the report."""
+    from service.encoders import Manifest
+    from service.settings import Settings
+
+    if args.url is None and args.artifacts is None:
+        raise VxpError("--http needs --artifacts DIR (servers are started here) or --url URL (a running service)")
+    files = query_files(args.image_size)
+    out = args.out or Path("benchmarks/service-load.md")
+    threads = Settings.threads if "VXP_THREADS" not in os.environ else int(os.environ["VXP_THREADS"])
+    results = {}
+    if args.url is not None:
+        import httpx
+
+        dim = httpx.get(f"{args.url}/v1/ready", timeout=30).json().get("descriptor_dim", 256)
+        results["running"] = measure(args.url, args.kinds, files, dim, args.map, args.clients, args.seconds, args.lone)
+        bare: dict[str, float] = {}
+        server = f"the running service at {args.url}, map `{args.map}`"
+    else:
+        manifest = Manifest.read(args.artifacts)
+        for path in args.paths:
+            with local_server(args.artifacts, PATHS[path], _free_port()) as url:
+                fill_map(url, args.map, args.places)
+                results[path] = measure(url, args.kinds, files, manifest.descriptor_dim, args.map, args.clients,
+                                        args.seconds, args.lone)
+        bare = bare_encode_ms(args.artifacts, files, threads)
+        source = json.loads((args.artifacts / "manifest.json").read_text()).get("source", {}).get("run", "?")
+        server = (f"a server process per path on loopback, artifacts {args.artifacts} (run `{source}`), VXP_THREADS"
+                  f" {threads}, a cloud map of {args.places} places (the KITTI scans turned and thinned)")
+    paths = ", ".join(f"{p} ({' '.join(f'{k}={v}' for k, v in PATHS[p].items()) or 'defaults'})" for p in results
+                      if p in PATHS)
+    header = [f"Command: `vxp bench service --http {' '.join(_load_options(args))}`",
+              f"Date: {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}; machine: {machine()}.",
+              f"Server: {server}. Load generator: this benchmark's process (asyncio, one connection per client), on the"
+              " same machine.", f"Paths: {paths or 'the running service'}.",
+              f"Queries: image, the 3 KITTI frames and their mirror images as {args.image_size[0]} x {args.image_size[1]}"
+              " JPEG (quality 90); cloud, the 3 KITTI scans (.bin, xyzi); descriptor, random vectors; k = 5."]
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(load_report(results, bare, header, args.clients, args.seconds))
+    print(out.read_text())
+    return 0
+
+
+def _load_options(args: argparse.Namespace) -> list[str]:
+    options = [f"--url {args.url} --map {args.map}" if args.url else f"--artifacts {args.artifacts}"]
+    options += [f"--clients {args.clients}", f"--seconds {args.seconds:g}", f"--lone {args.lone}",
+                f"--image-size {args.image_size[0]}x{args.image_size[1]}", f"--kinds {' '.join(args.kinds)}"]
+    if not args.url:
+        options += [f"--paths {' '.join(args.paths)}", f"--places {args.places}"]
+    return options + ([f"--out {args.out}"] if args.out else [])
+
+
 def run(args: argparse.Namespace) -> int:
+    if args.http:
+        return run_http(args)
+    args.out = args.out or Path("benchmarks/service.md")
     faiss.omp_set_num_threads(args.threads)
     sizes = [int(s) for s in args.sizes.split(",") if s.strip()]
     faiss_table = faiss_rows(sizes, args.dim, args.queries)

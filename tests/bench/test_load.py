@@ -1,0 +1,40 @@
+"""`vxp bench service --http`: the load test against real server processes (the tiny test encoders), both paths,
+every query kind, with the server's breakdown; bounded to a few seconds of load."""
+
+from __future__ import annotations
+
+import pytest
+
+from model.errors import VxpError
+from tests.service.conftest import build_artifacts
+from vxp.bench.load import image_size
+
+
+@pytest.mark.slow
+def test_the_load_report_has_every_path_and_kind_without_errors(tmp_path) -> None:
+    from vxp.cli import main
+
+    artifacts = build_artifacts(tmp_path / "artifacts")
+    out = tmp_path / "load.md"
+    assert main(["bench", "service", "--http", "--artifacts", str(artifacts), "--clients", "2", "--seconds", "1",
+                 "--lone", "2", "--places", "3", "--image-size", "640x360", "--out", str(out)]) == 0
+    text = out.read_text()
+    for path in ("new", "old"):
+        for kind in ("image", "cloud", "descriptor"):
+            lone = next(line for line in text.splitlines() if line.startswith(f"| {path} | {kind} | 2 |"))
+            assert lone.count("|") == 9
+            loaded = [line for line in text.splitlines() if line.startswith(f"| {path} | {kind} |")][1]
+            cells = [c.strip() for c in loaded.split("|")[1:-1]]
+            assert int(cells[2]) > 0 and cells[3] == "0" and float(cells[4]) > 0, loaded  # requests, no errors
+            stages = cells[-1].split(" / ")  # parse / read / decode / encode / search / serialise
+            assert len(stages) == 6 and stages[4] != "-", loaded  # every query searched
+            assert (stages[3] == "-") == (kind == "descriptor"), loaded  # files are encoded, descriptors not
+    assert "- image:" in text and "640 x 360 JPEG" in text
+
+
+def test_a_bad_image_size_is_refused() -> None:
+    assert image_size("1600x900") == (1600, 900)
+    with pytest.raises(VxpError, match="expected WIDTHxHEIGHT"):
+        image_size("large")
+    with pytest.raises(VxpError, match="must be positive"):
+        image_size("0x10")

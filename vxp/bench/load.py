@@ -1,0 +1,268 @@
+"""`vxp bench service --http`: a load test of the retrieval service over HTTP, from this process against a server in
+another (its own on loopback per path, or a running one at --url).
+
+For each query kind (image: real KITTI photos as JPEG at --image-size; cloud: the real KITTI scans as .bin;
+descriptor: random descriptors as JSON), first --lone requests one at a time (the latency of a lone request, beside
+the bare encode of the same input by the same encoders in this process), then --clients concurrent clients, each
+with its own connection, sending back to back for --seconds. Per request: the status, the latency and the server's
+own breakdown from its Server-Timing header (service/timing.py). A path is a set of service settings: `new` the
+defaults, `old` the settings that restore the earlier request path (whole JPEG decode), run one after the other on
+the same map and inputs so that their figures compare.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import io
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from collections.abc import Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+from PIL import Image
+
+from model.errors import VxpError
+from service.timing import parse_header
+
+KITTI = Path(__file__).resolve().parents[2] / "tests" / "data" / "kitti_object"  # three real frames and scans
+PATHS = {"new": {}, "old": {"VXP_JPEG_DRAFT": "false"}}
+KINDS = ("image", "cloud", "descriptor")
+TOKEN = "bench-admin-token"
+
+
+@dataclass
+class Outcome:
+    """The requests of one kind on one path: latencies (s) of the successful ones, errors, server stages (ms)."""
+
+    latencies: list[float] = field(default_factory=list)
+    errors: dict[str, int] = field(default_factory=dict)
+    stages: list[dict[str, float]] = field(default_factory=list)
+    seconds: float = 0.0
+
+    def add(self, status: int | str, latency: float, timing: str | None) -> None:
+        if status == 200:
+            self.latencies.append(latency)
+            if timing:
+                self.stages.append(parse_header(timing))
+        else:
+            self.errors[str(status)] = self.errors.get(str(status), 0) + 1
+
+    def percentile_ms(self, q: float) -> float:
+        return 1e3 * float(np.percentile(self.latencies, q)) if self.latencies else float("nan")
+
+    def stage_ms(self) -> dict[str, float]:
+        names = dict.fromkeys(name for s in self.stages for name in s)
+        return {name: float(np.mean([s.get(name, 0.0) for s in self.stages])) for name in names}
+
+
+def image_size(text: str) -> tuple[int, int]:
+    try:
+        width, height = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise VxpError(f"--image-size {text!r}: expected WIDTHxHEIGHT, e.g. 1600x900") from None
+    if width <= 0 or height <= 0:
+        raise VxpError(f"--image-size {text!r}: both sides must be positive")
+    return width, height
+
+
+def query_files(size: tuple[int, int]) -> dict[str, list[bytes]]:
+    """The queries of each file kind: the KITTI frames (and their mirror images) as JPEG (quality 90) at `size`,
+    the KITTI scans as KITTI .bin."""
+    frames = [Image.open(p).convert("RGB") for p in sorted((KITTI / "image_2").glob("*.png"))]
+    images = []
+    for frame in frames + [f.transpose(Image.Transpose.FLIP_LEFT_RIGHT) for f in frames]:
+        out = io.BytesIO()
+        frame.resize(size, Image.Resampling.BICUBIC).save(out, "JPEG", quality=90)
+        images.append(out.getvalue())
+    scans = [p.read_bytes() for p in sorted((KITTI / "velodyne").glob("*.bin"))]
+    return {"image": images, "cloud": scans}
+
+
+def map_places(count: int, seed: int = 0) -> Iterator[tuple[bytes, float, float]]:
+    """Places for the cloud map: the KITTI scans turned about z and thinned at random, at random positions."""
+    rng = np.random.default_rng(seed)
+    scans = [np.fromfile(p, dtype="<f4").reshape(-1, 4) for p in sorted((KITTI / "velodyne").glob("*.bin"))]
+    for i in range(count):
+        points = scans[i % len(scans)]
+        angle = rng.uniform(-np.pi, np.pi)
+        c, s = np.cos(angle), np.sin(angle)
+        kept = points[rng.random(len(points)) < 0.9].copy()
+        kept[:, :2] = kept[:, :2] @ np.array([[c, s], [-s, c]], dtype=np.float32)
+        yield kept.astype("<f4").tobytes(), float(rng.uniform(0, 2000)), float(rng.uniform(0, 2000))
+
+
+def bare_encode_ms(artifacts: Path, files: dict[str, list[bytes]], threads: int, repeats: int = 5
+                   ) -> dict[str, float]:
+    """Median ms of the encoder call alone (the input already decoded and fitted, as the service fits it) per file
+    kind, with the service's encoders loaded here with the server's thread count."""
+    from service.encoders import Encoders
+    from service.formats import Limits, decode
+    from service.georef import query_cloud
+    from service.profiles import fit_image
+
+    encoders = Encoders(artifacts, threads)
+    m = encoders.manifest
+    limits = Limits(max_points=2_000_000, max_image_pixels=50_000_000)
+    out = {}
+    for kind, blobs in files.items():
+        times = []
+        for data in blobs:
+            decoded = decode(data, limits, "bench", "xyzi" if kind == "cloud" else "auto")
+            if kind == "image":
+                rgb = fit_image(decoded.array, {}, m.camera, m.image_width, m.image_height)
+                times += [encoders.encode_image(rgb)[1] for _ in range(repeats)]
+            else:
+                points = query_cloud(decoded, None, m.point_cloud_range, "bench", None)
+                times += [encoders.encode_cloud(points)[1] for _ in range(repeats)]
+        out[kind] = 1e3 * float(np.median(times))
+    return out
+
+
+@contextmanager
+def local_server(artifacts: Path, env: dict[str, str], port: int) -> Iterator[str]:
+    """A service process on loopback over a fresh store with the path's settings; its URL."""
+    import httpx
+
+    with tempfile.TemporaryDirectory(prefix="vxp-load-") as store:
+        server = subprocess.Popen(
+            [sys.executable, "-m", "service", "--artifacts", str(artifacts), "--store", store, "--port", str(port),
+             "--log-level", "warning"], env={**os.environ, "VXP_ADMIN_TOKEN": TOKEN, **env})
+        url = f"http://127.0.0.1:{port}"
+        try:
+            deadline = time.monotonic() + 120
+            while True:
+                if server.poll() is not None:
+                    raise VxpError(f"the benchmark server exited during start-up (status {server.returncode})")
+                if time.monotonic() > deadline:
+                    raise VxpError("the benchmark server did not become ready within 120 s")
+                try:
+                    if httpx.get(f"{url}/v1/ready", timeout=5).status_code == 200:
+                        break
+                except httpx.TransportError:
+                    pass
+                time.sleep(0.2)
+            yield url
+        finally:
+            server.terminate()
+            server.wait(timeout=60)
+
+
+def fill_map(url: str, name: str, places: int) -> None:
+    import httpx
+
+    headers = {"Authorization": f"Bearer {TOKEN}"}
+    with httpx.Client(base_url=url, timeout=120) as client:
+        client.post("/v1/maps", json={"name": name, "modality": "cloud"}, headers=headers).raise_for_status()
+        for data, northing, easting in map_places(places):
+            client.post(f"/v1/maps/{name}/places", files={"file": ("scan.bin", data)},
+                        data={"northing": northing, "easting": easting, "point_layout": "xyzi"},
+                        headers=headers).raise_for_status()
+
+
+def _request(kind: str, i: int, files: dict[str, list[bytes]], dim: int, map_name: str
+             ) -> tuple[str, dict[str, object]]:
+    """The i-th request of a kind: (path, httpx keyword arguments)."""
+    if kind == "descriptor":
+        descriptor = np.random.default_rng(i).standard_normal(dim).astype(np.float32)
+        return f"/v1/maps/{map_name}/query/descriptor", {"json": {"descriptor": descriptor.tolist(), "k": 5}}
+    blobs = files[kind]
+    name = "photo.jpg" if kind == "image" else "scan.bin"
+    data = {"k": "5"} if kind == "image" else {"k": "5", "point_layout": "xyzi"}
+    return f"/v1/maps/{map_name}/query", {"files": {"file": (name, blobs[i % len(blobs)])}, "data": data}
+
+
+async def _drive(url: str, kind: str, files: dict[str, list[bytes]], dim: int, map_name: str, clients: int,
+                 seconds: float | None, count: int | None) -> Outcome:
+    """`clients` clients, each its own connection, sending back to back for `seconds` (or `count` requests in all,
+    one client: the lone latency)."""
+    import httpx
+
+    outcome = Outcome()
+    start = time.perf_counter()
+    deadline = start + seconds if seconds is not None else None
+    issued = 0
+
+    def more() -> bool:
+        return issued < (count or 0) if deadline is None else time.perf_counter() < deadline
+
+    async def client_loop() -> None:
+        nonlocal issued
+        async with httpx.AsyncClient(base_url=url, timeout=60) as client:
+            while more():
+                i = issued
+                issued += 1
+                path, kwargs = _request(kind, i, files, dim, map_name)
+                sent = time.perf_counter()
+                try:
+                    response = await client.post(path, **kwargs)
+                    outcome.add(response.status_code, time.perf_counter() - sent, response.headers.get("server-timing"))
+                except httpx.HTTPError as err:
+                    outcome.add(type(err).__name__, time.perf_counter() - sent, None)
+
+    await asyncio.gather(*(client_loop() for _ in range(clients)))
+    outcome.seconds = time.perf_counter() - start
+    return outcome
+
+
+def measure(url: str, kinds: list[str], files: dict[str, list[bytes]], dim: int, map_name: str, clients: int,
+            seconds: float, lone: int) -> dict[str, tuple[Outcome, Outcome]]:
+    """Per kind: (lone requests, the concurrent load), after two warm-up requests."""
+    out = {}
+    for kind in kinds:
+        asyncio.run(_drive(url, kind, files, dim, map_name, 1, None, 2))  # warm-up: first-request costs left out
+        alone = asyncio.run(_drive(url, kind, files, dim, map_name, 1, None, lone))
+        loaded = asyncio.run(_drive(url, kind, files, dim, map_name, clients, seconds, None))
+        out[kind] = (alone, loaded)
+    return out
+
+
+STAGES = ("parse", "read", "decode", "encode", "search", "serialise")
+
+
+def _stages_cell(outcome: Outcome) -> str:
+    ms = outcome.stage_ms()
+    return " / ".join(f"{ms[s]:.1f}" if s in ms else "-" for s in STAGES)
+
+
+def report(results: dict[str, dict[str, tuple[Outcome, Outcome]]], bare: dict[str, float], header: list[str],
+           clients: int, seconds: float) -> str:
+    """The markdown report: lone latency against the bare encode, then the load, per path and kind."""
+    lines = ["# Retrieval service under load (HTTP)", "", *header, "",
+             "## Lone requests (one at a time)", "",
+             "Latency end to end over loopback; the bare encode is the encoder call alone on the same (decoded,"
+             " fitted) inputs, the encoders loaded in the benchmark's process with the server's thread count. Server:"
+             " mean ms of " + " / ".join(STAGES) + " from its Server-Timing header.", "",
+             "| path | kind | requests | p50 ms | p95 ms | bare encode ms | p50 / bare encode | server ms |",
+             "|---|---|---:|---:|---:|---:|---:|---|"]
+    for path, kinds in results.items():
+        for kind, (alone, _) in kinds.items():
+            encode = bare.get(kind)
+            ratio = f"{alone.percentile_ms(50) / encode:.1f}x" if encode else "-"
+            lines.append(f"| {path} | {kind} | {len(alone.latencies)} | {alone.percentile_ms(50):.1f} |"
+                         f" {alone.percentile_ms(95):.1f} | {f'{encode:.1f}' if encode else '-'} | {ratio} |"
+                         f" {_stages_cell(alone)} |")
+    lines += ["", f"## {clients} concurrent clients for {seconds:g} s", "",
+              "Each client its own connection, requests back to back; throughput counts the successful ones.", "",
+              "| path | kind | requests | errors | requests/s | p50 ms | p95 ms | p99 ms | server ms |",
+              "|---|---|---:|---|---:|---:|---:|---:|---|"]
+    for path, kinds in results.items():
+        for kind, (_, loaded) in kinds.items():
+            errors = ", ".join(f"{n} x {status}" for status, n in loaded.errors.items()) or "0"
+            rate = len(loaded.latencies) / loaded.seconds if loaded.seconds else float("nan")
+            lines.append(f"| {path} | {kind} | {len(loaded.latencies) + sum(loaded.errors.values())} | {errors} |"
+                         f" {rate:.1f} | {loaded.percentile_ms(50):.0f} | {loaded.percentile_ms(95):.0f} |"
+                         f" {loaded.percentile_ms(99):.0f} | {_stages_cell(loaded)} |")
+    if "new" in results and "old" in results:
+        lines += ["", "New path against old, throughput under load:", ""]
+        for kind in results["new"]:
+            if kind in results["old"]:
+                new, old = results["new"][kind][1], results["old"][kind][1]
+                ratio = (len(new.latencies) / new.seconds) / max(len(old.latencies) / old.seconds, 1e-9)
+                lines.append(f"- {kind}: {ratio:.2f}x")
+    return "\n".join(lines) + "\n"

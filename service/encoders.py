@@ -14,6 +14,8 @@ from pathlib import Path
 
 import numpy as np
 
+from service import metrics
+from service.batching import MicroBatcher
 from service.errors import BadInput, ConfigError
 from service.profiles import TrainingCamera
 
@@ -94,9 +96,10 @@ def check_artifacts(folder: Path) -> Manifest:
 
 
 class Encoders:
-    """Loaded encoders; `encode` is safe to call from many threads (onnxruntime and TorchScript inference are)."""
+    """Loaded encoders; `encode` is safe to call from many threads (onnxruntime and TorchScript inference are).
+    Concurrent image encodes run together, up to `image_batch` images in one ONNX call (service/batching.py)."""
 
-    def __init__(self, folder: Path, threads: int) -> None:
+    def __init__(self, folder: Path, threads: int, image_batch: int = 1, batch_window_s: float = 0.0) -> None:
         import onnxruntime
         import torch
 
@@ -110,6 +113,11 @@ class Encoders:
         torch.set_num_threads(threads)
         self._torch = torch
         self._cloud = torch.jit.load(str(folder / self.manifest.cloud_file), map_location="cpu").eval()
+        self._images = MicroBatcher(self._run_images, image_batch, batch_window_s, "vxp-image-batches",
+                                    lambda n: metrics.BATCH_SIZE.observe(n, stage="image encode"))
+
+    def close(self) -> None:
+        self._images.close()
 
     @property
     def model_hash(self) -> str:
@@ -122,9 +130,12 @@ class Encoders:
             raise ValueError(f"the image encoder takes {self.manifest.image_width} x {self.manifest.image_height}"
                              f" images, got {rgb.shape[1]} x {rgb.shape[0]}")
         start = time.perf_counter()
-        batch = np.ascontiguousarray(rgb[None], dtype=np.uint8)
-        descriptor = self._image.run([self.manifest.image_output], {self.manifest.image_input: batch})[0][0]
+        descriptor = self._images.submit(np.ascontiguousarray(rgb, dtype=np.uint8))
         return self._checked("image", descriptor), time.perf_counter() - start
+
+    def _run_images(self, images: list[np.ndarray]) -> np.ndarray:
+        batch = np.stack(images)
+        return self._image.run([self.manifest.image_output], {self.manifest.image_input: batch})[0]
 
     def encode_cloud(self, points: np.ndarray) -> tuple[np.ndarray, float]:
         """The descriptor float32 [D] of N x 3|4 points in the encoder's LiDAR frame, and the seconds it took."""

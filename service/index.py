@@ -19,6 +19,8 @@ from pathlib import Path
 import faiss
 import numpy as np
 
+from service import metrics
+from service.batching import MicroBatcher
 from service.errors import NotReady
 from service.store import MapRecord, Store
 from vxp.fsio import write_atomic
@@ -109,9 +111,11 @@ def _is_ivf(index: faiss.IndexIDMap2) -> bool:
 
 
 class MapIndex:
-    """The searchable index of one map. Writers (add, remove, rebuild) are serialised; searches run concurrently."""
+    """The searchable index of one map. Writers (add, remove, rebuild) are serialised; searches run concurrently,
+    up to `search_batch` concurrent ones together in one FAISS call (service/batching.py)."""
 
-    def __init__(self, record: MapRecord, store: Store, folder: Path) -> None:
+    def __init__(self, record: MapRecord, store: Store, folder: Path, search_batch: int = 1,
+                 batch_window_s: float = 0.0) -> None:
         self.map_id = record.id
         self.kind = record.index_kind
         self.dim = record.descriptor_dim
@@ -126,6 +130,8 @@ class MapIndex:
         self._trained_size = 0  # places an IVF index was trained on; retrained when the map doubles
         self._retraining = False
         self._next_save = 0.0  # monotonic time before which a periodic save is skipped
+        self._searches = MicroBatcher(self._search_batch, search_batch, batch_window_s, f"vxp-search-{record.id}",
+                                      lambda n: metrics.BATCH_SIZE.observe(n, stage="search"))
 
     @property
     def loaded(self) -> bool:
@@ -228,11 +234,17 @@ class MapIndex:
 
     def search(self, vector: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
         """(distances, ids) of the k nearest places; L2 distances (not squared), ids -1 past the map's size."""
+        return self._searches.submit((np.asarray(vector, dtype=np.float32).reshape(-1), k))
+
+    def _search_batch(self, queries: list[tuple[np.ndarray, int]]) -> list[tuple[np.ndarray, np.ndarray]]:
+        """Several searches in one FAISS call, at the largest k asked; each gets its own k back."""
+        k = max(k for _, k in queries)
         with self._lock.read():
             if self._index is None:
                 raise NotReady(f"the index of map {self.map_id} is still loading; retry in a moment")
-            squared, ids = self._index.search(vector.reshape(1, -1).astype(np.float32), k)
-        return np.sqrt(np.maximum(squared[0], 0)), ids[0]
+            squared, ids = self._index.search(np.stack([v for v, _ in queries]), k)
+        distances = np.sqrt(np.maximum(squared, 0))
+        return [(distances[i, :k_i], ids[i, :k_i]) for i, (_, k_i) in enumerate(queries)]
 
     def save_if_changed(self, force: bool = False) -> bool:
         """Write the index atomically if it changed since the last save; True if it wrote.
@@ -258,6 +270,11 @@ class MapIndex:
         with self._writer, self._lock.write():
             self._index, self._ids = None, set()
         self.path.unlink(missing_ok=True)
+        self.close()
+
+    def close(self) -> None:
+        """Stop the search batches' worker (later searches run in their callers' threads)."""
+        self._searches.close()
 
 
 def exact_search(query: np.ndarray, ids: np.ndarray, vectors: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:

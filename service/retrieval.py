@@ -94,7 +94,8 @@ class Retrieval:
     def __init__(self, settings: Settings) -> None:
         self.settings = settings
         self.limits = Limits(settings.max_points, settings.max_image_pixels)
-        self.encoders = Encoders(settings.artifacts, settings.threads)
+        self.encoders = Encoders(settings.artifacts, settings.threads, settings.image_batch,
+                                 settings.batch_window_ms / 1e3)
         faiss.omp_set_num_threads(settings.threads)
         self.store = Store(settings.store)
         self.index_folder = settings.store / "indexes"
@@ -104,7 +105,7 @@ class Retrieval:
         self._indexes_lock = threading.Lock()
         self.ready = threading.Event()
         for record in self.store.list_maps():
-            self._indexes[record.id] = MapIndex(record, self.store, self.index_folder)
+            self._indexes[record.id] = self._new_index(record)
 
     @property
     def model_hash(self) -> str:
@@ -128,8 +129,17 @@ class Retrieval:
         for index in indexes:
             index.save_if_changed(force)
 
+    def _new_index(self, record: MapRecord) -> MapIndex:
+        return MapIndex(record, self.store, self.index_folder, self.settings.search_batch,
+                        self.settings.batch_window_ms / 1e3)
+
     def close(self) -> None:
         self.save_indexes(force=True)
+        with self._indexes_lock:
+            indexes = list(self._indexes.values())
+        for index in indexes:
+            index.close()
+        self.encoders.close()
         self.store.close()
 
     # --- maps -------------------------------------------------------------------------------------------------
@@ -142,7 +152,7 @@ class Retrieval:
             raise BadInput(f"index kind {index_kind!r} is not one of {list(INDEX_KINDS)}")
         record = self.store.create_map(name, modality, index_kind, self.model_hash, self.dim, check_layout(point_layout),
                                        check_profile(profile or {}))
-        index = MapIndex(record, self.store, self.index_folder)
+        index = self._new_index(record)
         index.load()
         with self._indexes_lock:
             self._indexes[record.id] = index

@@ -12,6 +12,7 @@ ENV_PREFIX = "VXP_"
 ADMIN_TOKEN_ENV = "VXP_ADMIN_TOKEN"
 
 MIB = 1 << 20
+MAY_BE_ZERO = {"VXP_BATCH_WINDOW_MS"}
 
 
 @dataclass(frozen=True)
@@ -31,6 +32,9 @@ class Settings:
     max_tile_bytes: int = 2048 * MIB  # one georeferenced tile in an archive
     max_georeferenced_points: int = 100_000_000  # points of all tiles of one georeferenced job (32 bytes each)
     threads: int = 4  # intra-op threads of onnxruntime and torch
+    image_batch: int = 8  # concurrent image encodes run together in one ONNX call, at most this many (1: one each)
+    search_batch: int = 16  # concurrent searches of one map run together in one FAISS call, at most this many
+    batch_window_ms: float = 0.0  # how long a batch waits for more (0: only requests already waiting join it)
     jpeg_draft: bool = True  # JPEG decoded at the smallest DCT scale that still fills the encoder's input; false: whole
     index_save_seconds: float = 2.0  # how often changed FAISS indexes are written back (they are derived data)
     seed_archive: Path | None = None  # a bulk archive (places.csv + files) to fill `seed_map` on first start
@@ -67,6 +71,6 @@ def _parse(name: str, raw: str, default: object) -> object:
         value = type(default)(raw)
     except ValueError:
         raise ConfigError(f"{name}={raw!r} is not a {type(default).__name__}") from None
-    if value <= 0:
-        raise ConfigError(f"{name}={raw!r} must be positive")
+    if value < 0 or value == 0 and name not in MAY_BE_ZERO:
+        raise ConfigError(f"{name}={raw!r} must be {'non-negative' if name in MAY_BE_ZERO else 'positive'}")
     return value

@@ -7,7 +7,7 @@ import pytest
 
 from model.errors import VxpError
 from tests.service.conftest import build_artifacts
-from vxp.bench.load import image_size
+from vxp.bench.load import PATHS, image_size, path_settings
 
 
 @pytest.mark.slow
@@ -30,6 +30,15 @@ def test_the_load_report_has_every_path_and_kind_without_errors(tmp_path) -> Non
             assert len(stages) == 6 and stages[4] != "-", loaded  # every query searched
             assert (stages[3] == "-") == (kind == "descriptor"), loaded  # files are encoded, descriptors not
     assert "- image:" in text and "640 x 360 JPEG" in text
+
+
+def test_paths_are_named_or_spelled_out() -> None:
+    assert path_settings("old") == ("old", PATHS["old"])
+    assert path_settings("w2:VXP_BATCH_WINDOW_MS=2,VXP_IMAGE_BATCH=4") == (
+        "w2", {"VXP_BATCH_WINDOW_MS": "2", "VXP_IMAGE_BATCH": "4"})
+    for bad in ("fast", "w2:", "w2:BATCH=1", "w2:VXP_IMAGE_BATCH"):
+        with pytest.raises(VxpError, match="expected new, old or LABEL:VXP_SETTING=VALUE"):
+            path_settings(bad)
 
 
 def test_a_bad_image_size_is_refused() -> None:

@@ -6,8 +6,9 @@ descriptor: random descriptors as JSON), first --lone requests one at a time (th
 the bare encode of the same input by the same encoders in this process), then --clients concurrent clients, each
 with its own connection, sending back to back for --seconds. Per request: the status, the latency and the server's
 own breakdown from its Server-Timing header (service/timing.py). A path is a set of service settings: `new` the
-defaults, `old` the settings that restore the earlier request path (whole JPEG decode), run one after the other on
-the same map and inputs so that their figures compare.
+defaults, `old` the settings that restore the earlier request path (whole JPEG decode, no micro-batching), or
+`LABEL:VXP_X=V,VXP_Y=W` (a sweep of a setting); the paths run one after the other on the same map and inputs so
+that their figures compare.
 """
 
 from __future__ import annotations
@@ -31,7 +32,7 @@ from model.errors import VxpError
 from service.timing import parse_header
 
 KITTI = Path(__file__).resolve().parents[2] / "tests" / "data" / "kitti_object"  # three real frames and scans
-PATHS = {"new": {}, "old": {"VXP_JPEG_DRAFT": "false"}}
+PATHS = {"new": {}, "old": {"VXP_JPEG_DRAFT": "false", "VXP_IMAGE_BATCH": "1", "VXP_SEARCH_BATCH": "1"}}
 KINDS = ("image", "cloud", "descriptor")
 TOKEN = "bench-admin-token"
 
@@ -59,6 +60,17 @@ class Outcome:
     def stage_ms(self) -> dict[str, float]:
         names = dict.fromkeys(name for s in self.stages for name in s)
         return {name: float(np.mean([s.get(name, 0.0) for s in self.stages])) for name in names}
+
+
+def path_settings(spec: str) -> tuple[str, dict[str, str]]:
+    """A --paths entry: `new`, `old` or `LABEL:VXP_X=V,VXP_Y=W` -> (label, environment settings)."""
+    if spec in PATHS:
+        return spec, PATHS[spec]
+    label, _, assignments = spec.partition(":")
+    pairs = [a.partition("=") for a in assignments.split(",")]
+    if not label or not assignments or any(not key.startswith("VXP_") or not eq for key, eq, _ in pairs):
+        raise VxpError(f"--paths {spec!r}: expected new, old or LABEL:VXP_SETTING=VALUE[,VXP_SETTING=VALUE...]")
+    return label, {key: value for key, _, value in pairs}
 
 
 def image_size(text: str) -> tuple[int, int]:

@@ -33,7 +33,17 @@ from tqdm import tqdm
 from model.errors import VxpError
 from service.index import HNSW_EF_SEARCH, INDEX_KINDS, IVF_NPROBE, build_index, set_search_parameters
 from vxp.bench import machine
-from vxp.bench.load import KINDS, PATHS, bare_encode_ms, fill_map, image_size, local_server, measure, query_files
+from vxp.bench.load import (
+    KINDS,
+    PATHS,
+    bare_encode_ms,
+    fill_map,
+    image_size,
+    local_server,
+    measure,
+    path_settings,
+    query_files,
+)
 from vxp.bench.load import report as load_report
 
 PLACES_PER_CLUSTER = 20
@@ -56,8 +66,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                       " or the running one at --url")
     load.add_argument("--url", help="a running service to drive (with --map: a map of it to query)")
     load.add_argument("--map", default="bench", help="the map queried (created and filled when the server is ours)")
-    load.add_argument("--paths", nargs="+", choices=list(PATHS), default=list(PATHS),
-                      help="service settings to compare: new (the defaults), old (whole JPEG decode)")
+    load.add_argument("--paths", nargs="+", type=path_settings, default=[path_settings(p) for p in PATHS],
+                      metavar="PATH", help="service settings to compare: new (the defaults), old (whole JPEG decode, no"
+                      " micro-batching) or LABEL:VXP_SETTING=VALUE[,...] (default: new old)")
     load.add_argument("--kinds", nargs="+", choices=list(KINDS), default=list(KINDS), help="query kinds")
     load.add_argument("--seconds", type=float, default=60.0, help="seconds of load per path and kind")
     load.add_argument("--lone", type=int, default=30, help="requests one at a time per path and kind, first")
@@ -261,8 +272,8 @@ def run_http(args: argparse.Namespace) -> int:
         server = f"the running service at {args.url}, map `{args.map}`"
     else:
         manifest = Manifest.read(args.artifacts)
-        for path in args.paths:
-            with local_server(args.artifacts, PATHS[path], _free_port()) as url:
+        for path, env in args.paths:
+            with local_server(args.artifacts, env, _free_port()) as url:
                 fill_map(url, args.map, args.places)
                 results[path] = measure(url, args.kinds, files, manifest.descriptor_dim, args.map, args.clients,
                                         args.seconds, args.lone)
@@ -270,8 +281,8 @@ def run_http(args: argparse.Namespace) -> int:
         source = json.loads((args.artifacts / "manifest.json").read_text()).get("source", {}).get("run", "?")
         server = (f"a server process per path on loopback, artifacts {args.artifacts} (run `{source}`), VXP_THREADS"
                   f" {threads}, a cloud map of {args.places} places (the KITTI scans turned and thinned)")
-    paths = ", ".join(f"{p} ({' '.join(f'{k}={v}' for k, v in PATHS[p].items()) or 'defaults'})" for p in results
-                      if p in PATHS)
+    paths = ", ".join(f"{p} ({' '.join(f'{k}={v}' for k, v in env.items()) or 'defaults'})"
+                      for p, env in (args.paths if args.url is None else []))
     header = [f"Command: `vxp bench service --http {' '.join(_load_options(args))}`",
               f"Date: {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}; machine: {machine()}.",
               f"Server: {server}. Load generator: this benchmark's process (asyncio, one connection per client), on the"
@@ -289,7 +300,9 @@ def _load_options(args: argparse.Namespace) -> list[str]:
     options += [f"--clients {args.clients}", f"--seconds {args.seconds:g}", f"--lone {args.lone}",
                 f"--image-size {args.image_size[0]}x{args.image_size[1]}", f"--kinds {' '.join(args.kinds)}"]
     if not args.url:
-        options += [f"--paths {' '.join(args.paths)}", f"--places {args.places}"]
+        options += ["--paths " + " ".join(p if p in PATHS and env == PATHS[p] else
+                                          f"{p}:{','.join(f'{k}={v}' for k, v in env.items())}" for p, env in args.paths),
+                    f"--places {args.places}"]
     return options + ([f"--out {args.out}"] if args.out else [])
 
 

@@ -24,10 +24,12 @@ def test_latency_reports_median_and_p95() -> None:
 
 def test_every_image_variant_is_timed_and_the_fp32_ones_agree(artifacts: Path, trained: Path, tmp_path: Path) -> None:
     net, cfg = load_image_network(trained)
-    variants = bench.image_variants(ImageEncoder(net).eval(), artifacts / IMAGE_FILE, tmp_path, threads=1, with_bf16=False)
     images = bench.sample_images(read_dataset(read_run_config(trained).dataset), 3, cfg.image_width, cfg.image_height)
+    variants = bench.image_variants(ImageEncoder(net).eval(), artifacts / IMAGE_FILE, tmp_path, threads=1, with_bf16=False,
+                                    calibration=images)
     rows = bench.time_images(variants, images, warmup=1, repeats=2, progress=False)
-    assert [r.name for r in rows][0] == "eager PyTorch fp32" and len(rows) == 6
+    assert [r.name for r in rows][0] == "eager PyTorch fp32" and len(rows) == 7
+    assert rows[-1].name.startswith("ORT int8 static QDQ") and rows[-1].agreement > 0.8  # int8, calibrated on these images
     assert all(r.agreement >= 0.999 for r in rows if "fp32" in r.name)
     assert all(-1.0 <= r.agreement <= 1.0 + 1e-9 and r.median_ms > 0 for r in rows)
     out = tmp_path / "encoders.md"
@@ -35,7 +37,7 @@ def test_every_image_variant_is_timed_and_the_fp32_ones_agree(artifacts: Path, t
     bench.write_report(out, {"image, CPU preset": rows}, {}, 40.0, 1.0, "vxp bench encoders X", manifest, 3.0, 0.5)
     text = out.read_text()
     assert "fp32: 40.0 GFLOP/s; bf16: 1.0 GFLOP/s" in text and "needs at least 1125 ms" in text
-    assert text.count("| ORT ") == 5 and "Not measured in this run" in text
+    assert text.count("| ORT ") == 6 and "Not measured in this run" in text
 
 
 def test_verdict_compares_the_fastest_variant_with_the_targets() -> None:

@@ -3,7 +3,7 @@
 Side by side in one run, median and p95 latency of one-sample calls after warm-up:
 - image encoder: eager PyTorch fp32, eager bf16 autocast (only where bf16 matmul beats fp32 on this CPU), ONNX
   Runtime fp32 at two graph-optimisation levels and two thread counts, ONNX Runtime int8 dynamic quantisation
-  (uint8 and int8 weights);
+  (uint8 and int8 weights) and, for the artifact's network, static int8 (QDQ, calibrated on training images);
 - cloud encoder: eager PyTorch vs the TorchScript module, on a 32-beam synthetic scan and a real 64-beam KITTI scan;
 for the artifact's own (CPU preset) networks and for the paper-size ones (ViT-S/8 at 224, the full voxel stack,
 random weights). Every variant's descriptor agreement with eager fp32 is its minimum cosine on real images; with
@@ -40,6 +40,7 @@ from export.artifacts import (
     onnx_session,
 )
 from model.data.format import Calibration, PlaceDataset, load_cloud, read_dataset
+from model.data.geometry import train_test_split
 from model.data.loading import ImageCache, cloud_tensor, resize_image
 from model.errors import VxpError
 from model.nets.cloud_network import CloudNetwork
@@ -49,6 +50,7 @@ from vxp.bench import machine
 
 VIT_S8_GFLOP = 45.0  # per 224 x 224 image (the issue's figure)
 PAPER_IMAGE = "image, paper ViT-S/8 224"
+CALIBRATION_IMAGES = 64  # static int8: training images its activation ranges are calibrated on
 TARGET_P50_MS, TARGET_SPEEDUP = 120.0, 2.0  # the issue's targets for the paper-size image encoder on 2 cores
 
 
@@ -90,11 +92,34 @@ def quantized(source: Path, out: Path, weight_type: str) -> Path:
     return out
 
 
+def quantized_static(source: Path, out: Path, calibration: np.ndarray) -> Path:
+    """ONNX Runtime static int8 in QDQ form, Conv included: uint8 activations whose scales are calibrated (min-max)
+    on `calibration` (uint8 N x H x W x 3 training images), per-channel int8 weights."""
+    from onnxruntime.quantization import CalibrationDataReader, QuantFormat, QuantType, quantize_static
+    from onnxruntime.quantization.shape_inference import quant_pre_process
+
+    class Images(CalibrationDataReader):
+        def __init__(self) -> None:
+            self.batches = iter(calibration[i : i + 1] for i in range(len(calibration)))
+
+        def get_next(self) -> dict[str, np.ndarray] | None:
+            batch = next(self.batches, None)
+            return None if batch is None else {IMAGE_INPUT: batch}
+
+    prepared = out.with_suffix(".prepared.onnx")
+    quant_pre_process(str(source), str(prepared))
+    quantize_static(str(prepared), str(out), Images(), quant_format=QuantFormat.QDQ, activation_type=QuantType.QUInt8,
+                    weight_type=QuantType.QInt8, per_channel=True)
+    return out
+
+
 ImageVariant = tuple[str, Callable[[np.ndarray], np.ndarray]]
 
 
-def image_variants(encoder: ImageEncoder, onnx_path: Path, work: Path, threads: int, with_bf16: bool) -> list[ImageVariant]:
-    """name -> a function uint8 N x H x W x 3 -> N x D descriptors. The first is the fp32 eager reference."""
+def image_variants(encoder: ImageEncoder, onnx_path: Path, work: Path, threads: int, with_bf16: bool,
+                   calibration: np.ndarray | None = None) -> list[ImageVariant]:
+    """name -> a function uint8 N x H x W x 3 -> N x D descriptors. The first is the fp32 eager reference. With
+    `calibration` images, the static int8 variant too."""
 
     def eager(x: np.ndarray) -> np.ndarray:
         with torch.inference_mode():
@@ -127,6 +152,9 @@ def image_variants(encoder: ImageEncoder, onnx_path: Path, work: Path, threads: 
         ("ORT int8 dynamic MatMul/Gemm (uint8 weights)", ort(quantized(onnx_path, work / "u8.onnx", "uint8"), threads)),
         ("ORT int8 dynamic MatMul/Gemm (int8 weights)", ort(quantized(onnx_path, work / "s8.onnx", "int8"), threads)),
     ]
+    if calibration is not None:
+        static = quantized_static(onnx_path, work / "qdq.onnx", calibration)
+        variants.append((f"ORT int8 static QDQ, Conv included ({len(calibration)} training images)", ort(static, threads)))
     return variants
 
 
@@ -244,7 +272,11 @@ def _cpu_preset_sections(
 ) -> tuple[dict[str, list[Timing]], dict[str, tuple[float, float]], np.ndarray]:
     """The artifact's own networks: eager from the run, exported from the folder. Also returns the real images."""
     image_net, image_cfg = load_image_network(run_dir)
-    variants = image_variants(ImageEncoder(image_net).eval(), args.artifacts / IMAGE_FILE, work, args.threads, with_bf16)
+    train_idx, _ = train_test_split(dataset)
+    calibration = ImageCache(dataset, train_idx[np.linspace(0, len(train_idx) - 1, CALIBRATION_IMAGES).astype(int)],
+                             image_cfg.image_width, image_cfg.image_height, progress=False).images
+    variants = image_variants(ImageEncoder(image_net).eval(), args.artifacts / IMAGE_FILE, work, args.threads, with_bf16,
+                              calibration)
     images = sample_images(dataset, args.agreement_images, image_cfg.image_width, image_cfg.image_height)
     sections = {"image, CPU preset": time_images(variants, images, args.warmup, args.repeats, progress)}
     recall = recall_changes(run_dir, dataset, variants, image_cfg.image_width, image_cfg.image_height, progress) if args.recall else {}

@@ -17,6 +17,7 @@ descriptors are the runs' own (cached by `vxp eval`).
 from __future__ import annotations
 
 import argparse
+import shlex
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -194,7 +195,8 @@ def run(args: argparse.Namespace) -> int:
                 for mode in CROSS_MODAL:
                     offsets.setdefault(name, {}).setdefault(offset, {}).setdefault(mode, []).append(recall[mode])
     pictures = args.out.with_suffix("")
-    command = ("vxp bench sensitivity --runs " + " ".join(args.runs) + " --dataset " + " ".join(map(str, args.dataset))
+    command = ("vxp bench sensitivity --runs " + shlex.join(args.runs)
+               + " --dataset " + " ".join(map(str, args.dataset))
                + f" --intervals {' '.join(f'{i:g}' for i in args.intervals)} --database-offset {args.database_offset:g}"
                + (f" --offset-towns {' '.join(map(str, args.offset_towns))}" if args.offset_towns else "")
                + f" --out {args.out}")

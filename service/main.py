@@ -19,13 +19,12 @@ from fastapi.responses import JSONResponse
 from starlette.exceptions import HTTPException
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
-from service import metrics
+from service import metrics, timing
 from service.errors import ServiceError, TooLarge
 from service.jobs import JobRunner
 from service.retrieval import Retrieval
 from service.routes import jobs, maps, places, query, system
 from service.settings import Settings
-from service.timing import ServerTiming
 
 log = logging.getLogger("vxp.service")
 
@@ -122,7 +121,8 @@ class BodyLimit:
 
 
 class Metrics:
-    """Count requests and time them, labelled by the route's path template (not the raw path)."""
+    """Count requests and time them, labelled by the route's path template (not the raw path); every response gets
+    its Server-Timing header (service/timing.py)."""
 
     def __init__(self, app: ASGIApp) -> None:
         self.app = app
@@ -134,19 +134,23 @@ class Metrics:
         start = time.perf_counter()
         status = 500
 
-        async def recorded(event: Message) -> None:
-            nonlocal status
-            if event["type"] == "http.response.start":
-                status = event["status"]
-            await send(event)
+        with timing.request() as record:
 
-        try:
-            await self.app(scope, receive, recorded)
-        finally:
-            route = scope.get("route")
-            path = getattr(route, "path", "unmatched")
-            metrics.REQUESTS.inc(method=scope["method"], route=path, status=str(status))
-            metrics.LATENCY.observe(time.perf_counter() - start, method=scope["method"], route=path)
+            async def recorded(event: Message) -> None:
+                nonlocal status
+                if event["type"] == "http.response.start":
+                    status = event["status"]
+                    value = timing.header_value(record, start, time.perf_counter())
+                    event = {**event, "headers": [*event.get("headers", []), (b"server-timing", value.encode())]}
+                await send(event)
+
+            try:
+                await self.app(scope, receive, recorded)
+            finally:
+                route = scope.get("route")
+                path = getattr(route, "path", "unmatched")
+                metrics.REQUESTS.inc(method=scope["method"], route=path, status=str(status))
+                metrics.LATENCY.observe(time.perf_counter() - start, method=scope["method"], route=path)
 
 
 def _validation_message(err: RequestValidationError) -> str:
@@ -205,5 +209,4 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     install_error_handlers(app)
     app.add_middleware(BodyLimit, settings=settings)
     app.add_middleware(Metrics)
-    app.add_middleware(ServerTiming)  # outermost: its total spans the other middleware too
     return app

@@ -1,8 +1,9 @@
 """Where a request's time goes, sent back in a `Server-Timing` header (W3C Server Timing; browsers' developer tools
 and `vxp bench service --http` read it).
 
-The middleware opens a record per HTTP request; code on the request's path adds to it with `stage(name)` (the
-handler runs in a worker thread, which sees the record through the copied context). The header then holds, in
+The Metrics middleware (service/main.py) opens a record per HTTP request (`request`); code on the request's path
+adds to it with `stage(name)` (the handler runs in a worker thread, which sees the record through the copied
+context). The header then holds, in
 milliseconds of wall time: `parse` (from the request's arrival to the handler's start: receiving the body, multipart
 parsing, validation), each stage the handler ran (`read`: the upload's bytes; `decode`: file to encoder input;
 `encode`; `search`: the index and the places' records), `serialise` (from the handler's return to the response's
@@ -15,8 +16,6 @@ import time
 from collections.abc import Iterator
 from contextlib import contextmanager
 from contextvars import ContextVar
-
-from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 _RECORD: ContextVar[dict[str, float] | None] = ContextVar("vxp_server_timing", default=None)
 HANDLER_START, HANDLER_END = "_handler_start", "_handler_end"
@@ -72,27 +71,12 @@ def parse_header(value: str) -> dict[str, float]:
     return out
 
 
-class ServerTiming:
-    """ASGI middleware: a timing record per HTTP request, its header added to the response."""
-
-    def __init__(self, app: ASGIApp) -> None:
-        self.app = app
-
-    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
-        if scope["type"] != "http":
-            await self.app(scope, receive, send)
-            return
-        record: dict[str, float] = {}
-        arrived = time.perf_counter()
-        token = _RECORD.set(record)
-
-        async def timed(event: Message) -> None:
-            if event["type"] == "http.response.start":
-                value = header_value(record, arrived, time.perf_counter())
-                event = {**event, "headers": [*event.get("headers", []), (b"server-timing", value.encode())]}
-            await send(event)
-
-        try:
-            await self.app(scope, receive, timed)
-        finally:
-            _RECORD.reset(token)
+@contextmanager
+def request() -> Iterator[dict[str, float]]:
+    """Open the timing record of one HTTP request (the Metrics middleware does, around the whole app)."""
+    record: dict[str, float] = {}
+    token = _RECORD.set(record)
+    try:
+        yield record
+    finally:
+        _RECORD.reset(token)

@@ -21,7 +21,7 @@ RUN pip install . && rm /usr/local/bin/vxp
 RUN useradd --create-home --uid 10001 vxp && mkdir -p /store /artifacts && chown vxp /store
 USER vxp
 
-ENV VXP_ARTIFACTS=/artifacts VXP_STORE=/store VXP_THREADS=4
+ENV VXP_ARTIFACTS=/artifacts VXP_STORE=/store
 VOLUME ["/store"]
 EXPOSE 8000
 

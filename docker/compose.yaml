@@ -13,7 +13,7 @@ services:
     environment:
       VXP_ADMIN_TOKEN: ${VXP_ADMIN_TOKEN:-}  # empty: read-only, writes are refused with a message
       VXP_READ_TOKEN: ${VXP_READ_TOKEN:-}
-      VXP_THREADS: ${VXP_THREADS:-4}
+      VXP_THREADS: ${VXP_THREADS:-}  # empty: one per core the container sees; set it to a CPU limit (--cpus)
     volumes:
       - ${VXP_ARTIFACTS_DIR:-./artifacts}:/artifacts:ro
       - vxp-store:/store

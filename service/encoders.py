@@ -99,7 +99,8 @@ class Encoders:
     """Loaded encoders; `encode` is safe to call from many threads (onnxruntime and TorchScript inference are).
     Concurrent image encodes run together, up to `image_batch` images in one ONNX call (service/batching.py)."""
 
-    def __init__(self, folder: Path, threads: int, image_batch: int = 1, batch_window_s: float = 0.0) -> None:
+    def __init__(self, folder: Path, threads: int, image_batch: int = 1, batch_window_s: float = 0.0,
+                 spinning: bool = False) -> None:
         import onnxruntime
         import torch
 
@@ -107,6 +108,9 @@ class Encoders:
         options = onnxruntime.SessionOptions()
         options.intra_op_num_threads = threads
         options.inter_op_num_threads = 1
+        # Idle intra-op threads sleep unless `spinning`: under load, spinning takes the cores that the other
+        # requests' decoding needs (benchmarks/service-load.md).
+        options.add_session_config_entry("session.intra_op.allow_spinning", "1" if spinning else "0")
         self._image = onnxruntime.InferenceSession(
             str(folder / self.manifest.image_file), options, providers=["CPUExecutionProvider"]
         )

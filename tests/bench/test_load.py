@@ -26,7 +26,8 @@ def test_the_load_report_has_every_path_and_kind_without_errors(tmp_path) -> Non
             loaded = [line for line in text.splitlines() if line.startswith(f"| {path} | {kind} |")][1]
             cells = [c.strip() for c in loaded.split("|")[1:-1]]
             assert int(cells[2]) > 0 and cells[3] == "0" and float(cells[4]) > 0, loaded  # requests, no errors
-            stages = cells[-1].split(" / ")  # parse / read / decode / encode / search / serialise
+            assert float(cells[-2]) > 0 and float(cells[-1]) > 0, loaded  # server and load generator CPU ms
+            stages = cells[-3].split(" / ")  # parse / read / decode / encode / search / serialise
             assert len(stages) == 6 and stages[4] != "-", loaded  # every query searched
             assert (stages[3] == "-") == (kind == "descriptor"), loaded  # files are encoded, descriptors not
     assert "- image:" in text and "640 x 360 JPEG" in text

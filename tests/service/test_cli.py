@@ -92,6 +92,13 @@ def test_options_reach_the_app_settings_without_touching_the_environment(
     assert (served["host"], served["port"], served["log_level"]) == ("127.0.0.1", 9000, "info")
 
 
+def test_threads_default_to_the_cores_this_process_may_use() -> None:
+    """More intra-op threads than cores stalls a lone query's parallel regions (benchmarks/service-load.md)."""
+    settings = Settings.from_env({"VXP_ARTIFACTS": "a", "VXP_STORE": "s", "VXP_THREADS": ""})
+    assert settings.threads == len(os.sched_getaffinity(0))
+    assert Settings.from_env({"VXP_ARTIFACTS": "a", "VXP_STORE": "s", "VXP_THREADS": "3"}).threads == 3
+
+
 def test_options_take_the_place_of_their_variables() -> None:
     environ = {"VXP_ARTIFACTS": "env-a", "VXP_STORE": "env-s", "VXP_SEED_MAP": "env-map", "VXP_THREADS": "2"}
     given = build_settings({"artifacts": Path("opt-a"), "store": None, "seed_map": "opt-map"}, environ)

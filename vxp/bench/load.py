@@ -32,7 +32,9 @@ from model.errors import VxpError
 from service.timing import parse_header
 
 KITTI = Path(__file__).resolve().parents[2] / "tests" / "data" / "kitti_object"  # three real frames and scans
-PATHS = {"new": {}, "old": {"VXP_JPEG_DRAFT": "false", "VXP_IMAGE_BATCH": "1", "VXP_SEARCH_BATCH": "1"}}
+# old: the request path before issue 23 (whole JPEG decode, no micro-batching, 4 threads, spinning ONNX threads)
+PATHS = {"new": {}, "old": {"VXP_JPEG_DRAFT": "false", "VXP_IMAGE_BATCH": "1", "VXP_SEARCH_BATCH": "1",
+                            "VXP_THREADS": "4", "VXP_ONNX_SPINNING": "true"}}
 KINDS = ("image", "cloud", "descriptor")
 TOKEN = "bench-admin-token"
 
@@ -45,6 +47,13 @@ class Outcome:
     errors: dict[str, int] = field(default_factory=dict)
     stages: list[dict[str, float]] = field(default_factory=list)
     seconds: float = 0.0
+    server_cpu: float | None = None  # CPU seconds the server process used meanwhile (None: not ours to read)
+    client_cpu: float = 0.0  # CPU seconds of this process (the load generator)
+
+    def cpu_ms(self, seconds: float | None) -> str:
+        """CPU ms per request (a table cell)."""
+        count = len(self.latencies) + sum(self.errors.values())
+        return f"{1e3 * seconds / count:.1f}" if seconds is not None and count else "-"
 
     def add(self, status: int | str, latency: float, timing: str | None) -> None:
         if status == 200:
@@ -137,8 +146,8 @@ def bare_encode_ms(artifacts: Path, files: dict[str, list[bytes]], threads: int,
 
 
 @contextmanager
-def local_server(artifacts: Path, env: dict[str, str], port: int) -> Iterator[str]:
-    """A service process on loopback over a fresh store with the path's settings; its URL."""
+def local_server(artifacts: Path, env: dict[str, str], port: int) -> Iterator[tuple[str, int]]:
+    """A service process on loopback over a fresh store with the path's settings; its URL and process id."""
     import httpx
 
     with tempfile.TemporaryDirectory(prefix="vxp-load-") as store:
@@ -159,7 +168,7 @@ def local_server(artifacts: Path, env: dict[str, str], port: int) -> Iterator[st
                 except httpx.TransportError:
                     pass
                 time.sleep(0.2)
-            yield url
+            yield url, server.pid
         finally:
             server.terminate()
             server.wait(timeout=60)
@@ -177,25 +186,47 @@ def fill_map(url: str, name: str, places: int) -> None:
                         headers=headers).raise_for_status()
 
 
-def _request(kind: str, i: int, files: dict[str, list[bytes]], dim: int, map_name: str
-             ) -> tuple[str, dict[str, object]]:
-    """The i-th request of a kind: (path, httpx keyword arguments)."""
+Prepared = tuple[str, dict[str, str], bytes]  # path, headers, body
+
+
+def prepared_requests(kind: str, files: dict[str, list[bytes]], dim: int, map_name: str, descriptors: int = 64
+                      ) -> list[Prepared]:
+    """The requests of a kind, encoded once (multipart or JSON bodies), so that the load generator spends its CPU
+    on sending them rather than on building them again."""
+    import httpx
+
+    requests = []
     if kind == "descriptor":
-        descriptor = np.random.default_rng(i).standard_normal(dim).astype(np.float32)
-        return f"/v1/maps/{map_name}/query/descriptor", {"json": {"descriptor": descriptor.tolist(), "k": 5}}
-    blobs = files[kind]
-    name = "photo.jpg" if kind == "image" else "scan.bin"
-    data = {"k": "5"} if kind == "image" else {"k": "5", "point_layout": "xyzi"}
-    return f"/v1/maps/{map_name}/query", {"files": {"file": (name, blobs[i % len(blobs)])}, "data": data}
+        rng = np.random.default_rng(0)
+        for _ in range(descriptors):
+            body = {"descriptor": rng.standard_normal(dim).astype(np.float32).tolist(), "k": 5}
+            requests.append(httpx.Request("POST", f"http://bench/v1/maps/{map_name}/query/descriptor", json=body))
+    else:
+        name = "photo.jpg" if kind == "image" else "scan.bin"
+        data = {"k": "5"} if kind == "image" else {"k": "5", "point_layout": "xyzi"}
+        for blob in files[kind]:
+            requests.append(httpx.Request("POST", f"http://bench/v1/maps/{map_name}/query",
+                                          files={"file": (name, blob)}, data=data))
+    return [(r.url.path, {"content-type": r.headers["content-type"]}, r.read()) for r in requests]
 
 
-async def _drive(url: str, kind: str, files: dict[str, list[bytes]], dim: int, map_name: str, clients: int,
-                 seconds: float | None, count: int | None) -> Outcome:
+def process_cpu_seconds(pid: int | None) -> float | None:
+    """User + system CPU seconds of a process so far (Linux /proc; None elsewhere or without a pid)."""
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rpartition(")")[2].split()
+    except (OSError, TypeError):
+        return None
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")  # utime, stime: fields 14 and 15
+
+
+async def _drive(url: str, requests: list[Prepared], clients: int, seconds: float | None, count: int | None,
+                 pid: int | None) -> Outcome:
     """`clients` clients, each its own connection, sending back to back for `seconds` (or `count` requests in all,
-    one client: the lone latency)."""
+    one client: the lone latency). pid: the server's process, whose CPU time is read before and after."""
     import httpx
 
     outcome = Outcome()
+    server_cpu, client_cpu = process_cpu_seconds(pid), time.process_time()
     start = time.perf_counter()
     deadline = start + seconds if seconds is not None else None
     issued = 0
@@ -207,29 +238,32 @@ async def _drive(url: str, kind: str, files: dict[str, list[bytes]], dim: int, m
         nonlocal issued
         async with httpx.AsyncClient(base_url=url, timeout=60) as client:
             while more():
-                i = issued
+                path, headers, body = requests[issued % len(requests)]
                 issued += 1
-                path, kwargs = _request(kind, i, files, dim, map_name)
                 sent = time.perf_counter()
                 try:
-                    response = await client.post(path, **kwargs)
+                    response = await client.post(path, content=body, headers=headers)
                     outcome.add(response.status_code, time.perf_counter() - sent, response.headers.get("server-timing"))
                 except httpx.HTTPError as err:
                     outcome.add(type(err).__name__, time.perf_counter() - sent, None)
 
     await asyncio.gather(*(client_loop() for _ in range(clients)))
     outcome.seconds = time.perf_counter() - start
+    end_cpu = process_cpu_seconds(pid)
+    outcome.server_cpu = None if server_cpu is None or end_cpu is None else end_cpu - server_cpu
+    outcome.client_cpu = time.process_time() - client_cpu
     return outcome
 
 
 def measure(url: str, kinds: list[str], files: dict[str, list[bytes]], dim: int, map_name: str, clients: int,
-            seconds: float, lone: int) -> dict[str, tuple[Outcome, Outcome]]:
+            seconds: float, lone: int, pid: int | None = None) -> dict[str, tuple[Outcome, Outcome]]:
     """Per kind: (lone requests, the concurrent load), after two warm-up requests."""
     out = {}
     for kind in kinds:
-        asyncio.run(_drive(url, kind, files, dim, map_name, 1, None, 2))  # warm-up: first-request costs left out
-        alone = asyncio.run(_drive(url, kind, files, dim, map_name, 1, None, lone))
-        loaded = asyncio.run(_drive(url, kind, files, dim, map_name, clients, seconds, None))
+        requests = prepared_requests(kind, files, dim, map_name)
+        asyncio.run(_drive(url, requests, 1, None, 2, pid))  # warm-up: first-request costs left out
+        alone = asyncio.run(_drive(url, requests, 1, None, lone, pid))
+        loaded = asyncio.run(_drive(url, requests, clients, seconds, None, pid))
         out[kind] = (alone, loaded)
     return out
 
@@ -242,34 +276,39 @@ def _stages_cell(outcome: Outcome) -> str:
     return " / ".join(f"{ms[s]:.1f}" if s in ms else "-" for s in STAGES)
 
 
-def report(results: dict[str, dict[str, tuple[Outcome, Outcome]]], bare: dict[str, float], header: list[str],
-           clients: int, seconds: float) -> str:
-    """The markdown report: lone latency against the bare encode, then the load, per path and kind."""
+def report(results: dict[str, dict[str, tuple[Outcome, Outcome]]], bare: dict[str, dict[str, float]],
+           header: list[str], clients: int, seconds: float) -> str:
+    """The markdown report: lone latency against the bare encode (per path: its thread count), then the load, per
+    path and kind."""
     lines = ["# Retrieval service under load (HTTP)", "", *header, "",
              "## Lone requests (one at a time)", "",
              "Latency end to end over loopback; the bare encode is the encoder call alone on the same (decoded,"
-             " fitted) inputs, the encoders loaded in the benchmark's process with the server's thread count. Server:"
+             " fitted) inputs, the encoders loaded in the benchmark's process with the path's thread count. Server:"
              " mean ms of " + " / ".join(STAGES) + " from its Server-Timing header.", "",
              "| path | kind | requests | p50 ms | p95 ms | bare encode ms | p50 / bare encode | server ms |",
              "|---|---|---:|---:|---:|---:|---:|---|"]
     for path, kinds in results.items():
         for kind, (alone, _) in kinds.items():
-            encode = bare.get(kind)
+            encode = bare.get(path, {}).get(kind)
             ratio = f"{alone.percentile_ms(50) / encode:.1f}x" if encode else "-"
             lines.append(f"| {path} | {kind} | {len(alone.latencies)} | {alone.percentile_ms(50):.1f} |"
                          f" {alone.percentile_ms(95):.1f} | {f'{encode:.1f}' if encode else '-'} | {ratio} |"
                          f" {_stages_cell(alone)} |")
     lines += ["", f"## {clients} concurrent clients for {seconds:g} s", "",
-              "Each client its own connection, requests back to back; throughput counts the successful ones.", "",
-              "| path | kind | requests | errors | requests/s | p50 ms | p95 ms | p99 ms | server ms |",
-              "|---|---|---:|---|---:|---:|---:|---:|---|"]
+              "Each client its own connection, requests back to back; throughput counts the successful ones. CPU: ms of"
+              " CPU time per request (user + system) of the server process and of the load generator (this process),"
+              " whose sum over 2 cores bounds the throughput.", "",
+              "| path | kind | requests | errors | requests/s | p50 ms | p95 ms | p99 ms | server ms |"
+              " server CPU ms | generator CPU ms |",
+              "|---|---|---:|---|---:|---:|---:|---:|---|---:|---:|"]
     for path, kinds in results.items():
         for kind, (_, loaded) in kinds.items():
             errors = ", ".join(f"{n} x {status}" for status, n in loaded.errors.items()) or "0"
             rate = len(loaded.latencies) / loaded.seconds if loaded.seconds else float("nan")
             lines.append(f"| {path} | {kind} | {len(loaded.latencies) + sum(loaded.errors.values())} | {errors} |"
                          f" {rate:.1f} | {loaded.percentile_ms(50):.0f} | {loaded.percentile_ms(95):.0f} |"
-                         f" {loaded.percentile_ms(99):.0f} | {_stages_cell(loaded)} |")
+                         f" {loaded.percentile_ms(99):.0f} | {_stages_cell(loaded)} |"
+                         f" {loaded.cpu_ms(loaded.server_cpu)} | {loaded.cpu_ms(loaded.client_cpu)} |")
     if "new" in results and "old" in results:
         lines += ["", "New path against old, throughput under load:", ""]
         for kind in results["new"]:

@@ -261,26 +261,30 @@ def run_http(args: argparse.Namespace) -> int:
         raise VxpError("--http needs --artifacts DIR (servers are started here) or --url URL (a running service)")
     files = query_files(args.image_size)
     out = args.out or Path("benchmarks/service-load.md")
-    threads = Settings.threads if "VXP_THREADS" not in os.environ else int(os.environ["VXP_THREADS"])
     results = {}
     if args.url is not None:
         import httpx
 
         dim = httpx.get(f"{args.url}/v1/ready", timeout=30).json().get("descriptor_dim", 256)
         results["running"] = measure(args.url, args.kinds, files, dim, args.map, args.clients, args.seconds, args.lone)
-        bare: dict[str, float] = {}
+        bare: dict[str, dict[str, float]] = {}
         server = f"the running service at {args.url}, map `{args.map}`"
     else:
         manifest = Manifest.read(args.artifacts)
+        bare, threads = {}, {}
         for path, env in args.paths:
-            with local_server(args.artifacts, env, _free_port()) as url:
+            # the thread count the path's server reads (its settings parsed as the server parses them)
+            threads[path] = Settings.from_env({**os.environ, **env, "VXP_ARTIFACTS": str(args.artifacts),
+                                               "VXP_STORE": "."}).threads
+            with local_server(args.artifacts, env, _free_port()) as (url, pid):
                 fill_map(url, args.map, args.places)
                 results[path] = measure(url, args.kinds, files, manifest.descriptor_dim, args.map, args.clients,
-                                        args.seconds, args.lone)
-        bare = bare_encode_ms(args.artifacts, files, threads)
+                                        args.seconds, args.lone, pid)
+            bare[path] = bare_encode_ms(args.artifacts, files, threads[path])
         source = json.loads((args.artifacts / "manifest.json").read_text()).get("source", {}).get("run", "?")
-        server = (f"a server process per path on loopback, artifacts {args.artifacts} (run `{source}`), VXP_THREADS"
-                  f" {threads}, a cloud map of {args.places} places (the KITTI scans turned and thinned)")
+        counts = ", ".join(f"{path} {n}" for path, n in threads.items())
+        server = (f"a server process per path on loopback, artifacts {args.artifacts} (run `{source}`), intra-op"
+                  f" threads {counts}, a cloud map of {args.places} places (the KITTI scans turned and thinned)")
     paths = ", ".join(f"{p} ({' '.join(f'{k}={v}' for k, v in env.items()) or 'defaults'})"
                       for p, env in (args.paths if args.url is None else []))
     header = [f"Command: `vxp bench service --http {' '.join(_load_options(args))}`",

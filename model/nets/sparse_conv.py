@@ -1,17 +1,14 @@
 """Sparse 3D convolutions (SECOND, Yan et al. 2018) in plain PyTorch ops, so they compile with torch.jit.script.
 
-A sparse tensor holds the features of its active sites only. A convolution is a "rulebook": a neighbour table
-that gives, for every output site and kernel offset, the input row it reads (or a zero row when that neighbour
-is inactive); then
-    out = gather(in, table).reshape(K_out, k^3 * C_in) @ W.reshape(k^3 * C_in, C_out)      (gather, then GEMM)
-which is the cross-correlation of torch.nn.Conv3d evaluated at the output sites, as spconv computes it. One
-GEMM over all offsets instead of a gather-matmul-scatter per offset is what makes this usable on a CPU (against
-27 index_add_ calls: benchmarks/training.md).
-The gather and GEMM run in blocks of output rows, so that a block's gathered rows are still in cache when the
-GEMM reads them (one K_out x k^3 C_in gather is hundreds of MB at 30k sites), and training has its own backward
-(GatherMatmul): the input gradient is the same gather-GEMM over the transposed rulebook (input row, offset ->
-the output that reads it) instead of a wide GEMM and a scatter-add, and nothing gathered is kept for it. A
-submanifold rulebook is its own transpose with the offsets mirrored, so its backward needs no second table.
+A sparse tensor holds the features of its active sites only. A convolution is a "rulebook": for each kernel
+offset k, the pairs (input row, output row) of active sites it connects; then
+    out[outputs_k] += in[inputs_k] @ W_k      for every offset k      (gather, GEMM, scatter-add: as spconv)
+which is the cross-correlation of torch.nn.Conv3d evaluated at the output sites. Only connected pairs are
+computed: a LiDAR site has few active neighbours among its 27, so this does a fraction of the work of one GEMM
+over every output's 27 neighbours with zero rows for the inactive ones (this module's earlier form:
+benchmarks/sparse.md). A submanifold kernel's centre connects every site to itself, so it is one GEMM without
+gather or scatter. Training has its own backward (OffsetMatmul): the input gradient runs the same pairs the
+other way, and nothing gathered is kept between the passes.
 - SubMConv3d (submanifold): the output sites are the input sites; an output sees only active inputs.
 - SparseConv3d (regular, with stride and padding): the output sites are every output whose receptive field
   holds an active input.
@@ -23,7 +20,7 @@ spconv 2.x stores (C_out, k, k, k, C_in), i.e. ours is spconv's weight.permute(0
 
 
 import math
-from typing import List, NamedTuple, Optional
+from typing import List, NamedTuple, Optional, Tuple
 
 import torch
 from torch import Tensor, nn
@@ -39,11 +36,12 @@ class SparseTensor(NamedTuple):
 
 
 class Rulebook(NamedTuple):
-    table: Tensor  # K_out x k^3 int64: input row per output site and kernel offset (z-major over (dz, dy, dx));
-    #                K_in (one past the last input row) where that neighbour is inactive
+    inputs: List[Tensor]  # per kernel offset (z-major over (dz, dy, dx)): the input rows it connects (int64)
+    outputs: List[Tensor]  # and the output row each of them feeds, the same length; an output appears at most once
+    identity: int  # the offset that connects every site to itself (a submanifold kernel's centre; its lists are
+    #                empty, as a GEMM without gather or scatter does it), -1 for none
     out_indices: Tensor  # K_out x 4 output sites
     out_shape: List[int]
-    symmetric: bool  # submanifold: table[o, k] = i exactly when table[i, k^3 - 1 - k] = o (the mirrored offset)
 
 
 def with_features(x: SparseTensor, features: Tensor) -> SparseTensor:
@@ -68,7 +66,7 @@ def kernel_offsets(kernel_size: int, device: torch.device) -> Tensor:
 
 
 def submanifold_rulebook(indices: Tensor, spatial_shape: List[int], kernel_size: int, lookup_cells: int = 1 << 24) -> Rulebook:
-    """Neighbour table of a submanifold convolution (output sites = input sites), all offsets at once.
+    """Pairs of a submanifold convolution (output sites = input sites), all offsets at once.
 
     Rows are looked up in a dense grid of the batch (site -> row, -1 where inactive): one random read per
     neighbour instead of a binary search (searchsorted costs more than the whole lookup: benchmarks/training.md).
@@ -78,25 +76,44 @@ def submanifold_rulebook(indices: Tensor, spatial_shape: List[int], kernel_size:
     """
     n = indices.size(0)
     r = kernel_size // 2
+    volume = kernel_size * kernel_size * kernel_size
+    centre = volume // 2
     padded = [s + 2 * r for s in spatial_shape]
-    volume = padded[0] * padded[1] * padded[2]
-    table = torch.full((n, kernel_size * kernel_size * kernel_size), n, dtype=torch.long, device=indices.device)
-    if n == 0:
-        return Rulebook(table, indices, spatial_shape, True)
+    cells_per_batch = padded[0] * padded[1] * padded[2]
     cells = _keys(indices[:, 0], indices[:, 1:] + r, padded)
     offsets = kernel_offsets(kernel_size, indices.device) - r  # k^3 x 3
     delta = (offsets[:, 0] * padded[1] + offsets[:, 1]) * padded[2] + offsets[:, 2]  # cell step of each offset
-    per_chunk = max(1, lookup_cells // volume)
-    batches = int(indices[:, 0].max()) + 1
-    for first in range(0, batches, per_chunk):
-        count = min(per_chunk, batches - first)
-        rows = ((indices[:, 0] >= first) & (indices[:, 0] < first + count)).nonzero().squeeze(1)
-        local = cells[rows] - first * volume
-        grid = torch.full((count * volume,), -1, dtype=torch.int32, device=indices.device)
-        grid[local] = rows.to(torch.int32)
-        found = grid[local.unsqueeze(1) + delta.unsqueeze(0)].long()
-        table[rows] = torch.where(found >= 0, found, torch.full_like(found, n))
-    return Rulebook(table, indices, spatial_shape, True)
+    delta = torch.cat([delta[:centre], delta[centre + 1:]]).unsqueeze(1)  # the centre is the identity
+    per_chunk = max(1, lookup_cells // cells_per_batch)
+    batches = int(indices[:, 0].max()) + 1 if n > 0 else 0
+    if batches <= per_chunk:  # the whole batch in one grid (the usual case)
+        grid = torch.full((max(batches, 1) * cells_per_batch,), -1, dtype=torch.int32, device=indices.device)
+        grid.index_copy_(0, cells, torch.arange(n, dtype=torch.int32, device=indices.device))
+        # (k^3 - 1) x N: neighbour row per offset, -1 where inactive (index_select: faster than advanced indexing)
+        found = grid.index_select(0, (delta + cells.unsqueeze(0)).view(-1)).view(volume - 1, n)
+    else:
+        found = torch.empty((volume - 1, n), dtype=torch.int32, device=indices.device)
+        for first in range(0, batches, per_chunk):
+            count = min(per_chunk, batches - first)
+            rows = ((indices[:, 0] >= first) & (indices[:, 0] < first + count)).nonzero().squeeze(1)
+            local = cells[rows] - first * cells_per_batch
+            grid = torch.full((count * cells_per_batch,), -1, dtype=torch.int32, device=indices.device)
+            grid.index_copy_(0, local, rows.to(torch.int32))
+            found[:, rows] = grid.index_select(0, (delta + local.unsqueeze(0)).view(-1)).view(volume - 1, -1)
+    connected = found >= 0
+    counts = connected.sum(1)
+    counts = torch.cat([counts[:centre], counts.new_zeros(1), counts[centre:]])  # the identity's lists are empty
+    flat = connected.view(-1).nonzero().squeeze(1)  # offset-major: each offset's pairs by output row
+    return _pairs(found.view(-1).index_select(0, flat).long(), flat % max(n, 1), counts, indices, spatial_shape,
+                  centre)
+
+
+def _pairs(inputs: Tensor, outputs: Tensor, counts: Tensor, out_indices: Tensor, out_shape: List[int], identity: int
+           ) -> Rulebook:
+    """A Rulebook from the connected (input row, output row) pairs, by offset, and each offset's count."""
+    sizes: List[int] = counts.tolist()
+    return Rulebook(list(torch.split(inputs, sizes)), list(torch.split(outputs, sizes)), identity, out_indices,
+                    out_shape)
 
 
 def _keys(batch: Tensor, zyx: Tensor, spatial_shape: List[int]) -> Tensor:
@@ -108,11 +125,14 @@ def sparse_conv_output_shape(spatial_shape: List[int], kernel_size: int, stride:
     return [(s + 2 * padding - kernel_size) // stride + 1 for s in spatial_shape]
 
 
-def sparse_conv_rulebook(indices: Tensor, spatial_shape: List[int], kernel_size: int, stride: int, padding: int) -> Rulebook:
-    """Neighbour table of a regular sparse convolution; output sites sorted by (batch, z, y, x).
+def sparse_conv_rulebook(indices: Tensor, spatial_shape: List[int], kernel_size: int, stride: int, padding: int,
+                         lookup_cells: int = 1 << 24) -> Rulebook:
+    """Pairs of a regular sparse convolution; output sites sorted by (batch, z, y, x).
 
     Input i and output o are connected by offset k when o * stride - padding + k = i on every axis. The axes are
     independent, so each is solved for its k offsets (N x k) and the k^3 combinations are formed by broadcasting.
+    The output sites are the distinct keys of the connections, found in a dense grid of the output batch when it
+    has at most `lookup_cells` cells (cheaper than a sort: benchmarks/sparse.md), else by a sort.
     """
     out_shape = sparse_conv_output_shape(spatial_shape, kernel_size, stride, padding)
     if min(out_shape) < 1:
@@ -122,114 +142,110 @@ def sparse_conv_rulebook(indices: Tensor, spatial_shape: List[int], kernel_size:
     outs: List[Tensor] = []
     valids: List[Tensor] = []
     for axis in range(3):
-        numerator = indices[:, axis + 1].unsqueeze(1) + padding - r.unsqueeze(0)  # N x k
+        numerator = indices[:, axis + 1].unsqueeze(0) + padding - r.unsqueeze(1)  # k x N
         out = torch.div(numerator, stride, rounding_mode="floor")
         outs.append(out)
         valids.append((numerator % stride == 0) & (out >= 0) & (out < out_shape[axis]))
-    valid = (valids[0].view(n, k, 1, 1) & valids[1].view(n, 1, k, 1) & valids[2].view(n, 1, 1, k)).reshape(n, k * k * k)
-    keys = ((((indices[:, 0].view(n, 1, 1, 1) * out_shape[0] + outs[0].view(n, k, 1, 1)) * out_shape[1]
-              + outs[1].view(n, 1, k, 1)) * out_shape[2]) + outs[2].view(n, 1, 1, k)).reshape(n, k * k * k)
-    rows, kernel = valid.nonzero().unbind(1)
-    out_keys, inverse = torch.unique(keys[rows, kernel], sorted=True, return_inverse=True)
-    # Each output reads at most one input per offset, so no entry is written twice.
-    table = torch.full((out_keys.numel(), k * k * k), n, dtype=torch.long, device=indices.device)
-    table[inverse, kernel] = rows
-    return Rulebook(table, sites_from_keys(out_keys, out_shape), out_shape, False)
+    # k^3 x N, offset-major (dz, dy, dx), as the weight's offsets
+    connected = (valids[0].view(k, 1, 1, n) & valids[1].view(1, k, 1, n) & valids[2].view(1, 1, k, n)).reshape(k * k * k, n)
+    keys = ((((indices[:, 0].view(1, 1, 1, n) * out_shape[0] + outs[0].view(k, 1, 1, n)) * out_shape[1]
+              + outs[1].view(1, k, 1, n)) * out_shape[2]) + outs[2].view(1, 1, k, n)).reshape(k * k * k, n)
+    batches = int(indices[:, 0].max()) + 1 if n > 0 else 0
+    flat = connected.view(-1).nonzero().squeeze(1)  # offset-major: each offset's pairs by input row
+    out_keys, outputs = _unique_keys(keys.view(-1).index_select(0, flat), batches, out_shape, lookup_cells)
+    return _pairs(flat % max(n, 1), outputs, connected.sum(1), sites_from_keys(out_keys, out_shape), out_shape, -1)
 
 
-# A block's gather (1024 x 27 x 64 floats: 7 MB) is still in cache for its GEMM, which one gather over all output
-# rows is not; larger blocks keep both threads' GEMMs wide (block sizes compared: benchmarks/training.md).
-ROWS_PER_BLOCK = 1024
+def _unique_keys(keys: Tensor, batches: int, out_shape: List[int], lookup_cells: int) -> Tuple[Tensor, Tensor]:
+    """(sorted distinct keys, index of each key among them), as torch.unique(keys, sorted, return_inverse)."""
+    cells = batches * out_shape[0] * out_shape[1] * out_shape[2]
+    if cells > lookup_cells:
+        unique, inverse = torch.unique(keys, sorted=True, return_inverse=True)
+        return unique, inverse
+    active = torch.zeros((cells,), dtype=torch.bool, device=keys.device)
+    active[keys] = True
+    unique = active.nonzero().squeeze(1)
+    row = torch.empty((cells,), dtype=torch.long, device=keys.device)
+    row.index_copy_(0, unique, torch.arange(unique.numel(), device=keys.device))
+    return unique, row.index_select(0, keys)
 
 
-def gather_rows(source: Tensor, block: Tensor) -> Tensor:
-    """len(block) x k^3 C: the source rows that each row of a rulebook block names, side by side."""
-    return source.index_select(0, block.reshape(-1)).reshape(block.size(0), -1)
+def offset_matmul(source: Tensor, weight: Tensor, reads: List[Tensor], writes: List[Tensor], identity: int,
+                  rows: int) -> Tensor:
+    """out[writes[k]] += source[reads[k]] @ weight[k] for every offset k (weight: k^3 x C_in x C_out), plus
+    source @ weight[identity] when an offset maps every row onto itself; out has `rows` rows."""
+    if identity >= 0:
+        out = (source @ weight[identity]).to(source.dtype)  # under autocast the sums stay in the input's precision
+    else:
+        out = source.new_zeros((rows, weight.size(2)))
+    for k in range(len(reads)):
+        if reads[k].numel() > 0:
+            out.index_add_(0, writes[k], (source.index_select(0, reads[k]) @ weight[k]).to(out.dtype))
+    return out
 
 
-def gather_matmul(source: Tensor, table: Tensor, weight: Tensor, rows: int = ROWS_PER_BLOCK) -> Tensor:
-    """out[o] = concat over k of source[table[o, k]], times weight (k^3 C_in x C_out), in blocks of output rows.
-    source ends with a zero row, which the table names for inactive neighbours."""
-    if table.size(0) == 0:
-        return source.new_zeros((0, weight.size(1)))
-    blocks: List[Tensor] = []
-    for start in range(0, table.size(0), rows):
-        blocks.append(gather_rows(source, table[start:start + rows]) @ weight)
-    return torch.cat(blocks, dim=0)
-
-
-def transposed_table(table: Tensor, rows_in: int) -> Tensor:
-    """rows_in x k^3: for each input row and offset, the output that reads it (table.size(0) where none does).
-    Each output reads at most one input per offset and, for any stride, each input is read by at most one output
-    per offset, so the entry is unique."""
-    rows_out, offsets = table.size(0), table.size(1)
-    transposed = torch.full((rows_in + 1, offsets), rows_out, dtype=torch.long, device=table.device)
-    outputs = torch.arange(rows_out, device=table.device).unsqueeze(1).expand(rows_out, offsets)
-    transposed[table, torch.arange(offsets, device=table.device).expand(rows_out, offsets)] = outputs
-    return transposed[:rows_in]  # row rows_in collected the inactive entries
-
-
-def with_zero_row(features: Tensor) -> Tensor:
-    return torch.cat([features, features.new_zeros((1, features.size(1)))], dim=0)
-
-
-class GatherMatmul(torch.autograd.Function):
-    """gather_matmul with a backward of the same form. Autograd's would multiply into a K_out x k^3 C_in gradient
-    (a GEMM with inner size C_out, memory-bound and much slower than the forward's: benchmarks/training.md) and
-    scatter-add it, and would keep the whole gathered matrix for the weight gradient."""
+class OffsetMatmul(torch.autograd.Function):
+    """offset_matmul with its backward of the same form: the input gradient runs the pairs the other way (outputs
+    read, inputs written) with each offset's weight transposed; the weight gradient of offset k is the gathered
+    inputs' transpose times the same gathered output gradient. Nothing gathered is kept between the passes."""
 
     @staticmethod
-    def forward(ctx, features: Tensor, weight: Tensor, table: Tensor, symmetric: bool) -> Tensor:  # weight: k^3 C_in x C_out
-        source = with_zero_row(features)
-        ctx.save_for_backward(source, weight, table)  # the weight gradient gathers from the same padded rows
-        ctx.symmetric = symmetric
+    def forward(ctx, features: Tensor, weight: Tensor, rulebook: Rulebook) -> Tensor:  # weight: k^3 x C_in x C_out
+        ctx.save_for_backward(features, weight)
+        ctx.rulebook = rulebook
         # The backward runs under the forward's autocast, on whichever device the features are (what
         # torch.amp.custom_fwd / custom_bwd do for one fixed device type).
         ctx.device_type = features.device.type
         ctx.autocast = torch.is_autocast_enabled(ctx.device_type), torch.get_autocast_dtype(ctx.device_type)
-        # ROWS_PER_BLOCK read at call time (not gather_matmul's default, bound at import) so tests can vary it
-        return gather_matmul(source, table, weight, ROWS_PER_BLOCK)
+        return offset_matmul(features, weight, rulebook.inputs, rulebook.outputs, rulebook.identity,
+                             rulebook.out_indices.size(0))
 
     @staticmethod
     def backward(ctx, grad: Tensor):
         enabled, dtype = ctx.autocast
         with torch.autocast(ctx.device_type, dtype=dtype, enabled=enabled):  # under autocast, the GEMMs in low precision
-            return GatherMatmul._backward(ctx, grad)
+            return OffsetMatmul._backward(ctx, grad)
 
     @staticmethod
     def _backward(ctx, grad: Tensor):
-        source, weight, table = ctx.saved_tensors
-        offsets, c_in, c_out = table.size(1), source.size(1), weight.size(1)
+        features, weight = ctx.saved_tensors
+        rulebook: Rulebook = ctx.rulebook
+        want_features, want_weight = ctx.needs_input_grad[0], ctx.needs_input_grad[1]
         grad_features = grad_weight = None
-        if ctx.needs_input_grad[0]:
-            # d in[i] = sum over k of W_k^T d out[o(i, k)]: weight regrouped to k^3 C_out x C_in
-            per_offset = weight.reshape(offsets, c_in, c_out).transpose(1, 2)
-            if ctx.symmetric:  # o(i, k) = table[i, mirrored k]: the same table with the offsets of W reversed
-                per_offset, transposed = per_offset.flip(0), table
-            else:
-                transposed = transposed_table(table, source.size(0) - 1)
-            grad_features = gather_matmul(with_zero_row(grad), transposed, per_offset.reshape(offsets * c_out, c_in), ROWS_PER_BLOCK)
-        if ctx.needs_input_grad[1]:
+        if want_weight:
             grad_weight = weight.new_zeros(weight.shape)
-            for start in range(0, table.size(0), ROWS_PER_BLOCK):
-                gathered = gather_rows(source, table[start:start + ROWS_PER_BLOCK])
-                grad_weight += gathered.t() @ grad[start:start + ROWS_PER_BLOCK]  # summed in fp32 under autocast
-        return grad_features, grad_weight, None, None
+        if want_features:  # d in[inputs_k] += d out[outputs_k] @ W_k^T, the identity as one GEMM
+            if rulebook.identity >= 0:
+                grad_features = (grad @ weight[rulebook.identity].t()).to(features.dtype)
+            else:
+                grad_features = features.new_zeros(features.shape)
+        if want_weight and rulebook.identity >= 0:
+            grad_weight[rulebook.identity] = features.t() @ grad
+        for k in range(len(rulebook.inputs)):
+            if rulebook.inputs[k].numel() == 0 or not (want_features or want_weight):
+                continue
+            grad_out = grad.index_select(0, rulebook.outputs[k])  # gathered once for both gradients
+            if want_features:
+                grad_features.index_add_(0, rulebook.inputs[k], (grad_out @ weight[k].t()).to(features.dtype))
+            if want_weight:
+                grad_weight[k] = features.index_select(0, rulebook.inputs[k]).t() @ grad_out
+        return grad_features, grad_weight, None
 
 
 @torch.jit.unused
-def _gather_matmul_with_backward(features: Tensor, weight: Tensor, table: Tensor, symmetric: bool) -> Tensor:
-    return GatherMatmul.apply(features, weight, table, symmetric)
+def _offset_matmul_with_backward(features: Tensor, weight: Tensor, rulebook: Rulebook) -> Tensor:
+    return OffsetMatmul.apply(features, weight, rulebook)
 
 
 def apply_rulebook(features: Tensor, weight: Tensor, bias: Optional[Tensor], rulebook: Rulebook) -> Tensor:
-    """Gather every output's k^3 neighbours (a zero row for inactive ones) -> matmul, in blocks of output rows.
+    """Per kernel offset: gather the paired inputs -> GEMM with the offset's weight -> add into the paired outputs.
     weight: C_out x C_in x k x k x k."""
-    matrix = weight.permute(2, 3, 4, 1, 0).reshape(-1, weight.size(0))  # k^3 C_in x C_out, offsets z-major
+    per_offset = weight.permute(2, 3, 4, 1, 0).reshape(-1, weight.size(1), weight.size(0))  # k^3 x C_in x C_out
     if torch.jit.is_scripting():  # TorchScript has no custom autograd; the exported encoder only runs forward
-        out = gather_matmul(with_zero_row(features), rulebook.table, matrix)
+        out = offset_matmul(features, per_offset, rulebook.inputs, rulebook.outputs, rulebook.identity,
+                            rulebook.out_indices.size(0))
     else:
-        out = _gather_matmul_with_backward(features, matrix, rulebook.table, rulebook.symmetric)
+        out = _offset_matmul_with_backward(features, per_offset, rulebook)
     if bias is not None:
         out = out + bias
     return out

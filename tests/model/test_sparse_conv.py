@@ -68,11 +68,9 @@ def test_equals_dense_convolution_at_the_active_sites(kind, stride):
 
 
 @pytest.mark.parametrize("kind,stride", LAYERS)
-@pytest.mark.parametrize("rows_per_block", [1024, 7])
-def test_gradients_equal_the_dense_ones(kind, stride, rows_per_block, monkeypatch):
-    """Training's own backward (transposed rulebook, in blocks of rows, several blocks at 7) against autograd
-    through the dense convolution: the input and the weight gradients."""
-    monkeypatch.setattr(sparse_conv, "ROWS_PER_BLOCK", rows_per_block)
+def test_gradients_equal_the_dense_ones(kind, stride):
+    """Training's own backward (the pairs run the other way) against autograd through the dense convolution: the
+    input and the weight gradients."""
     x = random_sparse([6, 7, 8], batch=2, density=0.2, channels=3, seed=7)
     layer = make_layer(kind, stride, 3, 4)
     features = x.features.clone().requires_grad_(True)
@@ -97,18 +95,46 @@ def test_backward_passes_gradcheck(kind):
     else:
         rulebook = sparse_conv.sparse_conv_rulebook(x.indices, x.spatial_shape, 3, 2, 1)
     features = torch.randn(len(x.indices), 2, dtype=torch.double, generator=g, requires_grad=True)
-    weight = torch.randn(27 * 2, 3, dtype=torch.double, generator=g, requires_grad=True)
-    assert torch.autograd.gradcheck(sparse_conv.GatherMatmul.apply, (features, weight, rulebook.table, rulebook.symmetric))
+    weight = torch.randn(27, 2, 3, dtype=torch.double, generator=g, requires_grad=True)
+    assert torch.autograd.gradcheck(lambda f, w: sparse_conv.OffsetMatmul.apply(f, w, rulebook), (features, weight))
 
 
-def test_a_submanifold_table_is_its_own_transpose_with_mirrored_offsets():
-    """What lets a submanifold layer's backward reuse its forward table; a strided one is not symmetric."""
+def pair_sets(rulebook) -> list[set[tuple[int, int]]]:
+    """Per offset, the (input row, output row) pairs; the identity offset's every site onto itself."""
+    sites = len(rulebook.out_indices)
+    return [{(o, o) for o in range(sites)} if k == rulebook.identity else set(zip(i.tolist(), o.tolist()))
+            for k, (i, o) in enumerate(zip(rulebook.inputs, rulebook.outputs))]
+
+
+@pytest.mark.parametrize("kernel", [3, 5])
+def test_a_submanifold_rulebook_pairs_every_active_neighbour_once(kernel):
+    """Offset k pairs input i with output o exactly when site(i) = site(o) + k - r; the mirrored offset holds the
+    same pairs the other way round, and the centre is the identity."""
     x = random_sparse([5, 6, 7], batch=2, density=0.3, channels=1, seed=4)
-    for kernel in (3, 5):
-        rulebook = submanifold_rulebook(x.indices, x.spatial_shape, kernel)
-        assert rulebook.symmetric
-        assert torch.equal(sparse_conv.transposed_table(rulebook.table, len(x.indices)), rulebook.table.flip(1))
-    assert not sparse_conv.sparse_conv_rulebook(x.indices, x.spatial_shape, 3, 2, 1).symmetric
+    rulebook = submanifold_rulebook(x.indices, x.spatial_shape, kernel)
+    assert rulebook.identity == kernel**3 // 2
+    row = {tuple(site): i for i, site in enumerate(x.indices.tolist())}
+    offsets = sparse_conv.kernel_offsets(kernel, x.indices.device) - kernel // 2
+    pairs = pair_sets(rulebook)
+    for k, (dz, dy, dx) in enumerate(offsets.tolist()):
+        expected = {(row[(b, z + dz, y + dy, w + dx)], o) for o, (b, z, y, w) in enumerate(x.indices.tolist())
+                    if (b, z + dz, y + dy, w + dx) in row}
+        assert pairs[k] == expected
+        assert pairs[len(offsets) - 1 - k] == {(o, i) for i, o in expected}
+
+
+@pytest.mark.parametrize("stride", [1, 2])
+def test_a_regular_rulebook_finds_its_output_sites_by_grid_or_by_sort_alike(stride):
+    """Output sites come from a dense grid of the output batch, or from a sort when that grid is too large."""
+    x = random_sparse([6, 7, 8], batch=3, density=0.2, channels=1, seed=12)
+    grid = sparse_conv.sparse_conv_rulebook(x.indices, x.spatial_shape, 3, stride, 1)
+    sort = sparse_conv.sparse_conv_rulebook(x.indices, x.spatial_shape, 3, stride, 1, lookup_cells=0)
+    assert torch.equal(grid.out_indices, sort.out_indices)
+    assert all(torch.equal(a, b) for a, b in zip(grid.inputs + grid.outputs, sort.inputs + sort.outputs))
+    assert torch.equal(site_keys(grid.out_indices, grid.out_shape).diff() > 0,
+                       torch.ones(len(grid.out_indices) - 1, dtype=torch.bool))  # sorted, distinct
+    for outputs in grid.outputs:  # an output reads at most one input per offset
+        assert len(outputs.unique()) == len(outputs)
 
 
 def test_samples_of_a_batch_do_not_interact():
@@ -130,11 +156,12 @@ def test_a_batch_looked_up_in_chunks_gets_the_same_table():
     whole = submanifold_rulebook(indices, x.spatial_shape, 3)
     volume = 6 * 7 * 8  # the grid padded by one cell on every side
     for cells in (volume, 2 * volume + 1, 1):
-        assert torch.equal(submanifold_rulebook(indices, x.spatial_shape, 3, lookup_cells=cells).table, whole.table)
+        chunked = submanifold_rulebook(indices, x.spatial_shape, 3, lookup_cells=cells)
+        assert all(torch.equal(a, b) for a, b in zip(chunked.inputs + chunked.outputs, whole.inputs + whole.outputs))
     # each site's active neighbours (itself included), counted by a dense convolution of ones
     neighbours = F.conv3d(densify(SparseTensor(torch.ones(len(indices), 1), indices, x.spatial_shape, 5)),
                           torch.ones(1, 1, 3, 3, 3), padding=1)[:, 0]
-    counted = (whole.table < len(indices)).sum(1)
+    counted = torch.bincount(torch.cat(whole.outputs), minlength=len(indices)) + 1  # + the identity
     assert torch.equal(counted, at_sites(neighbours.unsqueeze(1), indices)[:, 0].long())
 
 

@@ -21,7 +21,7 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "train": ("model.train.cli", "train a VXP stage (image, local, global) or all three on a place dataset"),
     "eval": ("model.eval.evaluate", "evaluate a trained run: 2D-3D, 3D-2D, 2D-2D, 3D-3D Recall@N and Recall@1%%"),
     "serve": ("vxp.demo", "run the retrieval service over an artifact folder and a map store (--demo: a ready demo)"),
-    "bench": ("vxp.bench", "run a benchmark (synthetic, training, encoders, service, georef, sensitivity, gpu) and write its report under benchmarks/"),
+    "bench": ("vxp.bench", "run a benchmark (synthetic, training, encoders, service, jpeg, georef, sensitivity, sparse, gpu) and write its report under benchmarks/"),
     "export": ("export.cli", "turn a trained run into the artifact folder the service loads, checking parity"),
     "convert": ("model.convert.cli", "convert a downloaded dataset (kitti, oxford, vivid, nuscenes, kitti360) into a place dataset"),
     "georef": ("vxp.georef", "cut per-pose LiDAR scans out of georeferenced LAS/LAZ/PLY tiles into a bulk archive"),

@@ -1,4 +1,4 @@
-"""`vxp bench synthetic|training|encoders|service|georef|sensitivity|gpu`: the benchmarks, each a script that writes a report under benchmarks/.
+"""`vxp bench synthetic|training|encoders|service|jpeg|georef|sensitivity|sparse|gpu`: the benchmarks, each a script that writes a report under benchmarks/.
 
 The drivers sit outside the runtime packages (they import whatever they measure); a driver's module is imported only
 when it is chosen, so `vxp bench service` never loads the training code.
@@ -19,6 +19,9 @@ BENCHMARKS: dict[str, tuple[str, str]] = {
     "georef": ("vxp.bench.georef", "retrieval from a georeferenced LAZ map of a synthetic town vs per-scan maps"),
     "sensitivity": ("vxp.bench.sensitivity", "cross-modal recall of trained runs vs the query/database sampling interval"
                     " and the camera-LiDAR offset"),
+    "jpeg": ("vxp.bench.jpeg", "retrieval through the service's JPEG draft decode against the whole decode"),
+    "sparse": ("vxp.bench.sparse", "every sparse convolution of the cpu and paper voxel networks, forward and backward,"
+               " against spconv's CPU build"),
     "gpu": ("vxp.bench.gpu", "GPU check: paper-preset training steps per stage, eval and TorchScript encoders, vs the paper"),
 }
 

@@ -1,0 +1,112 @@
+"""`vxp bench jpeg`: does the service's JPEG draft decode (service/formats.py, VXP_JPEG_DRAFT) change retrieval?
+
+A place dataset's camera images are saved as JPEG (quality 90) at each --sizes (the photo a user would upload,
+larger than the training camera's), then turned into descriptors through the service's own path: decode (whole, or
+at libjpeg's DCT scale that still fills the encoder's input), fit to the encoder's input, the artifacts' ONNX
+encoder. The database is the artifacts' cloud descriptors of the same dataset; 2D-3D recall over every sample of
+the dataset (a town held out of training: --queries all), whole decode against draft decode, written to
+benchmarks/jpeg.md.
+"""
+
+from __future__ import annotations
+
+import argparse
+import io
+import time
+from pathlib import Path
+
+import numpy as np
+from PIL import Image
+from tqdm import tqdm
+
+from vxp.bench.load import image_size
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("artifacts", type=Path, help="artifact folder (`vxp export`)")
+    parser.add_argument("--dataset", type=Path, required=True, help="place dataset whose images and scans are used")
+    parser.add_argument("--sizes", nargs="+", type=image_size, default=[(640, 480), (1280, 960)], metavar="WxH",
+                        help="sizes of the JPEG photos (default 640x480 1280x960: decoded at 1/2 and 1/4)")
+    parser.add_argument("--queries", choices=["all", "test-regions"], default="all",
+                        help="which samples are queries (all: a town held out of training)")
+    parser.add_argument("--out", type=Path, default=Path("benchmarks/jpeg.md"), help="report")
+
+
+def service_descriptors(encoders, jpegs: list[bytes], draft: bool) -> tuple[np.ndarray, list[float]]:
+    """Descriptors of JPEG uploads through the service's decode, fit and encoder; the decode scales used."""
+    from service.formats import Limits, decode
+    from service.profiles import decode_size, fit_image
+
+    m = encoders.manifest
+    limits = Limits(max_points=1, max_image_pixels=200_000_000)
+
+    def size(width: int, height: int) -> tuple[int, int]:
+        return decode_size(width, height, {}, m.camera, m.image_width, m.image_height)
+
+    rows, scales = [], []
+    for data in jpegs:
+        decoded = decode(data, limits, "photo.jpg", "auto", size if draft else None)
+        rgb = fit_image(decoded.array, {}, m.camera, m.image_width, m.image_height, decoded.source_size, decoded.scale)
+        rows.append(encoders.encode_image(rgb)[0])
+        scales.append(decoded.scale)
+    return np.stack(rows), scales
+
+
+def lowest_cosine(a: np.ndarray, b: np.ndarray) -> float:
+    return float(np.min(np.sum(a * b, 1) / (np.linalg.norm(a, axis=1) * np.linalg.norm(b, axis=1))))
+
+
+def run(args: argparse.Namespace) -> int:
+    from model.data.format import read_dataset
+    from model.eval.artifacts import artifact_descriptors
+    from model.eval.recall import RunSamples, evaluate_run_pairs, one_percent_k
+    from service.encoders import Encoders
+    from vxp.bench import machine
+
+    dataset = read_dataset(args.dataset)
+    encoders = Encoders(args.artifacts, threads=2)
+    clouds = artifact_descriptors(args.artifacts, dataset, "cloud")
+    runs = {run: RunSamples.from_dataset(dataset, run, args.queries) for run in dataset.runs}
+    rows = []
+    for width, height in args.sizes:
+        images = {}
+        for run in tqdm(dataset.runs, desc=f"{width}x{height} JPEG", unit="run"):
+            jpegs = []
+            for i in dataset.run_indices(run):
+                out = io.BytesIO()
+                Image.open(dataset.samples[i].image).convert("RGB").resize((width, height), Image.Resampling.BICUBIC
+                                                                          ).save(out, "JPEG", quality=90)
+                jpegs.append(out.getvalue())
+            images[run] = jpegs
+        result, descriptors = {}, {}
+        for draft in (False, True):
+            descriptors[draft], scales = {}, []
+            for run, jpegs in images.items():
+                descriptors[draft][run], run_scales = service_descriptors(encoders, jpegs, draft)
+                scales += run_scales
+            evaluation = evaluate_run_pairs(descriptors[draft], clouds, runs, dataset.header.eval, progress=False,
+                                            pairs=dataset.header.eval_pairs)
+            result[draft] = (evaluation.mean, sorted(set(scales)))
+        cosines = [lowest_cosine(descriptors[True][run], descriptors[False][run]) for run in dataset.runs]
+        rows.append(((width, height), result, min(cosines)))
+    database = min(len(d) for d in clouds.values())
+    lines = ["# JPEG draft decode: retrieval through the service's decode, whole against draft", "",
+             f"Command: `vxp bench jpeg {args.artifacts} --dataset {args.dataset} --sizes"
+             f" {' '.join(f'{w}x{h}' for w, h in args.sizes)} --queries {args.queries}`",
+             f"Date: {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}; machine: {machine()}.",
+             f"Dataset: {dataset.header.name} ({len(dataset)} samples, {len(dataset.runs)} runs); 2D-3D: image queries"
+             f" (JPEG quality 90 at each size, through the service's decode, fit and ONNX encoder) against the"
+             f" artifacts' cloud descriptors; R@1% = R@{one_percent_k(database)}. Mean over the dataset's run pairs.",
+             "", "| JPEG size | decode scale (draft) | whole R@1 | draft R@1 | change | whole R@1% | draft R@1% |"
+             " lowest cosine, draft vs whole |", "|---|---|---:|---:|---:|---:|---:|---:|"]
+    for (width, height), result, cosine in rows:
+        whole_mean, draft_mean = result[False][0], result[True][0]
+        scales = ", ".join(f"1/{round(1 / s)}" if s < 1 else "1" for s in result[True][1])
+        change = draft_mean.recall_at[0] - whole_mean.recall_at[0]  # recalls in percent
+        lines.append(f"| {width} x {height} | {scales} | {whole_mean.recall_at[0]:.1f} | {draft_mean.recall_at[0]:.1f} |"
+                     f" {change:+.1f} | {whole_mean.recall_at_1_percent:.1f} | {draft_mean.recall_at_1_percent:.1f} |"
+                     f" {cosine:.4f} |")
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text("\n".join(lines) + "\n")
+    print(args.out.read_text())
+    return 0

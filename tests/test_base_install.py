@@ -159,6 +159,9 @@ def test_the_base_install_serves_and_sends_training_commands_to_the_extra(tmp_pa
         find = f"import importlib.util; print([n for n in {sorted(TRAIN_IMPORTS)} if importlib.util.find_spec(n)])"
         present = _run([python, "-c", find], cwd=tmp_path, env=_environment()).stdout.strip()
         assert present == "[]", f"the base install has training dependencies: {present}"
+        fast = "import importlib.util; print([n for n in ('httptools', 'uvloop') if importlib.util.find_spec(n)])"
+        present = _run([python, "-c", fast], cwd=tmp_path, env=_environment()).stdout.strip()
+        assert present == "['httptools', 'uvloop']", f"uvicorn would fall back to h11 and asyncio: {present}"
 
         _check_service(python, tmp_path / "base-run")
         _run([vxp, "serve", "--openapi", tmp_path / "openapi.json"], cwd=tmp_path, env=_environment())

@@ -6,7 +6,7 @@ descriptor: random descriptors as JSON), first --lone requests one at a time (th
 the bare encode of the same input by the same encoders in this process), then --clients concurrent clients, each
 with its own connection, sending back to back for --seconds. Per request: the status, the latency and the server's
 own breakdown from its Server-Timing header (service/timing.py). A path is a set of service settings: `new` the
-defaults, `old` the settings that restore the earlier request path (whole JPEG decode, no micro-batching), or
+defaults, `old` the settings that restore the request path before issue 23 (PATHS), or
 `LABEL:VXP_X=V,VXP_Y=W` (a sweep of a setting); the paths run one after the other on the same map and inputs so
 that their figures compare.
 """

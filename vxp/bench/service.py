@@ -67,8 +67,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     load.add_argument("--url", help="a running service to drive (with --map: a map of it to query)")
     load.add_argument("--map", default="bench", help="the map queried (created and filled when the server is ours)")
     load.add_argument("--paths", nargs="+", type=path_settings, default=[path_settings(p) for p in PATHS],
-                      metavar="PATH", help="service settings to compare: new (the defaults), old (whole JPEG decode, no"
-                      " micro-batching) or LABEL:VXP_SETTING=VALUE[,...] (default: new old)")
+                      metavar="PATH", help="service settings to compare: new (the defaults), old (whole JPEG decode, 4"
+                      " threads, spinning ONNX threads, no micro-batching) or LABEL:VXP_SETTING=VALUE[,...]"
+                      " (default: new old)")
     load.add_argument("--kinds", nargs="+", choices=list(KINDS), default=list(KINDS), help="query kinds")
     load.add_argument("--seconds", type=float, default=60.0, help="seconds of load per path and kind")
     load.add_argument("--lone", type=int, default=30, help="requests one at a time per path and kind, first")

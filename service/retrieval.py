@@ -12,6 +12,7 @@ import logging
 import math
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -19,15 +20,15 @@ import faiss
 import numpy as np
 
 from service import metrics
-from service.encoders import Encoders
+from service.encoders import Encoders, Manifest
 from service.errors import BadInput, Conflict, NotFound, NotReady
 from service.formats import Decoded, Limits, check_layout, decode
 from service.georef import query_cloud
 from service.index import INDEX_KINDS, MapIndex, exact_search
 from service.profiles import check_profile, decode_size, fit_image, merge, to_encoder_frame
-from service.timing import stage
 from service.settings import Settings
 from service.store import MapRecord, PlaceRecord, Pose, Store, check_map_name
+from service.timing import stage
 from vxp.fsio import remove_temporaries
 
 log = logging.getLogger("vxp.service")
@@ -86,6 +87,21 @@ def check_pose(pose: Pose) -> Pose:
         if value is not None and not math.isfinite(value):
             raise BadInput(f"{name} must be a finite number, got {value}")
     return pose
+
+
+def image_decode_size(manifest: Manifest, profile: dict[str, Any]) -> Callable[[int, int], tuple[int, int]]:
+    """decode's `image_size` for this encoder and sensor profile: the size a JPEG of a given size is decoded at."""
+
+    def size(width: int, height: int) -> tuple[int, int]:
+        return decode_size(width, height, profile, manifest.camera, manifest.image_width, manifest.image_height)
+
+    return size
+
+
+def encoder_image(decoded: Decoded, manifest: Manifest, profile: dict[str, Any]) -> np.ndarray:
+    """A decoded image as the image encoder's input: the training camera's view of it, at the encoder's size."""
+    return fit_image(decoded.array, profile, manifest.camera, manifest.image_width, manifest.image_height,
+                     decoded.source_size, decoded.scale)
 
 
 class Retrieval:
@@ -188,15 +204,9 @@ class Retrieval:
     def decode(self, data: bytes, name: str = "file", sensing: Sensing | None = None) -> Decoded:
         """An upload as an array; a JPEG no larger than encode's fit to the encoder's input needs (jpeg_draft)."""
         sensing = sensing or Sensing()
-        manifest = self.encoders.manifest
-
-        def image_size(width: int, height: int) -> tuple[int, int]:
-            return decode_size(width, height, sensing.profile, manifest.camera, manifest.image_width,
-                               manifest.image_height)
-
+        image_size = image_decode_size(self.encoders.manifest, sensing.profile) if self.settings.jpeg_draft else None
         with stage("decode"):
-            return decode(data, self.limits, name, sensing.point_layout,
-                          image_size if self.settings.jpeg_draft else None)
+            return decode(data, self.limits, name, sensing.point_layout, image_size)
 
     def encode(self, decoded: Decoded, sensing: Sensing | None = None, name: str = "file") -> np.ndarray:
         """The descriptor of a decoded upload, once its sensing is applied: an image fitted to the encoder's input,
@@ -206,8 +216,7 @@ class Retrieval:
         manifest = self.encoders.manifest
         if decoded.modality == "image":
             with stage("decode"):  # the encoder's input, from the decoded image
-                rgb = fit_image(decoded.array, sensing.profile, manifest.camera, manifest.image_width,
-                                manifest.image_height, decoded.source_size, decoded.scale)
+                rgb = encoder_image(decoded, manifest, sensing.profile)
             with stage("encode"):
                 descriptor, seconds = self.encoders.encode_image(rgb)
         else:

@@ -35,28 +35,20 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def service_descriptors(encoders, jpegs: list[bytes], draft: bool) -> tuple[np.ndarray, list[float]]:
     """Descriptors of JPEG uploads through the service's decode, fit and encoder; the decode scales used."""
     from service.formats import Limits, decode
-    from service.profiles import decode_size, fit_image
+    from service.retrieval import encoder_image, image_decode_size
 
-    m = encoders.manifest
     limits = Limits(max_points=1, max_image_pixels=200_000_000)
-
-    def size(width: int, height: int) -> tuple[int, int]:
-        return decode_size(width, height, {}, m.camera, m.image_width, m.image_height)
-
+    size = image_decode_size(encoders.manifest, {}) if draft else None
     rows, scales = [], []
     for data in jpegs:
-        decoded = decode(data, limits, "photo.jpg", "auto", size if draft else None)
-        rgb = fit_image(decoded.array, {}, m.camera, m.image_width, m.image_height, decoded.source_size, decoded.scale)
-        rows.append(encoders.encode_image(rgb)[0])
+        decoded = decode(data, limits, "photo.jpg", "auto", size)
+        rows.append(encoders.encode_image(encoder_image(decoded, encoders.manifest, {}))[0])
         scales.append(decoded.scale)
     return np.stack(rows), scales
 
 
-def lowest_cosine(a: np.ndarray, b: np.ndarray) -> float:
-    return float(np.min(np.sum(a * b, 1) / (np.linalg.norm(a, axis=1) * np.linalg.norm(b, axis=1))))
-
-
 def run(args: argparse.Namespace) -> int:
+    from export.artifacts import cosine
     from model.data.format import read_dataset
     from model.eval.artifacts import artifact_descriptors
     from model.eval.recall import RunSamples, evaluate_run_pairs, one_percent_k
@@ -87,8 +79,8 @@ def run(args: argparse.Namespace) -> int:
             evaluation = evaluate_run_pairs(descriptors[draft], clouds, runs, dataset.header.eval, progress=False,
                                             pairs=dataset.header.eval_pairs)
             result[draft] = (evaluation.mean, sorted(set(scales)))
-        cosines = [lowest_cosine(descriptors[True][run], descriptors[False][run]) for run in dataset.runs]
-        rows.append(((width, height), result, min(cosines)))
+        lowest = min(float(cosine(descriptors[True][run], descriptors[False][run]).min()) for run in dataset.runs)
+        rows.append(((width, height), result, lowest))
     database = min(len(d) for d in clouds.values())
     lines = ["# JPEG draft decode: retrieval through the service's decode, whole against draft", "",
              f"Command: `vxp bench jpeg {args.artifacts} --dataset {args.dataset} --sizes"
@@ -99,13 +91,13 @@ def run(args: argparse.Namespace) -> int:
              f" artifacts' cloud descriptors; R@1% = R@{one_percent_k(database)}. Mean over the dataset's run pairs.",
              "", "| JPEG size | decode scale (draft) | whole R@1 | draft R@1 | change | whole R@1% | draft R@1% |"
              " lowest cosine, draft vs whole |", "|---|---|---:|---:|---:|---:|---:|---:|"]
-    for (width, height), result, cosine in rows:
+    for (width, height), result, lowest in rows:
         whole_mean, draft_mean = result[False][0], result[True][0]
         scales = ", ".join(f"1/{round(1 / s)}" if s < 1 else "1" for s in result[True][1])
         change = draft_mean.recall_at[0] - whole_mean.recall_at[0]  # recalls in percent
-        lines.append(f"| {width} x {height} | {scales} | {whole_mean.recall_at[0]:.1f} | {draft_mean.recall_at[0]:.1f} |"
-                     f" {change:+.1f} | {whole_mean.recall_at_1_percent:.1f} | {draft_mean.recall_at_1_percent:.1f} |"
-                     f" {cosine:.4f} |")
+        lines.append(f"| {width} x {height} | {scales} | {whole_mean.recall_at[0]:.1f} |"
+                     f" {draft_mean.recall_at[0]:.1f} | {change:+.1f} | {whole_mean.recall_at_1_percent:.1f} | {draft_mean.recall_at_1_percent:.1f} |"
+                     f" {lowest:.4f} |")
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text("\n".join(lines) + "\n")
     print(args.out.read_text())

@@ -125,7 +125,7 @@ def bare_encode_ms(artifacts: Path, files: dict[str, list[bytes]], threads: int,
     from service.encoders import Encoders
     from service.formats import Limits, decode
     from service.georef import query_cloud
-    from service.profiles import fit_image
+    from service.retrieval import encoder_image
 
     encoders = Encoders(artifacts, threads)
     m = encoders.manifest
@@ -136,7 +136,7 @@ def bare_encode_ms(artifacts: Path, files: dict[str, list[bytes]], threads: int,
         for data in blobs:
             decoded = decode(data, limits, "bench", "xyzi" if kind == "cloud" else "auto")
             if kind == "image":
-                rgb = fit_image(decoded.array, {}, m.camera, m.image_width, m.image_height)
+                rgb = encoder_image(decoded, m, {})
                 times += [encoders.encode_image(rgb)[1] for _ in range(repeats)]
             else:
                 points = query_cloud(decoded, None, m.point_cloud_range, "bench", None)

@@ -221,8 +221,8 @@ class OffsetMatmul(torch.autograd.Function):
                 grad_features = features.new_zeros(features.shape)
         if want_weight and rulebook.identity >= 0:
             grad_weight[rulebook.identity] = features.t() @ grad
-        for k in range(len(rulebook.inputs)):
-            if rulebook.inputs[k].numel() == 0 or not (want_features or want_weight):
+        for k in range(len(rulebook.inputs)):  # autograd asks for at least one of the two
+            if rulebook.inputs[k].numel() == 0:
                 continue
             grad_out = grad.index_select(0, rulebook.outputs[k])  # gathered once for both gradients
             if want_features:

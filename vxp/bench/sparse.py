@@ -90,12 +90,11 @@ def layer_of(network, stage: str, block: int | None):
     return module.conv if block is None else module.blocks[block].conv
 
 
-def timed_calls(network, stage: str, block: int | None, x, spconv: bool):
+def timed_calls(network, stage: str, block: int | None, x):
     """(forward, forward + backward) calls of one layer on its network input, pairs built or reused as in the
     network."""
     import torch
 
-    from model.nets import spconv_backend
     from model.nets.sparse_conv import SparseTensor
 
     layer = layer_of(network, stage, block)
@@ -103,15 +102,12 @@ def timed_calls(network, stage: str, block: int | None, x, spconv: bool):
         def run(features):
             return layer(SparseTensor(features, x.indices, x.spatial_shape, x.batch_size))
     else:
-        builder = getattr(network, stage).rulebook
+        builder = getattr(network, stage).rulebook  # the backend's own: ours a Rulebook, spconv's an SpconvRulebook
         shared = builder(x)
-        if spconv:  # filled by one call, as the stage's first layer fills it
-            layer(x, shared)
+        layer(x, shared)  # filled (spconv's pairs) by one call, as the stage's first layer fills it
 
         def run(features):
             rulebook = builder(x) if block == 0 else shared
-            if spconv and block == 0:
-                rulebook = spconv_backend.SpconvRulebook(x)
             return layer(SparseTensor(features, x.indices, x.spatial_shape, x.batch_size), rulebook)
 
     with torch.no_grad():
@@ -144,8 +140,8 @@ def preset_rows(preset: str, scans: int, repeats: int) -> tuple[list[Row], str]:
     voxels, num_points, coords = voxelised_batch(cloud.voxel, scans)
     rows = []
     for name, stage, block, x in layer_cases(ours, voxels, num_points, coords, scans):
-        ours_fwd, ours_bwd = timed_calls(ours, stage, block, x, spconv=False)
-        spconv_fwd, spconv_bwd = timed_calls(theirs, stage, block, x, spconv=True)
+        ours_fwd, ours_bwd = timed_calls(ours, stage, block, x)
+        spconv_fwd, spconv_bwd = timed_calls(theirs, stage, block, x)
         ms = median_ms({"of": ours_fwd, "sf": spconv_fwd, "ob": ours_bwd, "sb": spconv_bwd}, repeats)
         layer = layer_of(ours, stage, block)
         kind = "subm" if block is not None else f"conv s{layer.stride}"

@@ -1,4 +1,8 @@
-"""FastAPI dependencies: the service state, admin and read authorisation, bounded upload reading."""
+"""FastAPI dependencies: the service state, admin and read authorisation, bounded upload reading.
+
+The dependencies are `async def` although none of them waits: FastAPI runs a plain `def` dependency in its thread
+pool, one thread hand-off per dependency per request (benchmarks/service-load.md).
+"""
 
 from __future__ import annotations
 
@@ -18,19 +22,23 @@ bearer = HTTPBearer(auto_error=False, description="`Authorization: Bearer <token
 Credentials = Annotated[HTTPAuthorizationCredentials | None, Depends(bearer)]
 
 
-def get_settings(request: Request) -> Settings:
+async def get_settings(request: Request) -> Settings:
     return request.app.state.settings
 
 
-def get_retrieval(request: Request) -> Retrieval:
+def _ready(request: Request) -> Retrieval:
     retrieval: Retrieval | None = getattr(request.app.state, "retrieval", None)
     if retrieval is None or not retrieval.ready.is_set():
         raise NotReady("the service is loading its indexes; retry in a moment (GET /v1/ready)")
     return retrieval
 
 
-def get_job_runner(request: Request) -> JobRunner:
-    get_retrieval(request)  # the same 503 while the indexes load
+async def get_retrieval(request: Request) -> Retrieval:
+    return _ready(request)
+
+
+async def get_job_runner(request: Request) -> JobRunner:
+    _ready(request)  # the same 503 while the indexes load
     return request.app.state.jobs
 
 
@@ -38,9 +46,9 @@ def _matches(given: str, token: str | None) -> bool:
     return token is not None and hmac.compare_digest(given.encode(), token.encode())
 
 
-def require_admin(request: Request, credentials: Credentials) -> None:
+async def require_admin(request: Request, credentials: Credentials) -> None:
     """Every write: the bearer token must be the admin token (compared in constant time)."""
-    settings = get_settings(request)
+    settings: Settings = request.app.state.settings
     if not settings.admin_token:
         raise Forbidden(f"writes are disabled: no admin token is configured; set {ADMIN_TOKEN_ENV} and restart")
     if credentials is None:
@@ -49,9 +57,9 @@ def require_admin(request: Request, credentials: Credentials) -> None:
         raise Forbidden("the bearer token is not the admin token")
 
 
-def require_reader(request: Request, credentials: Credentials) -> None:
+async def require_reader(request: Request, credentials: Credentials) -> None:
     """Reads and queries: free unless VXP_READ_TOKEN is set; then the read or the admin token is needed."""
-    settings = get_settings(request)
+    settings: Settings = request.app.state.settings
     if not settings.read_token:
         return
     if credentials is None:

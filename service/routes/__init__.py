@@ -63,7 +63,7 @@ ORIGIN_DOC = ("For a georeferenced cloud (coordinates in a map frame, e.g. UTM):
               " give all four origin fields to encode it in the sensor frame (service/georef.py).")
 
 
-def sensing_form(
+async def sensing_form(  # async: no thread hand-off (service/deps.py)
     point_layout: Annotated[PointLayout | Absent, Form(description=LAYOUT_DOC + " Default: the map's.")] = None,
     profile: Annotated[str | Absent, Form(description="A JSON SensorProfile (lidar_to_encoder, camera); its parts"
                                           " replace the map's.")] = None,

@@ -22,7 +22,7 @@ def test_the_load_report_has_every_path_and_kind_without_errors(tmp_path) -> Non
     for path in ("new", "old"):
         for kind in ("image", "cloud", "descriptor"):
             lone = next(line for line in text.splitlines() if line.startswith(f"| {path} | {kind} | 2 |"))
-            assert lone.count("|") == 9
+            assert lone.count("|") == 10 and float(lone.split("|")[-2]) >= 0, lone  # the server's CPU (10 ms ticks)
             loaded = [line for line in text.splitlines() if line.startswith(f"| {path} | {kind} |")][1]
             cells = [c.strip() for c in loaded.split("|")[1:-1]]
             assert int(cells[2]) > 0 and cells[3] == "0" and float(cells[4]) > 0, loaded  # requests, no errors

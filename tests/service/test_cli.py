@@ -99,6 +99,16 @@ def test_threads_default_to_the_cores_this_process_may_use() -> None:
     assert Settings.from_env({"VXP_ARTIFACTS": "a", "VXP_STORE": "s", "VXP_THREADS": "3"}).threads == 3
 
 
+@pytest.mark.parametrize(("given", "expected"), [(None, "PASSIVE"), ("ACTIVE", "ACTIVE")])
+def test_openmp_threads_sleep_when_idle_unless_told_otherwise(given: str | None, expected: str) -> None:
+    """The service sets OpenMP's wait policy before faiss or torch load libgomp (which reads it once, at load)."""
+    env = {k: v for k, v in os.environ.items() if k != "OMP_WAIT_POLICY"} | ({"OMP_WAIT_POLICY": given} if given else {})
+    code = ("import sys, service.main, os; assert 'faiss' in sys.modules;"
+            " print(os.environ['OMP_WAIT_POLICY'])")
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == expected
+
+
 def test_options_take_the_place_of_their_variables() -> None:
     environ = {"VXP_ARTIFACTS": "env-a", "VXP_STORE": "env-s", "VXP_SEED_MAP": "env-map", "VXP_THREADS": "2"}
     given = build_settings({"artifacts": Path("opt-a"), "store": None, "seed_map": "opt-map"}, environ)

@@ -32,9 +32,10 @@ from model.errors import VxpError
 from service.timing import parse_header
 
 KITTI = Path(__file__).resolve().parents[2] / "tests" / "data" / "kitti_object"  # three real frames and scans
-# old: the request path before issue 23 (whole JPEG decode, no micro-batching, 4 threads, spinning ONNX threads)
+# old: the request path before issue 23 (whole JPEG decode, no micro-batching, 4 threads, spinning ONNX threads,
+# OpenMP's own wait policy). An empty value removes the variable from the server's environment.
 PATHS = {"new": {}, "old": {"VXP_JPEG_DRAFT": "false", "VXP_IMAGE_BATCH": "1", "VXP_SEARCH_BATCH": "1",
-                            "VXP_THREADS": "4", "VXP_ONNX_SPINNING": "true"}}
+                            "VXP_THREADS": "4", "VXP_ONNX_SPINNING": "true", "OMP_WAIT_POLICY": ""}}
 KINDS = ("image", "cloud", "descriptor")
 TOKEN = "bench-admin-token"
 
@@ -150,10 +151,11 @@ def local_server(artifacts: Path, env: dict[str, str], port: int) -> Iterator[tu
     """A service process on loopback over a fresh store with the path's settings; its URL and process id."""
     import httpx
 
+    environment = {key: value for key, value in {**os.environ, "VXP_ADMIN_TOKEN": TOKEN, **env}.items() if value}
     with tempfile.TemporaryDirectory(prefix="vxp-load-") as store:
         server = subprocess.Popen(
             [sys.executable, "-m", "service", "--artifacts", str(artifacts), "--store", store, "--port", str(port),
-             "--log-level", "warning"], env={**os.environ, "VXP_ADMIN_TOKEN": TOKEN, **env})
+             "--log-level", "warning"], env=environment)
         url = f"http://127.0.0.1:{port}"
         try:
             deadline = time.monotonic() + 120
@@ -284,16 +286,18 @@ def report(results: dict[str, dict[str, tuple[Outcome, Outcome]]], bare: dict[st
              "## Lone requests (one at a time)", "",
              "Latency end to end over loopback; the bare encode is the encoder call alone on the same (decoded,"
              " fitted) inputs, the encoders loaded in the benchmark's process with the path's thread count. Server:"
-             " mean ms of " + " / ".join(STAGES) + " from its Server-Timing header.", "",
-             "| path | kind | requests | p50 ms | p95 ms | bare encode ms | p50 / bare encode | server ms |",
-             "|---|---|---:|---:|---:|---:|---:|---|"]
+             " mean ms of " + " / ".join(STAGES) + " from its Server-Timing header; server CPU: ms of CPU time per"
+             " request of the server process, all its threads (idle threads that spin count here).", "",
+             "| path | kind | requests | p50 ms | p95 ms | bare encode ms | p50 / bare encode | server ms |"
+             " server CPU ms |",
+             "|---|---|---:|---:|---:|---:|---:|---|---:|"]
     for path, kinds in results.items():
         for kind, (alone, _) in kinds.items():
             encode = bare.get(path, {}).get(kind)
             ratio = f"{alone.percentile_ms(50) / encode:.1f}x" if encode else "-"
             lines.append(f"| {path} | {kind} | {len(alone.latencies)} | {alone.percentile_ms(50):.1f} |"
                          f" {alone.percentile_ms(95):.1f} | {f'{encode:.1f}' if encode else '-'} | {ratio} |"
-                         f" {_stages_cell(alone)} |")
+                         f" {_stages_cell(alone)} | {alone.cpu_ms(alone.server_cpu)} |")
     lines += ["", f"## {clients} concurrent clients for {seconds:g} s", "",
               "Each client its own connection, requests back to back; throughput counts the successful ones. CPU: ms of"
               " CPU time per request (user + system) of the server process and of the load generator (this process),"

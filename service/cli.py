@@ -27,6 +27,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seed-modality", default="cloud", choices=["image", "cloud"],
                         help="what the seed map holds (default cloud: query it with camera images, 2D-3D)")
     parser.add_argument("--log-level", default="info", choices=["critical", "error", "warning", "info", "debug"])
+    # uvicorn's own choices; auto takes httptools and uvloop, which install with the service
+    parser.add_argument("--http", default="auto", choices=["auto", "h11", "httptools"],
+                        help="HTTP parser (default auto: httptools, else the pure-Python h11)")
+    parser.add_argument("--loop", default="auto", choices=["auto", "asyncio", "uvloop"],
+                        help="event loop (default auto: uvloop, else asyncio's)")
     parser.add_argument("--openapi", type=Path, metavar="FILE",
                         help="write the OpenAPI spec (JSON) to FILE and exit, for client generators; needs no artifacts")
 
@@ -72,7 +77,8 @@ def serve(settings: Settings, args: argparse.Namespace) -> int:
         return fail(f"cannot use the store {settings.store}: {err.strerror}")
     if not settings.admin_token:
         print("vxp serve: no admin token (VXP_ADMIN_TOKEN): the service is read-only", file=sys.stderr)
-    uvicorn.run(create_app(settings), host=args.host, port=args.port, log_level=args.log_level)
+    uvicorn.run(create_app(settings), host=args.host, port=args.port, log_level=args.log_level, http=args.http,
+                loop=args.loop)
     return 0
 
 

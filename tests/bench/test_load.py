@@ -37,6 +37,7 @@ def test_paths_are_named_or_spelled_out() -> None:
     assert path_settings("old") == ("old", PATHS["old"])
     assert path_settings("w2:VXP_BATCH_WINDOW_MS=2,VXP_IMAGE_BATCH=4") == (
         "w2", {"VXP_BATCH_WINDOW_MS": "2", "VXP_IMAGE_BATCH": "4"})
+    assert path_settings("h11:--http=h11") == ("h11", {"--http": "h11"})
     for bad in ("fast", "w2:", "w2:BATCH=1", "w2:VXP_IMAGE_BATCH"):
         with pytest.raises(VxpError, match="expected new, old or LABEL:VXP_SETTING=VALUE"):
             path_settings(bad)

@@ -90,6 +90,10 @@ def test_options_reach_the_app_settings_without_touching_the_environment(
     settings = served["app"].state.settings
     assert (settings.artifacts, settings.store, settings.max_points) == (artifacts, tmp_path / "store", 10)
     assert (served["host"], served["port"], served["log_level"]) == ("127.0.0.1", 9000, "info")
+    assert (served["http"], served["loop"]) == ("auto", "auto")
+    assert main(["--artifacts", str(artifacts), "--store", str(tmp_path / "store"), "--http", "h11",
+                 "--loop", "asyncio"]) == 0
+    assert (served["http"], served["loop"]) == ("h11", "asyncio")
 
 
 def test_threads_default_to_the_cores_this_process_may_use() -> None:

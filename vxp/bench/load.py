@@ -32,10 +32,12 @@ from model.errors import VxpError
 from service.timing import parse_header
 
 KITTI = Path(__file__).resolve().parents[2] / "tests" / "data" / "kitti_object"  # three real frames and scans
-# old: the request path before issue 23 (whole JPEG decode, no micro-batching, 4 threads, spinning ONNX threads,
-# OpenMP's own wait policy). An empty value removes the variable from the server's environment.
+# A path's entries are the server's environment (an empty value removes the variable) and, the keys that start
+# with --, its `python -m service` options. old: the request path before issue 23 (whole JPEG decode, no
+# micro-batching, 4 threads, spinning ONNX threads, OpenMP's own wait policy, uvicorn's h11 parser and asyncio loop).
 PATHS = {"new": {}, "old": {"VXP_JPEG_DRAFT": "false", "VXP_IMAGE_BATCH": "1", "VXP_SEARCH_BATCH": "1",
-                            "VXP_THREADS": "4", "VXP_ONNX_SPINNING": "true", "OMP_WAIT_POLICY": ""}}
+                            "VXP_THREADS": "4", "VXP_ONNX_SPINNING": "true", "OMP_WAIT_POLICY": "", "--http": "h11",
+                            "--loop": "asyncio"}}
 KINDS = ("image", "cloud", "descriptor")
 TOKEN = "bench-admin-token"
 
@@ -73,13 +75,13 @@ class Outcome:
 
 
 def path_settings(spec: str) -> tuple[str, dict[str, str]]:
-    """A --paths entry: `new`, `old` or `LABEL:VXP_X=V,VXP_Y=W` -> (label, environment settings)."""
+    """A --paths entry: `new`, `old` or `LABEL:VXP_X=V,--option=W` -> (label, settings and server options)."""
     if spec in PATHS:
         return spec, PATHS[spec]
     label, _, assignments = spec.partition(":")
     pairs = [a.partition("=") for a in assignments.split(",")]
-    if not label or not assignments or any(not key.startswith("VXP_") or not eq for key, eq, _ in pairs):
-        raise VxpError(f"--paths {spec!r}: expected new, old or LABEL:VXP_SETTING=VALUE[,VXP_SETTING=VALUE...]")
+    if not label or not assignments or any(not key.startswith(("VXP_", "--")) or not eq for key, eq, _ in pairs):
+        raise VxpError(f"--paths {spec!r}: expected new, old or LABEL:VXP_SETTING=VALUE[,--SERVE_OPTION=VALUE...]")
     return label, {key: value for key, _, value in pairs}
 
 
@@ -151,11 +153,13 @@ def local_server(artifacts: Path, env: dict[str, str], port: int) -> Iterator[tu
     """A service process on loopback over a fresh store with the path's settings; its URL and process id."""
     import httpx
 
-    environment = {key: value for key, value in {**os.environ, "VXP_ADMIN_TOKEN": TOKEN, **env}.items() if value}
+    options = [part for key, value in env.items() if key.startswith("--") for part in (key, value)]
+    environment = {key: value for key, value in {**os.environ, "VXP_ADMIN_TOKEN": TOKEN, **env}.items()
+                   if value and not key.startswith("--")}
     with tempfile.TemporaryDirectory(prefix="vxp-load-") as store:
         server = subprocess.Popen(
             [sys.executable, "-m", "service", "--artifacts", str(artifacts), "--store", store, "--port", str(port),
-             "--log-level", "warning"], env=environment)
+             "--log-level", "warning", *options], env=environment)
         url = f"http://127.0.0.1:{port}"
         try:
             deadline = time.monotonic() + 120

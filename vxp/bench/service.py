@@ -68,7 +68,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     load.add_argument("--map", default="bench", help="the map queried (created and filled when the server is ours)")
     load.add_argument("--paths", nargs="+", type=path_settings, default=[path_settings(p) for p in PATHS],
                       metavar="PATH", help="service settings to compare: new (the defaults), old (whole JPEG decode, 4"
-                      " threads, spinning ONNX threads, OpenMP's default wait policy, no micro-batching) or LABEL:VXP_SETTING=VALUE[,...]"
+                      " threads, spinning ONNX threads, OpenMP's default wait policy, no micro-batching, h11 and"
+                      " asyncio) or LABEL:VXP_SETTING=VALUE,--SERVE_OPTION=VALUE[,...]"
                       " (default: new old)")
     load.add_argument("--kinds", nargs="+", choices=list(KINDS), default=list(KINDS), help="query kinds")
     load.add_argument("--seconds", type=float, default=60.0, help="seconds of load per path and kind")

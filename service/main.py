@@ -17,6 +17,7 @@ from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from starlette.exceptions import HTTPException
+from starlette.formparsers import MultiPartParser
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from service import metrics, timing
@@ -200,6 +201,11 @@ def install_error_handlers(app: FastAPI) -> None:
 def create_app(settings: Settings | None = None) -> FastAPI:
     """The app; settings default to the VXP_* environment variables."""
     settings = settings or Settings.from_env()
+    # Starlette writes an uploaded file past 1 MB to a temporary file; a query's or a place's file is read into memory
+    # whole anyway, so it stays there up to the body limit (a 1.9 MB KITTI scan parsed in 0.8 instead of 4.4 ms:
+    # benchmarks/service-load.md). An archive larger than that still spools to disk. The setting is Starlette's,
+    # for the whole process.
+    MultiPartParser.spool_max_size = settings.max_body_bytes
     # operationId = the route's function name (create_map, query_file, ...): generated clients get those names.
     app = FastAPI(title="VXP place recognition service", version="1", description=DESCRIPTION, lifespan=lifespan,
                   generate_unique_id_function=lambda route: route.name)

@@ -171,3 +171,19 @@ def test_ready_waits_for_the_indexes_while_health_answers(make_client, monkeypat
         release.set()
         wait_ready(restarted)
         assert restarted.get("/v1/maps/m").json()["size"] == 0
+
+
+def test_an_upload_within_the_body_limit_is_parsed_in_memory(client, monkeypatch) -> None:
+    """Starlette spools files past 1 MB to a temporary file; the service keeps them in memory up to its body limit
+    (they are read whole anyway): a 3.2 MB cloud is encoded without a temporary file."""
+    import tempfile
+
+    def no_disk(*args, **kwargs):
+        raise AssertionError("the upload was spooled to a temporary file")
+
+    monkeypatch.setattr(tempfile, "TemporaryFile", no_disk)
+    data = npy_bytes(1, n=200_000)
+    assert len(data) > 3 << 20
+    response = client.post("/v1/encode", files={"file": ("big.npy", data)})
+    assert response.status_code == 200, response.text
+    assert response.json()["dim"] == DIM

@@ -1,26 +1,18 @@
-"""`vxp export`: a trained run -> the self-contained artifact folder the service loads (docs/artifacts.md).
+"""The two encoders of the artifact folder (docs/artifacts.md) and their parity with the eager networks.
 
     image_encoder.onnx   the image network behind a uint8 NHWC input (ImageEncoder), ONNX opset 17
     cloud_encoder.pt     the cloud network behind one N x 3 | N x 4 cloud (CloudEncoder), torch.jit.script
-    manifest.json        the method, sizes, range, baked camera, source hashes and the parity figures measured here
 Every method (VXP and the baselines, model/train/run_config.py) is exported alike: its run holds the image
 network in image/model.pt and the cloud network in global/model.pt, and the cloud checkpoint names its kind.
 
 Parity is measured on real samples of the run's dataset, with the exported files as the service will load them:
 every checked sample must reach cosine >= MIN_COSINE between exported and eager descriptors, and the top-k
 nearest-neighbour rankings of a small retrieval (all four modes among the checked samples) must be identical.
-The folder is built in a temporary sibling and renamed into place only once parity holds, so a failed export
-never leaves a folder the service could load.
 """
 
 from __future__ import annotations
 
-import dataclasses
 import hashlib
-import json
-import os
-import shutil
-import tempfile
 import warnings
 from dataclasses import dataclass
 from pathlib import Path
@@ -30,27 +22,12 @@ import torch
 from torch import Tensor, nn
 from tqdm import tqdm
 
-from model.data.format import Calibration, PlaceDataset, read_dataset
+from model.data.format import PlaceDataset
 from model.data.loading import ImageCache, cloud_tensor
 from model.errors import VxpError
-from model.nets.cloud_network import CloudNetworkConfig
 from model.nets.image_network import ImageNetwork, ImageNetworkConfig
-from model.nets.liploc_network import RangeImageNetworkConfig
-from model.nets.loaders import (
-    CONFIG_NAME,
-    GLOBAL_STAGE,
-    IMAGE_STAGE,
-    CloudNetworkConfigs,
-    checkpoint_path,
-    cloud_network_name,
-    load_cloud_checkpoint,
-    load_image_network,
-    run_dataset,
-)
 
-# 2 (issue 22): `method`, and the cloud encoder's preprocessing per method; the service reads 1 and 2
-FORMAT = "vxp-artifacts/2"
-IMAGE_FILE, CLOUD_FILE, MANIFEST_FILE = "image_encoder.onnx", "cloud_encoder.pt", "manifest.json"
+IMAGE_FILE, CLOUD_FILE = "image_encoder.onnx", "cloud_encoder.pt"
 IMAGE_INPUT, IMAGE_OUTPUT = "image", "descriptor"
 OPSET = 17
 MIN_COSINE = 0.999
@@ -114,8 +91,9 @@ def export_cloud_encoder(network: nn.Module, path: Path) -> None:
     torch.jit.script(CloudEncoder(network).eval()).save(str(path))
 
 
-def onnx_session(path: Path, threads: int = 0, optimization: str = "all"):
-    """An onnxruntime CPU session (threads 0 = onnxruntime's default)."""
+def onnx_session(path: Path, threads: int = 0, optimization: str = "all", spinning: bool = True):
+    """An onnxruntime CPU session (threads 0 = onnxruntime's default; `spinning` False: idle intra-op threads
+    sleep, as the service's do)."""
     import onnxruntime
 
     levels = {
@@ -127,6 +105,7 @@ def onnx_session(path: Path, threads: int = 0, optimization: str = "all"):
     options.graph_optimization_level = levels[optimization]
     options.intra_op_num_threads = threads
     options.inter_op_num_threads = 1
+    options.add_session_config_entry("session.intra_op.allow_spinning", "1" if spinning else "0")
     return onnxruntime.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
 
 
@@ -211,98 +190,3 @@ def sha256_of(*paths: Path) -> str:
             for block in iter(lambda: fh.read(1 << 20), b""):
                 digest.update(block)
     return digest.hexdigest()
-
-
-def cloud_encoder_entry(cloud_cfg: CloudNetworkConfigs) -> dict[str, object]:
-    """The manifest's cloud_encoder: the file and the preprocessing baked into it. `point_cloud_range` is the box
-    outside which no point reaches the network (the service refuses a cloud with no point inside it)."""
-    entry: dict[str, object] = {"file": CLOUD_FILE}
-    if isinstance(cloud_cfg, RangeImageNetworkConfig):
-        reach = cloud_cfg.range_image.max_range_m
-        entry["point_cloud_range"] = [-reach, -reach, -reach, reach, reach, reach]
-        entry["range_image"] = dataclasses.asdict(cloud_cfg.range_image)
-        return entry
-    voxel = cloud_cfg.voxel
-    entry.update({"point_cloud_range": [*voxel.range_min, *voxel.range_max], "voxel_size": list(voxel.voxel_size),
-                  "max_points_per_voxel": voxel.max_points, "max_voxels": voxel.max_voxels})
-    if isinstance(cloud_cfg, CloudNetworkConfig):
-        entry["projection"] = cloud_cfg.projection
-    return entry
-
-
-def build_manifest(
-    run_dir: Path, cloud_cfg: CloudNetworkConfigs, image_cfg: ImageNetworkConfig, calibration: Calibration,
-    folder: Path, parity: Parity,
-) -> dict[str, object]:
-    return {
-        "format": FORMAT,
-        "method": cloud_network_name(cloud_cfg),
-        "descriptor_dim": image_cfg.descriptor_dim,
-        "metric": "l2",
-        "normalized": image_cfg.normalize,
-        "image_encoder": {"file": IMAGE_FILE, "input": IMAGE_INPUT, "output": IMAGE_OUTPUT,
-                          "width": image_cfg.image_width, "height": image_cfg.image_height},
-        "cloud_encoder": cloud_encoder_entry(cloud_cfg),
-        "camera": {k: (list(map(list, v)) if k == "lidar_to_camera" else v) for k, v in dataclasses.asdict(calibration).items()},
-        "model_hash": sha256_of(folder / IMAGE_FILE, folder / CLOUD_FILE),
-        "source": {
-            "run": Path(run_dir).resolve().name,
-            "path": str(Path(run_dir).resolve()),
-            "config_sha256": sha256_of(Path(run_dir) / CONFIG_NAME),
-            # the two checkpoints the encoders come from, image then cloud, hashed in that order
-            "checkpoint_sha256": sha256_of(*checkpoints(run_dir)),
-        },
-        "parity": parity.figures(),
-    }
-
-
-def checkpoints(run_dir: Path) -> tuple[Path, Path]:
-    return checkpoint_path(run_dir, IMAGE_STAGE), checkpoint_path(run_dir, GLOBAL_STAGE)
-
-
-def export_run(
-    run_dir: Path, out: Path, samples: int = 16, overwrite: bool = False, progress: bool = True,
-    device: torch.device | str = "cpu",
-) -> dict[str, object]:
-    """Write the artifact folder of a trained run to `out` once parity holds; returns the manifest. The encoders are
-    exported from the CPU, so the artifacts load on a CPU; `device` runs the eager side of the parity check."""
-    run_dir, out = Path(run_dir), Path(out)
-    if out.exists() and not overwrite:
-        raise VxpError(f"export: {out} already exists; remove it or pass --force to replace it")
-    dataset_path = run_dataset(run_dir)
-    for path in checkpoints(run_dir):
-        if not path.is_file():
-            raise VxpError(f"export: {path} is missing; train every stage of the run first (`vxp train all`)")
-    dataset = read_dataset(dataset_path)
-    indices = parity_samples(dataset, samples)
-    image_net, image_cfg = load_image_network(run_dir)
-    cloud_net, cloud_cfg, calibration = load_cloud_checkpoint(checkpoints(run_dir)[1])
-
-    out.parent.mkdir(parents=True, exist_ok=True)
-    staging = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
-    os.chmod(staging, 0o755)  # mkdtemp makes it private; the service may run as another user
-    try:
-        export_image_encoder(image_net, image_cfg.image_height, image_cfg.image_width, staging / IMAGE_FILE)
-        export_cloud_encoder(cloud_net, staging / CLOUD_FILE)
-        parity = check_parity(image_net, image_cfg, cloud_net, staging, dataset, indices, progress, device)
-        failures = parity.failures()
-        if failures:
-            shown = "; ".join(failures[:5]) + (f"; and {len(failures) - 5} more" if len(failures) > 5 else "")
-            raise VxpError(f"export: parity failed, nothing written to {out}: {shown}")
-        manifest = build_manifest(run_dir, cloud_cfg, image_cfg, calibration, staging, parity)
-        (staging / MANIFEST_FILE).write_text(json.dumps(manifest, indent=2) + "\n", encoding="utf-8")
-        _move_into_place(staging, out)
-    finally:
-        shutil.rmtree(staging, ignore_errors=True)
-    return manifest
-
-
-def _move_into_place(staging: Path, out: Path) -> None:
-    """Rename the finished folder to `out` (a directory cannot be renamed over a non-empty one: move it aside)."""
-    old = None
-    if out.exists():
-        old = out.with_name(f".{out.name}.old-{os.getpid()}")
-        os.replace(out, old)
-    os.replace(staging, out)
-    if old is not None:
-        shutil.rmtree(old, ignore_errors=True)

@@ -26,6 +26,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seed-map", default="demo", help="name of the map the seed archive fills (default demo)")
     parser.add_argument("--seed-modality", default="cloud", choices=["image", "cloud"],
                         help="what the seed map holds (default cloud: query it with camera images, 2D-3D)")
+    parser.add_argument("--image-encoder", metavar="NAME",
+                        help="fp32, a faster variant the artifact folder ships (its manifest lists them), or auto: the"
+                        " shipped variant measured fastest at export, else fp32 (or VXP_IMAGE_ENCODER; default auto)")
     parser.add_argument("--log-level", default="info", choices=["critical", "error", "warning", "info", "debug"])
     # uvicorn's own choices; auto takes httptools and uvloop, which install with the service
     parser.add_argument("--http", default="auto", choices=["auto", "h11", "httptools"],
@@ -37,7 +40,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 # The settings that have a command-line option; the others come from VXP_* environment variables only.
-OPTIONS = ("artifacts", "store", "seed_archive", "seed_map", "seed_modality")
+OPTIONS = ("artifacts", "store", "seed_archive", "seed_map", "seed_modality", "image_encoder")
 
 
 def build_settings(options: Mapping[str, object], environ: Mapping[str, str] | None = None) -> Settings:
@@ -62,12 +65,14 @@ def serve(settings: Settings, args: argparse.Namespace) -> int:
     """Check the settings' folders, then run the service with them on args.host, args.port."""
     import uvicorn
 
-    from service.encoders import check_artifacts
+    from service.encoders import check_artifacts, choose_image_encoder
     from service.main import create_app
     from service.store import StoreLock
 
     try:
-        check_artifacts(settings.artifacts)  # the common mistakes as one line here, not a trace from the lifespan
+        # the common mistakes as one line here, not a trace from the lifespan
+        manifest = check_artifacts(settings.artifacts)
+        image_encoder, image_file = choose_image_encoder(settings.artifacts, manifest, settings.image_encoder)
         if settings.seed_archive is not None and not settings.seed_archive.is_file():
             raise ConfigError(f"the seed archive {settings.seed_archive} does not exist")
         StoreLock(settings.store).release()  # a store in use as one line here; the service takes it for good
@@ -75,6 +80,7 @@ def serve(settings: Settings, args: argparse.Namespace) -> int:
         return fail(str(err))
     except OSError as err:
         return fail(f"cannot use the store {settings.store}: {err.strerror}")
+    print(f"vxp serve: image encoder {image_encoder} ({image_file})", file=sys.stderr)
     if not settings.admin_token:
         print("vxp serve: no admin token (VXP_ADMIN_TOKEN): the service is read-only", file=sys.stderr)
     uvicorn.run(create_app(settings), host=args.host, port=args.port, log_level=args.log_level, http=args.http,

@@ -19,8 +19,21 @@ from service.batching import MicroBatcher
 from service.errors import BadInput, ConfigError
 from service.profiles import TrainingCamera
 
-# format -> the methods it can hold: 1 is VXP's alone (written before the baselines, issue 22), 2 names its method
-ARTIFACT_FORMATS = {"vxp-artifacts/1": ("vxp",), "vxp-artifacts/2": ("vxp", "cattaneo", "liploc")}
+# format -> the methods it can hold: 1 is VXP's alone (written before the baselines, issue 22), 2 names its method,
+# 3 may ship faster variants of the image encoder (issue 23)
+ALL_METHODS = ("vxp", "cattaneo", "liploc")
+ARTIFACT_FORMATS = {"vxp-artifacts/1": ("vxp",), "vxp-artifacts/2": ALL_METHODS, "vxp-artifacts/3": ALL_METHODS}
+FP32 = "fp32"  # the name of image_encoder.onnx among the variants
+AUTO = "auto"  # the shipped variant with the largest measured speed-up, else fp32
+
+
+@dataclass(frozen=True)
+class ImageVariant:
+    """A faster form of the image encoder that `vxp export` measured and shipped (export/variants.py)."""
+
+    file: str
+    sha256: str
+    speedup: float  # x fp32, on the exporting machine
 
 
 @dataclass(frozen=True)
@@ -37,6 +50,7 @@ class Manifest:
     point_cloud_range: tuple[float, float, float, float, float, float]
     camera: TrainingCamera
     model_hash: str
+    image_variants: dict[str, ImageVariant]  # name -> variant (format 3; none before)
 
     @classmethod
     def read(cls, folder: Path) -> Manifest:
@@ -65,10 +79,12 @@ class Manifest:
                 point_cloud_range=tuple(float(v) for v in cloud["point_cloud_range"]),  # type: ignore[arg-type]
                 camera=TrainingCamera(**{key: raw["camera"][key] for key in TrainingCamera.__dataclass_fields__}),
                 model_hash=str(raw["model_hash"]).removeprefix("sha256:"),
+                image_variants={name: ImageVariant(str(v["file"]), str(v["sha256"]), float(v["speedup"]))
+                                for name, v in image.get("variants", {}).items()},
             )
         except FileNotFoundError:
             raise ConfigError(f"{path} does not exist: --artifacts must be a folder written by `vxp export`") from None
-        except (json.JSONDecodeError, KeyError, TypeError, ValueError) as err:
+        except (json.JSONDecodeError, KeyError, TypeError, ValueError, AttributeError) as err:
             raise ConfigError(f"{path} is not a valid artifact manifest: {err!r}") from None
 
 
@@ -78,6 +94,27 @@ def model_hash(folder: Path, manifest: Manifest) -> str:
     for name in (manifest.image_file, manifest.cloud_file):
         digest.update((folder / name).read_bytes())
     return digest.hexdigest()
+
+
+def choose_image_encoder(folder: Path, manifest: Manifest, wanted: str) -> tuple[str, str]:
+    """The name and file of the image encoder to load: `wanted` is fp32, a shipped variant, or auto (the shipped
+    variant with the largest speed-up, else fp32). A variant's file must match the sha256 its manifest records."""
+    if wanted == AUTO:
+        wanted = max(manifest.image_variants, key=lambda n: manifest.image_variants[n].speedup, default=FP32)
+    if wanted == FP32:
+        return FP32, manifest.image_file
+    variant = manifest.image_variants.get(wanted)
+    if variant is None:
+        raise ConfigError(f"VXP_IMAGE_ENCODER={wanted}: {folder / 'manifest.json'} ships no such image encoder; choose"
+                          f" from {', '.join([AUTO, FP32, *manifest.image_variants])}")
+    path = folder / variant.file
+    if not path.is_file():
+        raise ConfigError(f"{path} does not exist (image encoder variant {wanted} in manifest.json)")
+    actual = hashlib.sha256(path.read_bytes()).hexdigest()
+    if actual != variant.sha256:
+        raise ConfigError(f"{path}: its sha256 is {actual}, manifest.json says {variant.sha256};"
+                          " the folder was modified after export")
+    return wanted, variant.file
 
 
 def check_artifacts(folder: Path) -> Manifest:
@@ -97,23 +134,23 @@ def check_artifacts(folder: Path) -> Manifest:
 
 class Encoders:
     """Loaded encoders; `encode` is safe to call from many threads (onnxruntime and TorchScript inference are).
-    Concurrent image encodes run together, up to `image_batch` images in one ONNX call (service/batching.py)."""
+    Concurrent image encodes run together, up to `image_batch` images in one ONNX call (service/batching.py).
+    `image_encoder` picks fp32 or a shipped variant (choose_image_encoder); `self.image_encoder` names the one loaded."""
 
     def __init__(self, folder: Path, threads: int, image_batch: int = 1, batch_window_s: float = 0.0,
-                 spinning: bool = False) -> None:
+                 spinning: bool = False, image_encoder: str = AUTO) -> None:
         import onnxruntime
         import torch
 
         self.manifest = check_artifacts(folder)
+        self.image_encoder, image_file = choose_image_encoder(folder, self.manifest, image_encoder)
         options = onnxruntime.SessionOptions()
         options.intra_op_num_threads = threads
         options.inter_op_num_threads = 1
         # Idle intra-op threads sleep unless `spinning`: under load, spinning takes the cores that the other
         # requests' decoding needs (benchmarks/service-load.md).
         options.add_session_config_entry("session.intra_op.allow_spinning", "1" if spinning else "0")
-        self._image = onnxruntime.InferenceSession(
-            str(folder / self.manifest.image_file), options, providers=["CPUExecutionProvider"]
-        )
+        self._image = onnxruntime.InferenceSession(str(folder / image_file), options, providers=["CPUExecutionProvider"])
         torch.set_num_threads(threads)
         self._torch = torch
         self._cloud = torch.jit.load(str(folder / self.manifest.cloud_file), map_location="cpu").eval()

@@ -111,7 +111,7 @@ class Retrieval:
         self.settings = settings
         self.limits = Limits(settings.max_points, settings.max_image_pixels)
         self.encoders = Encoders(settings.artifacts, settings.threads, settings.image_batch,
-                                 settings.batch_window_ms / 1e3, settings.onnx_spinning)
+                                 settings.batch_window_ms / 1e3, settings.onnx_spinning, settings.image_encoder)
         faiss.omp_set_num_threads(settings.threads)
         self.store = Store(settings.store)
         self.index_folder = settings.store / "indexes"

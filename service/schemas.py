@@ -37,6 +37,8 @@ class Ready(BaseModel):
     method: str = Field("", description="The method of the loaded encoders: vxp, or a baseline (cattaneo, liploc).",
                         examples=["vxp"])
     descriptor_dim: int = Field(examples=[256])
+    image_encoder: str = Field("", description="The image encoder loaded: fp32, or a faster variant the artifact folder"
+                               " ships (VXP_IMAGE_ENCODER).", examples=["fp32", "int8-dynamic"])
     maps: int = Field(description="Maps whose index is loaded.", examples=[2])
 
 

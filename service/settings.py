@@ -7,15 +7,13 @@ from dataclasses import MISSING, dataclass, fields
 from pathlib import Path
 
 from service.errors import ConfigError
+from vxp.host import CORES
 
 ENV_PREFIX = "VXP_"
 ADMIN_TOKEN_ENV = "VXP_ADMIN_TOKEN"
 
 MIB = 1 << 20
 MAY_BE_ZERO = {"VXP_BATCH_WINDOW_MS"}
-# More intra-op threads than cores makes a lone query's parallel regions wait for descheduled threads
-# (benchmarks/service-load.md).
-CORES = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
 
 
 @dataclass(frozen=True)
@@ -34,12 +32,17 @@ class Settings:
     max_unpacked_bytes: int = 8192 * MIB  # sum of an archive's member sizes (archive bombs)
     max_tile_bytes: int = 2048 * MIB  # one georeferenced tile in an archive
     max_georeferenced_points: int = 100_000_000  # points of all tiles of one georeferenced job (32 bytes each)
+    # More intra-op threads than cores makes a lone query's parallel regions wait for descheduled threads
+    # (benchmarks/service-load.md).
     threads: int = CORES  # intra-op threads of onnxruntime, torch and FAISS (default: the cores this process may use)
     # Micro-batching is off by default: with the CPU model on 2 cores it lost throughput (benchmarks/service-load.md).
     image_batch: int = 1  # concurrent image encodes run together in one ONNX call, at most this many (1: one each)
     search_batch: int = 1  # concurrent searches of one map run together in one FAISS call, at most this many
     batch_window_ms: float = 0.0  # how long a batch waits for more (0: only requests already waiting join it)
     onnx_spinning: bool = False  # idle ONNX intra-op threads spin (onnxruntime's default); off, they sleep
+    # fp32 (image_encoder.onnx), a variant the artifact folder ships (int8-dynamic, int8-static), or auto: the
+    # shipped variant that `vxp export` measured fastest, else fp32 (docs/artifacts.md)
+    image_encoder: str = "auto"
     jpeg_draft: bool = True  # JPEG decoded at the smallest DCT scale that still fills the encoder's input; false: whole
     index_save_seconds: float = 2.0  # how often changed FAISS indexes are written back (they are derived data)
     seed_archive: Path | None = None  # a bulk archive (places.csv + files) to fill `seed_map` on first start

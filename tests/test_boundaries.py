@@ -1,9 +1,10 @@
 """The one-way rules between the packages, read from every import statement of the code (module level and inside
 functions), and the service's own import closure at run time.
 
-    service  -> vxp.fsio only              (the service knows the model only through the artifact folder)
-    model    -> vxp.fsio only              (training does not lean on the server or the command line)
-    export   -> model (not model.train)    (it loads networks through model.nets.loaders)
+    service  -> vxp.fsio, vxp.host only    (the service knows the model only through the artifact folder)
+    model    -> vxp.fsio, vxp.host only    (training does not lean on the server or the command line)
+    export   -> model (not model.train)    (it loads networks through model.nets.loaders; it scores the image
+                                            encoder variants with model.eval's recall, as `vxp eval` does)
     model.nets  -> model.data, config, errors   (networks do not know how they are trained or evaluated)
     model.data, model.convert, model.synth -> no networks, training or evaluation
     model.eval  -> not model.train          (it builds networks through their loaders)
@@ -19,7 +20,7 @@ from pathlib import Path
 
 REPOSITORY = Path(__file__).resolve().parents[1]
 PACKAGES = ("model", "export", "service", "vxp")
-SHARED = "vxp.fsio"
+SHARED = ("vxp.fsio", "vxp.host")  # file writes, and what machine this is
 
 # module prefix -> prefixes it must not import (the first matching rule, longest prefix first, applies)
 FORBIDDEN: dict[str, tuple[str, ...]] = {
@@ -30,7 +31,7 @@ FORBIDDEN: dict[str, tuple[str, ...]] = {
     "model.synth": ("model.nets", "model.train", "model.eval", "export", "service", "vxp"),
     "model.eval": ("model.train", "export", "service", "vxp"),
     "model": ("export", "service", "vxp"),
-    "export": ("model.train", "model.eval", "service", "vxp"),
+    "export": ("model.train", "service", "vxp"),
 }
 
 
@@ -61,7 +62,7 @@ def violations(module: str, source: str) -> list[str]:
     return [
         f"{line}: {module} imports {imported}"
         for line, imported in _imports(source)
-        if not (_within(imported, SHARED) or imported == "vxp") and any(_within(imported, bad) for bad in rule)
+        if not (any(_within(imported, shared) for shared in SHARED) or imported == "vxp") and any(_within(imported, bad) for bad in rule)
     ]
 
 
@@ -89,7 +90,7 @@ def test_the_running_service_loads_neither_model_nor_export() -> None:
     code = (
         "import sys, service.main, service.cli, service.jobs, service.encoders, service.formats\n"
         "bad = sorted(m for m in sys.modules if m.split('.')[0] in ('model', 'export') or"
-        " (m.startswith('vxp') and m not in ('vxp', 'vxp.fsio')))\n"
+        f" (m.startswith('vxp') and m not in ('vxp', *{SHARED!r})))\n"
         "print(','.join(bad))\n"
     )
     result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, cwd=REPOSITORY)

@@ -28,6 +28,7 @@ def ready(request: Request) -> JSONResponse:
         model_hash=retrieval.model_hash if retrieval else "",
         method=retrieval.encoders.manifest.method if retrieval else "",
         descriptor_dim=retrieval.dim if retrieval else 0,
+        image_encoder=retrieval.encoders.image_encoder if retrieval else "",
         maps=len(retrieval.store.list_maps()) if is_ready else 0,
     )
     return JSONResponse(body.model_dump(), status_code=200 if is_ready else 503)

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import pytest
 
-from export.artifacts import export_run
+from export.folder import export_run
 
 
 @pytest.fixture(scope="session")

@@ -15,7 +15,7 @@ import pytest
 import torch
 
 from export import artifacts as art
-from export import cli
+from export import cli, folder
 from model.data.format import read_dataset
 from model.data.loading import ImageCache, cloud_tensor
 from model.errors import VxpError
@@ -117,10 +117,10 @@ def test_parity_failure_writes_nothing_and_names_the_sample(trained: Path, tmp_p
         network = type(network)(network.backbone, network.head.in_features, network.head.out_features).eval()
         real_export(network, height, width, path)
 
-    monkeypatch.setattr(art, "export_image_encoder", perturbed)
+    monkeypatch.setattr(folder, "export_image_encoder", perturbed)
     out = tmp_path / "artifacts"
     with pytest.raises(VxpError, match=r"parity failed, nothing written.*image encoder cosine -?\d\.\d+ < 0\.999 on sample \S+/\d+"):
-        art.export_run(trained, out, samples=4, progress=False)
+        folder.export_run(trained, out, samples=4, progress=False)
     assert list(tmp_path.iterdir()) == []  # neither the folder nor its staging copy
 
 
@@ -151,4 +151,4 @@ def test_cli_refuses_an_existing_folder_unless_forced(artifacts: Path, trained: 
     # Same run, same weights: the exported encoders are byte-identical, so maps stay valid across re-exports.
     assert json.loads((out / "manifest.json").read_text())["model_hash"] == json.loads((artifacts / "manifest.json").read_text())["model_hash"]
     with pytest.raises(VxpError, match="not a VXP run folder"):
-        art.export_run(tmp_path / "nothing", tmp_path / "x", progress=False)
+        folder.export_run(tmp_path / "nothing", tmp_path / "x", progress=False)

@@ -9,7 +9,8 @@ from __future__ import annotations
 import argparse
 import importlib
 import os
-import platform
+
+from vxp.host import cpu_model
 
 BENCHMARKS: dict[str, tuple[str, str]] = {
     "synthetic": ("vxp.bench.synthetic", "train and evaluate VXP and its ablations on the small synthetic town"),
@@ -42,12 +43,6 @@ def run(args: argparse.Namespace) -> int:
 
 def machine() -> str:
     """The CPU, cores and torch threads, for a report's header."""
-    cpu = platform.processor() or platform.machine()
-    try:
-        model = next(line.split(":", 1)[1].strip() for line in open("/proc/cpuinfo") if line.startswith("model name"))
-        cpu = model
-    except (OSError, StopIteration):
-        pass
     import torch  # imported here: `vxp bench` itself loads no framework
 
-    return f"{cpu}, {os.cpu_count()} cores visible, torch {torch.__version__}, {torch.get_num_threads()} threads"
+    return f"{cpu_model()}, {os.cpu_count()} cores visible, torch {torch.__version__}, {torch.get_num_threads()} threads"

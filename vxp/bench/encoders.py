@@ -39,8 +39,8 @@ from export.artifacts import (
     export_image_encoder,
     onnx_session,
 )
+from export.variants import calibration_images, quantize_dynamic, quantize_static
 from model.data.format import Calibration, PlaceDataset, load_cloud, read_dataset
-from model.data.geometry import train_test_split
 from model.data.loading import ImageCache, cloud_tensor, resize_image
 from model.errors import VxpError
 from model.nets.cloud_network import CloudNetwork
@@ -50,7 +50,6 @@ from vxp.bench import machine
 
 VIT_S8_GFLOP = 45.0  # per 224 x 224 image (the issue's figure)
 PAPER_IMAGE = "image, paper ViT-S/8 224"
-CALIBRATION_IMAGES = 64  # static int8: training images its activation ranges are calibrated on
 TARGET_P50_MS, TARGET_SPEEDUP = 120.0, 2.0  # the issue's targets for the paper-size image encoder on 2 cores
 
 
@@ -80,37 +79,6 @@ def matmul_gflops(dtype: torch.dtype, size: int = 1024, repeats: int = 10) -> fl
     a, b = torch.randn(size, size).to(dtype), torch.randn(size, size).to(dtype)
     median_ms, _ = latency(lambda: torch.matmul(a, b), 2, repeats)
     return 2 * size**3 / (median_ms * 1e-3) / 1e9
-
-
-def quantized(source: Path, out: Path, weight_type: str) -> Path:
-    """ONNX Runtime dynamic int8 quantisation of the MatMul / Gemm weights (activations uint8 per call). Conv is
-    left in fp32: per-tensor ConvInteger wrecks MobileNet's depthwise layers (benchmarks/encoders.md)."""
-    from onnxruntime.quantization import QuantType, quantize_dynamic
-
-    weights = QuantType.QUInt8 if weight_type == "uint8" else QuantType.QInt8
-    quantize_dynamic(str(source), str(out), weight_type=weights, op_types_to_quantize=["MatMul", "Gemm"])
-    return out
-
-
-def quantized_static(source: Path, out: Path, calibration: np.ndarray) -> Path:
-    """ONNX Runtime static int8 in QDQ form, Conv included: uint8 activations whose scales are calibrated (min-max)
-    on `calibration` (uint8 N x H x W x 3 training images), per-channel int8 weights."""
-    from onnxruntime.quantization import CalibrationDataReader, QuantFormat, QuantType, quantize_static
-    from onnxruntime.quantization.shape_inference import quant_pre_process
-
-    class Images(CalibrationDataReader):
-        def __init__(self) -> None:
-            self.batches = iter(calibration[i : i + 1] for i in range(len(calibration)))
-
-        def get_next(self) -> dict[str, np.ndarray] | None:
-            batch = next(self.batches, None)
-            return None if batch is None else {IMAGE_INPUT: batch}
-
-    prepared = out.with_suffix(".prepared.onnx")
-    quant_pre_process(str(source), str(prepared))
-    quantize_static(str(prepared), str(out), Images(), quant_format=QuantFormat.QDQ, activation_type=QuantType.QUInt8,
-                    weight_type=QuantType.QInt8, per_channel=True)
-    return out
 
 
 ImageVariant = tuple[str, Callable[[np.ndarray], np.ndarray]]
@@ -149,11 +117,11 @@ def image_variants(encoder: ImageEncoder, onnx_path: Path, work: Path, threads: 
         (f"ORT fp32, basic graph opts, {threads} thread(s)", ort(onnx_path, threads, "basic")),
         (f"ORT fp32, all graph opts, {threads} thread(s)", ort(onnx_path, threads)),
         (f"ORT fp32, all graph opts, {other} thread(s)", ort(onnx_path, other)),
-        ("ORT int8 dynamic MatMul/Gemm (uint8 weights)", ort(quantized(onnx_path, work / "u8.onnx", "uint8"), threads)),
-        ("ORT int8 dynamic MatMul/Gemm (int8 weights)", ort(quantized(onnx_path, work / "s8.onnx", "int8"), threads)),
+        ("ORT int8 dynamic MatMul/Gemm (uint8 weights)", ort(quantize_dynamic(onnx_path, work / "u8.onnx", "uint8"), threads)),
+        ("ORT int8 dynamic MatMul/Gemm (int8 weights)", ort(quantize_dynamic(onnx_path, work / "s8.onnx", "int8"), threads)),
     ]
     if calibration is not None:
-        static = quantized_static(onnx_path, work / "qdq.onnx", calibration)
+        static = quantize_static(onnx_path, work / "qdq.onnx", calibration)
         variants.append((f"ORT int8 static QDQ, Conv included ({len(calibration)} training images)", ort(static, threads)))
     return variants
 
@@ -272,9 +240,7 @@ def _cpu_preset_sections(
 ) -> tuple[dict[str, list[Timing]], dict[str, tuple[float, float]], np.ndarray]:
     """The artifact's own networks: eager from the run, exported from the folder. Also returns the real images."""
     image_net, image_cfg = load_image_network(run_dir)
-    train_idx, _ = train_test_split(dataset)
-    calibration = ImageCache(dataset, train_idx[np.linspace(0, len(train_idx) - 1, CALIBRATION_IMAGES).astype(int)],
-                             image_cfg.image_width, image_cfg.image_height, progress=False).images
+    calibration = calibration_images(dataset, image_cfg.image_width, image_cfg.image_height)
     variants = image_variants(ImageEncoder(image_net).eval(), args.artifacts / IMAGE_FILE, work, args.threads, with_bf16,
                               calibration)
     images = sample_images(dataset, args.agreement_images, image_cfg.image_width, image_cfg.image_height)

@@ -1,0 +1,93 @@
+"""`vxp export` tries faster image encoders (export/variants.py) and ships one only past the bar: the speed-up over
+fp32 on this machine and the R@1 change on the run's dataset, both recorded in the manifest."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from pathlib import Path
+
+import numpy as np
+import onnxruntime
+import pytest
+
+from export import cli
+from export.folder import export_run
+from export.variants import CANDIDATES, MAX_RECALL_CHANGE, MIN_SPEEDUP, RECALL_MODES, VariantCheck
+from model.data.format import read_dataset
+from model.data.loading import ImageCache
+from model.errors import VxpError
+from model.train.run_config import read_run_config
+from service.encoders import Encoders
+
+
+def test_every_candidate_is_measured_and_shipped_only_past_the_bar(artifacts: Path) -> None:
+    manifest = json.loads((artifacts / "manifest.json").read_text())
+    assert manifest["format"] == "vxp-artifacts/3"
+    checks = manifest["variant_checks"]
+    assert (checks["min_speedup"], checks["max_recall_change"]) == (MIN_SPEEDUP, MAX_RECALL_CHANGE)
+    assert list(checks["candidates"]) == list(CANDIDATES) and checks["machine"] and checks["threads"] >= 1
+    shipped = manifest["image_encoder"]["variants"]
+    references = set()
+    for name, figures in checks["candidates"].items():
+        assert figures["speedup"] == pytest.approx(figures["fp32_ms"] / figures["ms"], rel=1e-2)
+        assert set(figures["recall_at_1"]) == set(RECALL_MODES)
+        references.add(tuple(f for f, _ in figures["recall_at_1"].values()))
+        assert 0 < figures["min_cosine"] <= 1
+        passes = figures["speedup"] >= MIN_SPEEDUP and figures["recall_change"] <= MAX_RECALL_CHANGE
+        assert figures["shipped"] == passes == (name in shipped)
+        path = artifacts / f"image_encoder.{name}.onnx"
+        assert path.is_file() == passes
+        if passes:
+            assert shipped[name]["sha256"] == hashlib.sha256(path.read_bytes()).hexdigest()
+        else:
+            assert figures["refused"]
+    assert len(references) == 1  # every variant is compared with the same fp32 figures
+
+
+def test_a_variant_past_the_bar_is_shipped_and_the_service_loads_it(trained: Path, tmp_path: Path) -> None:
+    out = tmp_path / "artifacts"
+    manifest = export_run(trained, out, samples=4, progress=False, variants=("int8-dynamic",), min_speedup=0.0,
+                          max_recall_change=100.0, threads=1)
+    entry = manifest["image_encoder"]["variants"]["int8-dynamic"]
+    path = out / "image_encoder.int8-dynamic.onnx"
+    assert entry["file"] == path.name and entry["sha256"] == hashlib.sha256(path.read_bytes()).hexdigest()
+    assert list(manifest["variant_checks"]["candidates"]) == ["int8-dynamic"]
+    # the model hash is the fp32 model's: maps filled before the switch stay valid
+    both = (out / "image_encoder.onnx").read_bytes() + (out / "cloud_encoder.pt").read_bytes()
+    assert manifest["model_hash"] == hashlib.sha256(both).hexdigest()
+    dataset = read_dataset(read_run_config(trained).dataset)
+    width, height = manifest["image_encoder"]["width"], manifest["image_encoder"]["height"]
+    image = ImageCache(dataset, [2], width, height, progress=False).images[0]
+    encoders = Encoders(out, threads=1)  # auto: the one shipped variant
+    try:
+        assert encoders.image_encoder == "int8-dynamic"
+        descriptor, _ = encoders.encode_image(image)
+    finally:
+        encoders.close()
+    session = onnxruntime.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+    np.testing.assert_allclose(descriptor, session.run(["descriptor"], {"image": image[None]})[0][0], rtol=1e-5, atol=1e-6)
+
+
+def test_refusal_names_each_failed_condition() -> None:
+    recall = {"2D-3D": (50.0, 49.0), "3D-2D": (40.0, 40.2), "2D-2D": (90.0, 90.0)}
+    fast = VariantCheck("int8-static", fp32_ms=3.0, ms=2.0, min_cosine=0.99, recall_at_1=recall)
+    assert fast.speedup == 1.5 and fast.recall_change == pytest.approx(1.0)
+    assert fast.refusal(1.3, 0.5) == "R@1 changes by 1.0 points (> 0.5)"
+    assert fast.refusal(1.3, 1.0) is None
+    slow = VariantCheck("int8-dynamic", fp32_ms=3.0, ms=3.1, min_cosine=0.99, recall_at_1={"2D-3D": (50.0, float("nan"))})
+    assert slow.refusal(1.3, 0.5) == "0.97x fp32 (< 1.3x); R@1 changes by nan points (> 0.5)"
+
+
+def test_cli_variants_none_exports_fp32_alone(trained: Path, tmp_path: Path, capsys) -> None:
+    import argparse
+
+    parser = argparse.ArgumentParser()
+    cli.add_arguments(parser)
+    out = tmp_path / "fp32"
+    assert cli.run(parser.parse_args([str(trained), "--out", str(out), "--samples", "4", "--variants", "none", "--quiet"])) == 0
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert manifest["image_encoder"]["variants"] == {} and "variant_checks" not in manifest
+    assert "image encoder int8" not in capsys.readouterr().out
+    with pytest.raises(VxpError, match="--variants none cannot be combined"):
+        cli.run(parser.parse_args([str(trained), "--out", str(tmp_path / "x"), "--variants", "none", "int8-dynamic"]))

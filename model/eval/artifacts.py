@@ -24,8 +24,9 @@ def is_artifact_folder(path: Path) -> bool:
 
 
 def artifact_descriptors(folder: Path, dataset: PlaceDataset, modality: str, progress: bool = True,
-                         batch_size: int = 32) -> dict[str, np.ndarray]:
-    """Per run of the dataset, one descriptor row per sample (in the run's sample order)."""
+                         batch_size: int = 32, image_encoder: str = "fp32") -> dict[str, np.ndarray]:
+    """Per run of the dataset, one descriptor row per sample (in the run's sample order). `image_encoder`: fp32
+    (image_encoder.onnx) or a variant the folder ships (its manifest's image_encoder.variants)."""
     try:
         manifest = json.loads((Path(folder) / MANIFEST_NAME).read_text())
         image, cloud = manifest["image_encoder"], manifest["cloud_encoder"]
@@ -34,7 +35,11 @@ def artifact_descriptors(folder: Path, dataset: PlaceDataset, modality: str, pro
     if modality == "image":
         import onnxruntime
 
-        session = onnxruntime.InferenceSession(str(Path(folder) / image["file"]), providers=["CPUExecutionProvider"])
+        shipped = image.get("variants", {})
+        if image_encoder != "fp32" and image_encoder not in shipped:
+            raise VxpError(f"{folder} ships no image encoder {image_encoder!r}; it has {', '.join(['fp32', *shipped])}")
+        file = image["file"] if image_encoder == "fp32" else shipped[image_encoder]["file"]
+        session = onnxruntime.InferenceSession(str(Path(folder) / file), providers=["CPUExecutionProvider"])
 
         def encode(indices: np.ndarray) -> np.ndarray:
             images = ImageCache(dataset, indices, image["width"], image["height"], progress=False).images

@@ -132,9 +132,11 @@ def run_descriptors(
 def evaluate_run(
     run_dir: Path, dataset: PlaceDataset, modes: list[str] | None = None, out_dir: Path | None = None,
     progress: bool = True, device: torch.device | str = "cpu", queries: str = "test-regions",
+    image_encoder: str = "fp32",
 ) -> dict[str, Evaluation]:
     """Evaluate the given modes (default: all four) and write the JSON, markdown and plots. `queries`: the
-    samples in the test regions, or "all" of them (a town held out of training)."""
+    samples in the test regions, or "all" of them (a town held out of training). `image_encoder`: which image
+    encoder of an artifact folder (fp32 or a shipped variant)."""
     modes = list(MODES) if modes is None else modes
     unknown = [m for m in modes if m not in MODES]
     if unknown:
@@ -144,7 +146,8 @@ def evaluate_run(
     runs = {run: RunSamples.from_dataset(dataset, run, queries) for run in dataset.runs}
     modalities = sorted({x for mode in modes for x in MODES[mode]})
     if is_artifact_folder(run_dir):  # a shipped model: its exported encoders, as the service runs them
-        descriptors = {m: artifact_descriptors(run_dir, dataset, m, progress) for m in modalities}
+        descriptors = {m: artifact_descriptors(run_dir, dataset, m, progress, image_encoder=image_encoder)
+                       for m in modalities}
     else:
         descriptors = {m: run_descriptors(run_dir, dataset, m, progress, device) for m in modalities}
     results = {}
@@ -172,6 +175,9 @@ def add_arguments(parser) -> None:
     parser.add_argument("--queries", choices=QUERY_SETS, default="test-regions",
                         help="which samples are queries: those in the test regions (default), or all (a dataset that"
                         " training never saw, such as a held-out town)")
+    parser.add_argument("--image-encoder", default="fp32", metavar="NAME",
+                        help="an artifact folder's image encoder: fp32 (default) or a variant it ships (int8-dynamic,"
+                        " int8-static), to check one on your own dataset")
     parser.add_argument("--out", type=Path, help="output folder (default RUN/eval)")
     parser.add_argument("--device", default="auto", help=f"where to compute the descriptors: {DEVICE_HELP}")
     parser.add_argument("--quiet", action="store_true", help="no progress bars")
@@ -183,9 +189,12 @@ def run(args) -> int:
 
     if args.dataset is None and is_artifact_folder(args.run):
         raise VxpError(f"{args.run} is an artifact folder: give the dataset to evaluate it on with --dataset")
+    if args.image_encoder != "fp32" and not is_artifact_folder(args.run):
+        raise VxpError(f"--image-encoder {args.image_encoder}: a run folder has one image network; pass an artifact"
+                       " folder of `vxp export` to evaluate its variants")
     dataset = read_dataset(args.dataset if args.dataset is not None else run_dataset(args.run))
     device = resolve_device(args.device)
     results = evaluate_run(args.run, dataset, args.modes, args.out, progress=not args.quiet, device=device,
-                           queries=args.queries)
+                           queries=args.queries, image_encoder=args.image_encoder)
     print(markdown_tables(results))
     return 0

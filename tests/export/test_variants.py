@@ -17,8 +17,10 @@ from export.variants import CANDIDATES, MAX_RECALL_CHANGE, MIN_SPEEDUP, RECALL_M
 from model.data.format import read_dataset
 from model.data.loading import ImageCache
 from model.errors import VxpError
+from model.eval.artifacts import artifact_descriptors
 from model.train.run_config import read_run_config
 from service.encoders import Encoders
+from vxp.cli import main
 
 
 def test_every_candidate_is_measured_and_shipped_only_past_the_bar(artifacts: Path) -> None:
@@ -67,6 +69,14 @@ def test_a_variant_past_the_bar_is_shipped_and_the_service_loads_it(trained: Pat
         encoders.close()
     session = onnxruntime.InferenceSession(str(path), providers=["CPUExecutionProvider"])
     np.testing.assert_allclose(descriptor, session.run(["descriptor"], {"image": image[None]})[0][0], rtol=1e-5, atol=1e-6)
+    # `vxp eval ARTIFACTS --image-encoder int8-dynamic` scores the variant (on any dataset)
+    run = dataset.runs[0]
+    images = ImageCache(dataset, dataset.run_indices(run), width, height, progress=False).images
+    scored = artifact_descriptors(out, dataset, "image", progress=False, image_encoder="int8-dynamic")[run]
+    np.testing.assert_allclose(scored, session.run(["descriptor"], {"image": images})[0], rtol=1e-4, atol=1e-5)
+    with pytest.raises(VxpError, match="ships no image encoder 'int8-static'; it has fp32, int8-dynamic"):
+        artifact_descriptors(out, dataset, "image", progress=False, image_encoder="int8-static")
+    assert main(["eval", str(trained), "--image-encoder", "int8-dynamic"]) == 2  # a run has one image network
 
 
 def test_refusal_names_each_failed_condition() -> None:

@@ -49,7 +49,7 @@ def test_cattaneo_trains_its_student_on_the_vxp_runs_teacher(town: Path, trained
     assert (run / "image" / "model.pt").read_bytes() == (trained / "image" / "model.pt").read_bytes()
     results, manifest = _evaluate_and_export(run, tmp_path)
     assert set(results) == {"2D-3D", "3D-2D", "2D-2D", "3D-3D"} and results["2D-3D"]["mean"]["num_evaluated"] > 0
-    assert manifest["format"] == "vxp-artifacts/2" and manifest["method"] == "cattaneo"
+    assert manifest["format"] == "vxp-artifacts/3" and manifest["method"] == "cattaneo"
     assert manifest["cloud_encoder"]["voxel_size"] == [1.5, 1.5, 1.5] and "projection" not in manifest["cloud_encoder"]
     encoders = Encoders(tmp_path / "artifacts", threads=1)
     descriptor, _ = encoders.encode_cloud(cloud_tensor(read_dataset(town), 0).numpy())

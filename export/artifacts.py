@@ -13,6 +13,10 @@ nearest-neighbour rankings of a small retrieval (all four modes among the checke
 from __future__ import annotations
 
 import hashlib
+import os
+import subprocess
+import sys
+import tempfile
 import warnings
 from dataclasses import dataclass
 from pathlib import Path
@@ -87,8 +91,30 @@ def export_image_encoder(network: ImageNetwork, height: int, width: int, path: P
         )
 
 
+# TorchScript writes a module's constants in the iteration order of a Python set of their names, so the file's
+# bytes, and with them the model hash that maps record, would change with each interpreter's string-hash seed. The
+# cloud encoder is therefore scripted in a fresh interpreter with this seed: one run exports the same bytes always.
+SCRIPT_HASH_SEED = "0"
+_SCRIPT_CHILD = (
+    "import sys, torch; from pathlib import Path; from export.artifacts import export_cloud_encoder;"
+    " export_cloud_encoder(torch.load(sys.argv[1], weights_only=False), Path(sys.argv[2]))"
+)
+
+
 def export_cloud_encoder(network: nn.Module, path: Path) -> None:
-    torch.jit.script(CloudEncoder(network).eval()).save(str(path))
+    """torch.jit.script of CloudEncoder(network), byte for byte the same for the same weights (SCRIPT_HASH_SEED)."""
+    if os.environ.get("PYTHONHASHSEED") == SCRIPT_HASH_SEED:
+        torch.jit.script(CloudEncoder(network).eval()).save(str(path))
+        return
+    with tempfile.TemporaryDirectory() as tmp:
+        pickled = Path(tmp) / "network.pt"
+        torch.save(network, pickled)
+        env = {**os.environ, "PYTHONHASHSEED": SCRIPT_HASH_SEED, "PYTHONPATH": os.pathsep.join(p for p in sys.path if p)}
+        child = subprocess.run([sys.executable, "-c", _SCRIPT_CHILD, str(pickled), str(path)], env=env,
+                               capture_output=True, text=True, check=False)
+    if child.returncode != 0:
+        last = (child.stderr.strip().splitlines() or ["no output"])[-1]
+        raise VxpError(f"export: scripting the cloud encoder failed: {last}")
 
 
 def onnx_session(path: Path, threads: int = 0, optimization: str = "all", spinning: bool = True):

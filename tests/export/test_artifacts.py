@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import hashlib
 import json
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -107,6 +108,22 @@ def test_cloud_encoder_loads_without_model_and_handles_bad_input(artifacts: Path
     np.testing.assert_allclose(out["out_of_range"], bias, rtol=1e-6, atol=1e-6)
     assert "N x 3 or N x 4" in out["errors"]["five_columns"] and "N x 3 or N x 4" in out["errors"]["one_dim"]
     assert "float32" in out["errors"]["int"]
+
+
+def test_the_cloud_encoder_has_the_same_bytes_whatever_the_interpreters_hash_seed(artifacts: Path, trained: Path,
+                                                                                     tmp_path: Path) -> None:
+    """TorchScript orders a module's constants by a set of names: without the fixed seed of the scripting
+    interpreter, a re-export in another process would change the model hash and orphan every map it filled."""
+    code = ("import sys; from pathlib import Path; from export.artifacts import export_cloud_encoder;"
+            " from model.nets.loaders import load_cloud_network;"
+            " export_cloud_encoder(load_cloud_network(Path(sys.argv[1])), Path(sys.argv[2]))")
+    for seed in ("1", "2"):  # seeds whose set orders differ (they gave different bytes before the fix)
+        out = tmp_path / seed / "cloud_encoder.pt"  # the file's name is inside it (the archive's folder)
+        out.parent.mkdir()
+        env = {**os.environ, "PYTHONHASHSEED": seed}
+        subprocess.run([sys.executable, "-c", code, str(trained / "global/model.pt"), str(out)], env=env, check=True,
+                       timeout=120, cwd=Path(__file__).resolve().parents[2])
+        assert out.read_bytes() == (artifacts / "cloud_encoder.pt").read_bytes(), seed
 
 
 def test_parity_failure_writes_nothing_and_names_the_sample(trained: Path, tmp_path: Path, monkeypatch) -> None:

@@ -22,7 +22,14 @@ def test_the_load_report_has_every_path_and_kind_without_errors(tmp_path) -> Non
     for path in ("new", "old"):
         for kind in ("image", "cloud", "descriptor"):
             lone = next(line for line in text.splitlines() if line.startswith(f"| {path} | {kind} | 2 |"))
-            assert lone.count("|") == 10 and float(lone.split("|")[-2]) >= 0, lone  # the server's CPU (10 ms ticks)
+            assert lone.count("|") == 12 and float(lone.split("|")[-2]) >= 0, lone  # the server's CPU (10 ms ticks)
+            lone_cells = [c.strip() for c in lone.split("|")[1:-1]]
+            if kind != "descriptor":  # the floor: bare decode and encode, and p50 against each
+                decode, encode = float(lone_cells[5]), float(lone_cells[6])
+                assert decode > 0 and encode > 0, lone
+                p50, ratio = float(lone_cells[3]), float(lone_cells[8].rstrip("x"))
+                # each cell rounded to 0.1: the ratio lies within what the rounded figures allow
+                assert p50 / (decode + encode + 0.1) - 0.05 <= ratio <= p50 / max(decode + encode - 0.1, 0.05) + 0.05
             loaded = [line for line in text.splitlines() if line.startswith(f"| {path} | {kind} |")][1]
             cells = [c.strip() for c in loaded.split("|")[1:-1]]
             assert int(cells[2]) > 0 and cells[3] == "0" and float(cells[4]) > 0, loaded  # requests, no errors

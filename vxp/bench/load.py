@@ -121,30 +121,36 @@ def map_places(count: int, seed: int = 0) -> Iterator[tuple[bytes, float, float]
         yield kept.astype("<f4").tobytes(), float(rng.uniform(0, 2000)), float(rng.uniform(0, 2000))
 
 
-def bare_encode_ms(artifacts: Path, files: dict[str, list[bytes]], threads: int, repeats: int = 5
-                   ) -> dict[str, float]:
-    """Median ms of the encoder call alone (the input already decoded and fitted, as the service fits it) per file
-    kind, with the service's encoders loaded here with the server's thread count."""
+def bare_ms(artifacts: Path, files: dict[str, list[bytes]], threads: int, jpeg_draft: bool, repeats: int = 5
+            ) -> dict[str, tuple[float, float]]:
+    """Per file kind, median ms of the service's decode of the upload (JPEG draft decode as `jpeg_draft` says) and
+    of the encoder call alone (on the decoded input fitted as the service fits it), with the service's encoders
+    loaded here with the server's thread count: the floor that the server's own work adds to."""
     from service.encoders import Encoders
     from service.formats import Limits, decode
     from service.georef import query_cloud
-    from service.retrieval import encoder_image
+    from service.retrieval import encoder_image, image_decode_size
 
     encoders = Encoders(artifacts, threads)
     m = encoders.manifest
     limits = Limits(max_points=2_000_000, max_image_pixels=50_000_000)
     out = {}
     for kind, blobs in files.items():
-        times = []
+        decodes, encodes = [], []
+        image_size = image_decode_size(m, {}) if kind == "image" and jpeg_draft else None
         for data in blobs:
-            decoded = decode(data, limits, "bench", "xyzi" if kind == "cloud" else "auto")
+            for _ in range(repeats):
+                start = time.perf_counter()
+                decoded = decode(data, limits, "bench", "xyzi" if kind == "cloud" else "auto", image_size)
+                decodes.append(time.perf_counter() - start)
             if kind == "image":
                 rgb = encoder_image(decoded, m, {})
-                times += [encoders.encode_image(rgb)[1] for _ in range(repeats)]
+                encodes += [encoders.encode_image(rgb)[1] for _ in range(repeats)]
             else:
                 points = query_cloud(decoded, None, m.point_cloud_range, "bench", None)
-                times += [encoders.encode_cloud(points)[1] for _ in range(repeats)]
-        out[kind] = 1e3 * float(np.median(times))
+                encodes += [encoders.encode_cloud(points)[1] for _ in range(repeats)]
+        out[kind] = (1e3 * float(np.median(decodes)), 1e3 * float(np.median(encodes)))
+    encoders.close()
     return out
 
 
@@ -282,26 +288,30 @@ def _stages_cell(outcome: Outcome) -> str:
     return " / ".join(f"{ms[s]:.1f}" if s in ms else "-" for s in STAGES)
 
 
-def report(results: dict[str, dict[str, tuple[Outcome, Outcome]]], bare: dict[str, dict[str, float]],
+def report(results: dict[str, dict[str, tuple[Outcome, Outcome]]], bare: dict[str, dict[str, tuple[float, float]]],
            header: list[str], clients: int, seconds: float) -> str:
     """The markdown report: lone latency against the bare encode (per path: its thread count), then the load, per
     path and kind."""
     lines = ["# Retrieval service under load (HTTP)", "", *header, "",
              "## Lone requests (one at a time)", "",
-             "Latency end to end over loopback; the bare encode is the encoder call alone on the same (decoded,"
-             " fitted) inputs, the encoders loaded in the benchmark's process with the path's thread count. Server:"
+             "Latency end to end over loopback; the bare decode and the bare encode are the service's decode of the"
+             " upload (with the path's JPEG setting) and the encoder call alone on the decoded, fitted input, each"
+             " in the benchmark's process with the path's thread count: their sum is the floor of a request. Server:"
              " mean ms of " + " / ".join(STAGES) + " from its Server-Timing header; server CPU: ms of CPU time per"
              " request of the server process, all its threads (idle threads that spin count here).", "",
-             "| path | kind | requests | p50 ms | p95 ms | bare encode ms | p50 / bare encode | server ms |"
-             " server CPU ms |",
-             "|---|---|---:|---:|---:|---:|---:|---|---:|"]
+             "| path | kind | requests | p50 ms | p95 ms | bare decode ms | bare encode ms | p50 / bare encode |"
+             " p50 / (decode + encode) | server ms | server CPU ms |",
+             "|---|---|---:|---:|---:|---:|---:|---:|---:|---|---:|"]
     for path, kinds in results.items():
         for kind, (alone, _) in kinds.items():
-            encode = bare.get(path, {}).get(kind)
-            ratio = f"{alone.percentile_ms(50) / encode:.1f}x" if encode else "-"
-            lines.append(f"| {path} | {kind} | {len(alone.latencies)} | {alone.percentile_ms(50):.1f} |"
-                         f" {alone.percentile_ms(95):.1f} | {f'{encode:.1f}' if encode else '-'} | {ratio} |"
-                         f" {_stages_cell(alone)} | {alone.cpu_ms(alone.server_cpu)} |")
+            p50 = alone.percentile_ms(50)
+            if kind in bare.get(path, {}):
+                decode, encode = bare[path][kind]
+                cells = f"{decode:.1f} | {encode:.1f} | {p50 / encode:.1f}x | {p50 / (decode + encode):.1f}x"
+            else:
+                cells = "- | - | - | -"
+            lines.append(f"| {path} | {kind} | {len(alone.latencies)} | {p50:.1f} | {alone.percentile_ms(95):.1f} |"
+                         f" {cells} | {_stages_cell(alone)} | {alone.cpu_ms(alone.server_cpu)} |")
     lines += ["", f"## {clients} concurrent clients for {seconds:g} s", "",
               "Each client its own connection, requests back to back; throughput counts the successful ones. CPU: ms of"
               " CPU time per request (user + system) of the server process and of the load generator (this process),"

@@ -36,7 +36,7 @@ from vxp.bench import machine
 from vxp.bench.load import (
     KINDS,
     PATHS,
-    bare_encode_ms,
+    bare_ms,
     fill_map,
     image_size,
     local_server,
@@ -269,20 +269,20 @@ def run_http(args: argparse.Namespace) -> int:
 
         dim = httpx.get(f"{args.url}/v1/ready", timeout=30).json().get("descriptor_dim", 256)
         results["running"] = measure(args.url, args.kinds, files, dim, args.map, args.clients, args.seconds, args.lone)
-        bare: dict[str, dict[str, float]] = {}
+        bare: dict[str, dict[str, tuple[float, float]]] = {}
         server = f"the running service at {args.url}, map `{args.map}`"
     else:
         manifest = Manifest.read(args.artifacts)
         bare, threads = {}, {}
         for path, env in args.paths:
-            # the thread count the path's server reads (its settings parsed as the server parses them)
-            threads[path] = Settings.from_env({**os.environ, **env, "VXP_ARTIFACTS": str(args.artifacts),
-                                               "VXP_STORE": "."}).threads
+            # the settings the path's server reads, parsed as the server parses them
+            settings = Settings.from_env({**os.environ, **env, "VXP_ARTIFACTS": str(args.artifacts), "VXP_STORE": "."})
+            threads[path] = settings.threads
             with local_server(args.artifacts, env, _free_port()) as (url, pid):
                 fill_map(url, args.map, args.places)
                 results[path] = measure(url, args.kinds, files, manifest.descriptor_dim, args.map, args.clients,
                                         args.seconds, args.lone, pid)
-            bare[path] = bare_encode_ms(args.artifacts, files, threads[path])
+            bare[path] = bare_ms(args.artifacts, files, threads[path], settings.jpeg_draft)
         source = json.loads((args.artifacts / "manifest.json").read_text()).get("source", {}).get("run", "?")
         counts = ", ".join(f"{path} {n}" for path, n in threads.items())
         server = (f"a server process per path on loopback, artifacts {args.artifacts} (run `{source}`), intra-op"

@@ -154,7 +154,7 @@ class VariantCheck:
 
     def entry(self) -> dict[str, object]:
         return {
-            "speedup": round(self.speedup, 3), "ms": round(self.ms, 3), "fp32_ms": round(self.fp32_ms, 3),
+            "speedup": round(self.speedup, 2), "ms": round(self.ms, 3), "fp32_ms": round(self.fp32_ms, 3),
             "min_cosine": round(self.min_cosine, 6), "recall_change": round(self.recall_change, 2),
             "recall_at_1": {mode: [round(f, 2), round(v, 2)] for mode, (f, v) in self.recall_at_1.items()},
         }
@@ -165,34 +165,49 @@ def check_variants(
     clouds: dict[str, np.ndarray], threads: int, rounds: int = 6, calls: int = 5, progress: bool = True,
 ) -> list[VariantCheck]:
     """Write each variant of folder/IMAGE_FILE into `folder` and measure it against fp32. `clouds`: per run of the
-    dataset, the cloud encoder's descriptors (one row per sample, in the run's order)."""
+    dataset, the cloud encoder's descriptors (one row per sample, in the run's order). The dataset's images are
+    read one run at a time and described by every encoder, so memory holds one run's images."""
     runs = {run: RunSamples.from_dataset(dataset, run) for run in dataset.runs}
-    images = {run: ImageCache(dataset, dataset.run_indices(run), width, height, progress=False).images for run in dataset.runs}
-    fp32 = onnx_session(folder / IMAGE_FILE, threads, spinning=False)
-    described = {"fp32": {run: describe(fp32, x) for run, x in images.items()}, "cloud": clouds}
 
     def recall_at_1(query: dict[str, np.ndarray], database: dict[str, np.ndarray]) -> float:
         evaluation = evaluate_run_pairs(query, database, runs, dataset.header.eval, progress=False,
                                         pairs=dataset.header.eval_pairs)
         return float(evaluation.mean.recall_at[0])
 
+    paths = {name: write_variant(name, folder / IMAGE_FILE, folder / variant_file(name), dataset, width, height)
+             for name in tqdm(names, desc="image encoder variants", unit="variant", disable=not progress, leave=False)}
+    sessions = {"fp32": onnx_session(folder / IMAGE_FILE, threads, spinning=False),
+                **{name: onnx_session(path, threads, spinning=False) for name, path in paths.items()}}
+    described: dict[str, dict[str, np.ndarray]] = {key: {} for key in sessions}
+    probe = None  # the image the latencies are timed on
+    for run in tqdm(dataset.runs, desc="image descriptors", unit="run", disable=not progress, leave=False):
+        images = ImageCache(dataset, dataset.run_indices(run), width, height, progress=False).images
+        for key, sess in sessions.items():
+            described[key][run] = describe(sess, images)
+        if probe is None and len(images):
+            probe = images[0].copy()
+    if probe is None:
+        raise VxpError("export: the run's dataset has no image to judge the image encoder variants on")
+
+    def table(side: str, variant: str) -> dict[str, np.ndarray]:
+        return clouds if side == "cloud" else described[variant if side == "variant" else "fp32"]
+
+    def recall(mode: str, variant: str) -> float:
+        query, database = RECALL_MODES[mode]
+        return recall_at_1(table(query, variant), table(database, variant))
+
     try:
-        reference = {mode: recall_at_1(described["fp32" if q == "variant" else q], described["fp32" if d == "variant" else d])
-                     for mode, (q, d) in RECALL_MODES.items()}
+        reference = {mode: recall(mode, "fp32") for mode in RECALL_MODES}
     except VxpError as err:
         raise VxpError(f"export: the image encoder variants are judged by R@1 on the run's dataset, which cannot be"
                        f" measured here ({err}); pass --variants none to export fp32 alone") from None
-    probe = next(x for x in images.values() if len(x))[0]
+    latencies = dict(zip(sessions, median_latencies(list(sessions.values()), probe, rounds, calls)))
     checks = []
-    for name in tqdm(names, desc="image encoder variants", unit="variant", disable=not progress, leave=False):
-        path = write_variant(name, folder / IMAGE_FILE, folder / variant_file(name), dataset, width, height)
-        variant = onnx_session(path, threads, spinning=False)
-        described["variant"] = {run: describe(variant, x) for run, x in images.items()}
-        agreement = min(float(cosine(described["variant"][run], described["fp32"][run]).min())
-                        for run in images if len(images[run]))
-        recall = {mode: (reference[mode], recall_at_1(described[q], described[d])) for mode, (q, d) in RECALL_MODES.items()}
-        fp32_ms, ms = median_latencies([fp32, variant], probe, rounds, calls)
-        checks.append(VariantCheck(name, fp32_ms, ms, agreement, recall))
+    for name in names:
+        agreement = min(float(cosine(described[name][run], described["fp32"][run]).min())
+                        for run in dataset.runs if len(described[name][run]))
+        figures = {mode: (reference[mode], recall(mode, name)) for mode in RECALL_MODES}
+        checks.append(VariantCheck(name, latencies["fp32"], latencies[name], agreement, figures))
     return checks
 
 

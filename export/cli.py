@@ -6,7 +6,7 @@ import argparse
 from pathlib import Path
 
 from export.artifacts import MIN_COSINE
-from export.variants import CANDIDATES, MAX_RECALL_CHANGE, MIN_SPEEDUP
+from export.variants import CANDIDATES, MAX_RECALL_CHANGE, MIN_SPEEDUP, SAMPLES_PER_RUN
 from model.device import DEVICE_HELP, resolve_device
 from model.errors import VxpError
 from vxp.host import CORES
@@ -27,6 +27,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--max-recall-change", type=float, default=MAX_RECALL_CHANGE,
                         help="and changes no R@1 (2D-3D, 3D-2D, 2D-2D, the run's dataset) by more points"
                         f" (default {MAX_RECALL_CHANGE})")
+    parser.add_argument("--variant-samples", type=int, default=SAMPLES_PER_RUN, metavar="N",
+                        help="R@1 of the variants is scored on at most N samples of each run, spread along it"
+                        f" (default {SAMPLES_PER_RUN}; each candidate describes each of them once)")
     parser.add_argument("--threads", type=int, default=CORES,
                         help=f"intra-op threads the variants are timed with, as the service runs them (default {CORES})")
     parser.add_argument("--quiet", action="store_true", help="no progress bars")
@@ -39,11 +42,13 @@ def run(args: argparse.Namespace) -> int:
         raise VxpError("export: --variants none cannot be combined with variant names")
     if args.threads < 1:
         raise VxpError(f"export: --threads must be at least 1, got {args.threads}")
+    if args.variant_samples < 2:
+        raise VxpError(f"export: --variant-samples must be at least 2, got {args.variant_samples}")
     device = resolve_device(args.device)
     variants = () if args.variants == ["none"] else tuple(dict.fromkeys(args.variants))
     manifest = export_run(args.run, args.out, args.samples, overwrite=args.force, progress=not args.quiet, device=device,
                           variants=variants, min_speedup=args.min_speedup, max_recall_change=args.max_recall_change,
-                          threads=args.threads)
+                          threads=args.threads, samples_per_run=args.variant_samples)
     parity = manifest["parity"]
     print(
         f"wrote {args.out}: parity on {parity['samples']} samples, image min cosine {parity['image_min_cosine']:.6f},"
@@ -54,5 +59,6 @@ def run(args: argparse.Namespace) -> int:
     for name, figures in (checks["candidates"].items() if checks else ()):
         verdict = "shipped" if figures["shipped"] else f"not shipped: {figures['refused']}"
         print(f"image encoder {name}: {figures['speedup']:.2f}x fp32 ({figures['ms']:.1f} against {figures['fp32_ms']:.1f} ms,"
-              f" {checks['threads']} threads), R@1 change {figures['recall_change']:.1f} points, min cosine {figures['min_cosine']:.4f}: {verdict}")
+              f" {checks['threads']} threads), R@1 change {figures['recall_change']:.1f} points"
+              f" ({min(checks['queries'].values())} queries or more), min cosine {figures['min_cosine']:.4f}: {verdict}")
     return 0

@@ -16,6 +16,7 @@ descriptors for 2D-2D (a map filled before the switch), so a variant is the same
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -39,6 +40,9 @@ MAX_RECALL_CHANGE = 0.5  # points of R@1, in every mode
 CALIBRATION_IMAGES = 64
 RECALL_MODES = {"2D-3D": ("variant", "cloud"), "3D-2D": ("cloud", "variant"), "2D-2D": ("variant", "fp32")}
 BATCH = 32  # images per ONNX call when describing the dataset
+# R@1 is scored on at most this many samples of each run, spread evenly along it: a paper-size image encoder takes
+# hundreds of ms per image on a CPU, and each candidate describes every scored image once more.
+SAMPLES_PER_RUN = 1000
 
 
 def variant_file(name: str) -> str:
@@ -160,18 +164,32 @@ class VariantCheck:
         }
 
 
+def evenly(count: int, most: int) -> np.ndarray:
+    """At most `most` of `count` rows, spread evenly (all of them when there are no more)."""
+    return np.unique(np.linspace(0, count - 1, min(count, most)).round().astype(np.int64)) if count else np.zeros(0, np.int64)
+
+
 def check_variants(
     folder: Path, names: list[str], dataset: PlaceDataset, width: int, height: int,
-    clouds: dict[str, np.ndarray], threads: int, rounds: int = 6, calls: int = 5, progress: bool = True,
-) -> list[VariantCheck]:
-    """Write each variant of folder/IMAGE_FILE into `folder` and measure it against fp32. `clouds`: per run of the
-    dataset, the cloud encoder's descriptors (one row per sample, in the run's order). The dataset's images are
-    read one run at a time and described by every encoder, so memory holds one run's images."""
-    runs = {run: RunSamples.from_dataset(dataset, run) for run in dataset.runs}
+    clouds: dict[str, np.ndarray], threads: int, samples_per_run: int = SAMPLES_PER_RUN, rounds: int = 6,
+    calls: int = 5, progress: bool = True,
+) -> tuple[list[VariantCheck], dict[str, int]]:
+    """Write each variant of folder/IMAGE_FILE into `folder` and measure it against fp32; also returns the queries
+    each mode's R@1 was scored on. `clouds`: per run of the dataset, the cloud encoder's descriptors (one row per
+    sample, in the run's order). The images are read one run at a time and described by every encoder, so memory
+    holds one run's images."""
+    kept = {run: evenly(len(dataset.run_indices(run)), samples_per_run) for run in dataset.runs}
+    runs = {run: dataclasses.replace(samples, positions=samples.positions[kept[run]], yaws=samples.yaws[kept[run]],
+                                     times_s=samples.times_s[kept[run]], is_query=samples.is_query[kept[run]])
+            for run, samples in ((run, RunSamples.from_dataset(dataset, run)) for run in dataset.runs)}
+    clouds = {run: np.asarray(clouds[run])[kept[run]] for run in dataset.runs}
 
-    def recall_at_1(query: dict[str, np.ndarray], database: dict[str, np.ndarray]) -> float:
+    queries: dict[str, int] = {}
+
+    def recall_at_1(query: dict[str, np.ndarray], database: dict[str, np.ndarray], mode: str) -> float:
         evaluation = evaluate_run_pairs(query, database, runs, dataset.header.eval, progress=False,
                                         pairs=dataset.header.eval_pairs)
+        queries[mode] = evaluation.mean.num_evaluated
         return float(evaluation.mean.recall_at[0])
 
     paths = {name: write_variant(name, folder / IMAGE_FILE, folder / variant_file(name), dataset, width, height)
@@ -181,7 +199,7 @@ def check_variants(
     described: dict[str, dict[str, np.ndarray]] = {key: {} for key in sessions}
     probe = None  # the image the latencies are timed on
     for run in tqdm(dataset.runs, desc="image descriptors", unit="run", disable=not progress, leave=False):
-        images = ImageCache(dataset, dataset.run_indices(run), width, height, progress=False).images
+        images = ImageCache(dataset, dataset.run_indices(run)[kept[run]], width, height, progress=False).images
         for key, sess in sessions.items():
             described[key][run] = describe(sess, images)
         if probe is None and len(images):
@@ -194,7 +212,7 @@ def check_variants(
 
     def recall(mode: str, variant: str) -> float:
         query, database = RECALL_MODES[mode]
-        return recall_at_1(table(query, variant), table(database, variant))
+        return recall_at_1(table(query, variant), table(database, variant), mode)
 
     try:
         reference = {mode: recall(mode, "fp32") for mode in RECALL_MODES}
@@ -208,13 +226,14 @@ def check_variants(
                         for run in dataset.runs if len(described[name][run]))
         figures = {mode: (reference[mode], recall(mode, name)) for mode in RECALL_MODES}
         checks.append(VariantCheck(name, latencies["fp32"], latencies[name], agreement, figures))
-    return checks
+    return checks, queries
 
 
-def variants_entry(folder: Path, checks: list[VariantCheck], min_speedup: float, max_recall_change: float,
-                   threads: int) -> tuple[dict[str, object], dict[str, object]]:
+def variants_entry(folder: Path, checks: list[VariantCheck], queries: dict[str, int], min_speedup: float,
+                   max_recall_change: float, threads: int, samples_per_run: int) -> tuple[dict[str, object], dict[str, object]]:
     """The manifest's image_encoder.variants (the shipped ones: file, sha256 and their figures) and variant_checks
-    (the bar, the machine, every candidate's figures and verdict). Files of refused variants are deleted."""
+    (the bar, the machine, what R@1 was scored on, every candidate's figures and verdict). Files of refused
+    variants are deleted."""
     shipped: dict[str, object] = {}
     tried: dict[str, object] = {}
     for check in checks:
@@ -226,5 +245,5 @@ def variants_entry(folder: Path, checks: list[VariantCheck], min_speedup: float,
         else:
             path.unlink()
     bar = {"min_speedup": min_speedup, "max_recall_change": max_recall_change, "threads": threads,
-           "machine": cpu_model(), "candidates": tried}
+           "machine": cpu_model(), "samples_per_run": samples_per_run, "queries": queries, "candidates": tried}
     return shipped, bar

@@ -13,7 +13,7 @@ import pytest
 
 from export import cli
 from export.folder import export_run
-from export.variants import CANDIDATES, MAX_RECALL_CHANGE, MIN_SPEEDUP, RECALL_MODES, VariantCheck
+from export.variants import CANDIDATES, MAX_RECALL_CHANGE, MIN_SPEEDUP, RECALL_MODES, SAMPLES_PER_RUN, VariantCheck
 from model.data.format import read_dataset
 from model.data.loading import ImageCache
 from model.errors import VxpError
@@ -29,6 +29,8 @@ def test_every_candidate_is_measured_and_shipped_only_past_the_bar(artifacts: Pa
     checks = manifest["variant_checks"]
     assert (checks["min_speedup"], checks["max_recall_change"]) == (MIN_SPEEDUP, MAX_RECALL_CHANGE)
     assert list(checks["candidates"]) == list(CANDIDATES) and checks["machine"] and checks["threads"] >= 1
+    assert checks["samples_per_run"] == SAMPLES_PER_RUN and set(checks["queries"]) == set(RECALL_MODES)
+    assert all(n > 0 for n in checks["queries"].values())
     shipped = manifest["image_encoder"]["variants"]
     references = set()
     for name, figures in checks["candidates"].items():
@@ -47,10 +49,14 @@ def test_every_candidate_is_measured_and_shipped_only_past_the_bar(artifacts: Pa
     assert len(references) == 1  # every variant is compared with the same fp32 figures
 
 
-def test_a_variant_past_the_bar_is_shipped_and_the_service_loads_it(trained: Path, tmp_path: Path) -> None:
+def test_a_variant_past_the_bar_is_shipped_and_the_service_loads_it(trained: Path, artifacts: Path,
+                                                                     tmp_path: Path) -> None:
     out = tmp_path / "artifacts"
     manifest = export_run(trained, out, samples=4, progress=False, variants=("int8-dynamic",), min_speedup=0.0,
-                          max_recall_change=100.0, threads=1)
+                          max_recall_change=100.0, threads=1, samples_per_run=10)
+    full = json.loads((artifacts / "manifest.json").read_text())["variant_checks"]["queries"]
+    scored = manifest["variant_checks"]["queries"]  # 10 samples of each run, fewer queries among them
+    assert manifest["variant_checks"]["samples_per_run"] == 10 and 0 < scored["2D-3D"] < full["2D-3D"]
     entry = manifest["image_encoder"]["variants"]["int8-dynamic"]
     path = out / "image_encoder.int8-dynamic.onnx"
     assert entry["file"] == path.name and entry["sha256"] == hashlib.sha256(path.read_bytes()).hexdigest()

@@ -139,16 +139,15 @@ def bare_ms(artifacts: Path, files: dict[str, list[bytes]], threads: int, jpeg_d
         decodes, encodes = [], []
         image_size = image_decode_size(m, {}) if kind == "image" and jpeg_draft else None
         for data in blobs:
-            for _ in range(repeats):
-                start = time.perf_counter()
+            for _ in range(repeats):  # decode and encode in turn, as a request runs them (each leaves the caches
+                start = time.perf_counter()  # to the other: decoding in a loop of its own is about twice as fast)
                 decoded = decode(data, limits, "bench", "xyzi" if kind == "cloud" else "auto", image_size)
                 decodes.append(time.perf_counter() - start)
-            if kind == "image":
-                rgb = encoder_image(decoded, m, {})
-                encodes += [encoders.encode_image(rgb)[1] for _ in range(repeats)]
-            else:
-                points = query_cloud(decoded, None, m.point_cloud_range, "bench", None)
-                encodes += [encoders.encode_cloud(points)[1] for _ in range(repeats)]
+                if kind == "image":
+                    encodes.append(encoders.encode_image(encoder_image(decoded, m, {}))[1])
+                else:
+                    encodes.append(encoders.encode_cloud(query_cloud(decoded, None, m.point_cloud_range, "bench",
+                                                                     None))[1])
         out[kind] = (1e3 * float(np.median(decodes)), 1e3 * float(np.median(encodes)))
     encoders.close()
     return out

@@ -125,7 +125,9 @@ def bare_ms(artifacts: Path, files: dict[str, list[bytes]], threads: int, jpeg_d
             ) -> dict[str, tuple[float, float]]:
     """Per file kind, median ms of the service's decode of the upload (JPEG draft decode as `jpeg_draft` says) and
     of the encoder call alone (on the decoded input fitted as the service fits it), with the service's encoders
-    loaded here with the server's thread count: the floor that the server's own work adds to."""
+    loaded here with the server's thread count: the floor that the server's own work adds to. Each is timed in a
+    loop of its own, so the floor is a lower bound (a KITTI scan's decode after an encode took 1.4 against 0.6 ms
+    in a loop, ad hoc)."""
     from service.encoders import Encoders
     from service.formats import Limits, decode
     from service.georef import query_cloud
@@ -139,15 +141,16 @@ def bare_ms(artifacts: Path, files: dict[str, list[bytes]], threads: int, jpeg_d
         decodes, encodes = [], []
         image_size = image_decode_size(m, {}) if kind == "image" and jpeg_draft else None
         for data in blobs:
-            for _ in range(repeats):  # decode and encode in turn, as a request runs them (each leaves the caches
-                start = time.perf_counter()  # to the other: decoding in a loop of its own is about twice as fast)
+            for _ in range(repeats):
+                start = time.perf_counter()
                 decoded = decode(data, limits, "bench", "xyzi" if kind == "cloud" else "auto", image_size)
                 decodes.append(time.perf_counter() - start)
-                if kind == "image":
-                    encodes.append(encoders.encode_image(encoder_image(decoded, m, {}))[1])
-                else:
-                    encodes.append(encoders.encode_cloud(query_cloud(decoded, None, m.point_cloud_range, "bench",
-                                                                     None))[1])
+            if kind == "image":
+                rgb = encoder_image(decoded, m, {})
+                encodes += [encoders.encode_image(rgb)[1] for _ in range(repeats)]
+            else:
+                points = query_cloud(decoded, None, m.point_cloud_range, "bench", None)
+                encodes += [encoders.encode_cloud(points)[1] for _ in range(repeats)]
         out[kind] = (1e3 * float(np.median(decodes)), 1e3 * float(np.median(encodes)))
     encoders.close()
     return out

@@ -177,7 +177,15 @@ def parity_samples(dataset: PlaceDataset, count: int) -> np.ndarray:
     """`count` samples spread evenly over the whole dataset (every run, so the retrieval has revisits)."""
     if count < 2:
         raise VxpError(f"export: parity needs at least 2 samples, got {count}")
-    return np.unique(np.linspace(0, len(dataset.samples) - 1, min(count, len(dataset.samples))).round().astype(np.int64))
+    return evenly(len(dataset.samples), count)
+
+
+def evenly(count: int, most: int) -> np.ndarray:
+    """Row indices: at most `most` of `count` rows, spread evenly from the first to the last (all of them when
+    there are no more)."""
+    if count == 0:
+        return np.zeros(0, np.int64)
+    return np.unique(np.linspace(0, count - 1, min(count, most)).round().astype(np.int64))
 
 
 def check_parity(

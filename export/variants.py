@@ -26,7 +26,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from export.artifacts import IMAGE_FILE, IMAGE_INPUT, IMAGE_OUTPUT, cosine, onnx_session, sha256_of
+from export.artifacts import IMAGE_FILE, IMAGE_INPUT, IMAGE_OUTPUT, cosine, evenly, onnx_session, sha256_of
 from model.data.format import PlaceDataset
 from model.data.geometry import train_test_split
 from model.data.loading import ImageCache
@@ -97,8 +97,7 @@ def calibration_images(dataset: PlaceDataset, width: int, height: int, count: in
     train, _ = train_test_split(dataset)
     if len(train) == 0:
         raise VxpError("export: the dataset has no training-split sample to calibrate int8-static on")
-    picked = np.unique(np.linspace(0, len(train) - 1, min(count, len(train))).round().astype(np.int64))
-    return ImageCache(dataset, train[picked], width, height, progress=False).images
+    return ImageCache(dataset, train[evenly(len(train), count)], width, height, progress=False).images
 
 
 def write_variant(name: str, source: Path, out: Path, dataset: PlaceDataset, width: int, height: int) -> Path:
@@ -162,11 +161,6 @@ class VariantCheck:
             "min_cosine": round(self.min_cosine, 6), "recall_change": round(self.recall_change, 2),
             "recall_at_1": {mode: [round(f, 2), round(v, 2)] for mode, (f, v) in self.recall_at_1.items()},
         }
-
-
-def evenly(count: int, most: int) -> np.ndarray:
-    """At most `most` of `count` rows, spread evenly (all of them when there are no more)."""
-    return np.unique(np.linspace(0, count - 1, min(count, most)).round().astype(np.int64)) if count else np.zeros(0, np.int64)
 
 
 def check_variants(

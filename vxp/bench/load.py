@@ -29,6 +29,7 @@ import numpy as np
 from PIL import Image
 
 from model.errors import VxpError
+from service.settings import Settings
 from service.timing import parse_header
 
 KITTI = Path(__file__).resolve().parents[2] / "tests" / "data" / "kitti_object"  # three real frames and scans
@@ -121,11 +122,12 @@ def map_places(count: int, seed: int = 0) -> Iterator[tuple[bytes, float, float]
         yield kept.astype("<f4").tobytes(), float(rng.uniform(0, 2000)), float(rng.uniform(0, 2000))
 
 
-def bare_ms(artifacts: Path, files: dict[str, list[bytes]], threads: int, jpeg_draft: bool, repeats: int = 5
+def bare_ms(artifacts: Path, files: dict[str, list[bytes]], settings: Settings, repeats: int = 5
             ) -> dict[str, tuple[float, float]]:
-    """Per file kind, median ms of the service's decode of the upload (JPEG draft decode as `jpeg_draft` says) and
-    of the encoder call alone (on the decoded input fitted as the service fits it), with the service's encoders
-    loaded here with the server's thread count: the floor that the server's own work adds to. Each is timed in a
+    """Per file kind, median ms of the service's decode of the upload (JPEG draft decode as the path's settings
+    say) and of the encoder call alone (on the decoded input fitted as the service fits it), with the encoders the
+    path's server loads (its image encoder and thread count) loaded here: the floor that the server's own work
+    adds to. Each is timed in a
     loop of its own, so the floor is a lower bound (a KITTI scan's decode after an encode took 1.4 against 0.6 ms
     in a loop, ad hoc)."""
     from service.encoders import Encoders
@@ -133,13 +135,13 @@ def bare_ms(artifacts: Path, files: dict[str, list[bytes]], threads: int, jpeg_d
     from service.georef import query_cloud
     from service.retrieval import encoder_image, image_decode_size
 
-    encoders = Encoders(artifacts, threads)
+    encoders = Encoders(artifacts, settings.threads, image_encoder=settings.image_encoder)
     m = encoders.manifest
     limits = Limits(max_points=2_000_000, max_image_pixels=50_000_000)
     out = {}
     for kind, blobs in files.items():
         decodes, encodes = [], []
-        image_size = image_decode_size(m, {}) if kind == "image" and jpeg_draft else None
+        image_size = image_decode_size(m, {}) if kind == "image" and settings.jpeg_draft else None
         for data in blobs:
             for _ in range(repeats):
                 start = time.perf_counter()

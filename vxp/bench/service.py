@@ -282,7 +282,7 @@ def run_http(args: argparse.Namespace) -> int:
                 fill_map(url, args.map, args.places)
                 results[path] = measure(url, args.kinds, files, manifest.descriptor_dim, args.map, args.clients,
                                         args.seconds, args.lone, pid)
-            bare[path] = bare_ms(args.artifacts, files, threads[path], settings.jpeg_draft)
+            bare[path] = bare_ms(args.artifacts, files, settings)
         source = json.loads((args.artifacts / "manifest.json").read_text()).get("source", {}).get("run", "?")
         counts = ", ".join(f"{path} {n}" for path, n in threads.items())
         server = (f"a server process per path on loopback, artifacts {args.artifacts} (run `{source}`), intra-op"

@@ -13,9 +13,10 @@ RUN pip install --index-url https://download.pytorch.org/whl/cpu torch==2.13.0
 WORKDIR /app
 COPY pyproject.toml README.md ./
 COPY service ./service
-# What the service imports of vxp/ (tests/test_boundaries.py checks that closure). The `vxp` command (vxp/cli.py)
-# runs on the training package, which the image lacks, so its script is removed: the image runs `python -m service`.
-COPY vxp/__init__.py vxp/fsio.py vxp/host.py ./vxp/
+# The bottom package every side shares (atomic files, the host, the artifact manifest). The `vxp` command
+# (vxp/cli.py) runs on the training package, which the image lacks, so its script is removed: the image runs
+# `python -m service`.
+COPY common ./common
 RUN pip install . && rm /usr/local/bin/vxp
 
 RUN useradd --create-home --uid 10001 vxp && mkdir -p /store /artifacts && chown vxp /store

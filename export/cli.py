@@ -9,7 +9,7 @@ from export.artifacts import MIN_COSINE
 from export.variants import CANDIDATES, MAX_RECALL_CHANGE, MIN_SPEEDUP, SAMPLES_PER_RUN
 from model.device import DEVICE_HELP, resolve_device
 from model.errors import VxpError
-from vxp.host import CORES
+from common.host import CORES
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

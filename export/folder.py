@@ -50,7 +50,7 @@ from model.nets.loaders import (
     load_image_network,
     run_dataset,
 )
-from vxp.host import CORES
+from common.host import CORES
 
 # 2 (issue 22): `method`, and the cloud encoder's preprocessing per method; 3 (issue 23): image_encoder.variants
 # and variant_checks. The service reads 1, 2 and 3.

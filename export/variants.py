@@ -32,7 +32,7 @@ from model.data.geometry import train_test_split
 from model.data.loading import ImageCache
 from model.errors import VxpError
 from model.eval.recall import RunSamples, evaluate_run_pairs
-from vxp.host import cpu_model
+from common.host import cpu_model
 
 CANDIDATES = ("int8-dynamic", "int8-static")
 MIN_SPEEDUP = 1.3  # x fp32's median latency

@@ -23,7 +23,7 @@ from service import metrics
 from service.batching import MicroBatcher
 from service.errors import NotReady
 from service.store import MapRecord, Store
-from vxp.fsio import write_atomic
+from common.fsio import write_atomic
 
 INDEX_KINDS = ("exact", "hnsw", "ivf")
 HNSW_M = 32  # neighbours per node

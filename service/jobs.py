@@ -47,7 +47,7 @@ from service import georef, metrics
 from service.errors import BadInput, NotFound, ServiceError, TooLarge, UnsupportedFormat
 from service.retrieval import Retrieval, Sensing, check_pose
 from service.store import JobRecord, MapRecord, Pose
-from vxp.fsio import copy_atomic, fsync_folder
+from common.fsio import copy_atomic, fsync_folder
 
 PLACES, GEOREFERENCED = "places", "georeferenced"  # the job kinds
 MANIFEST_NAME = "places.csv"

@@ -29,7 +29,7 @@ from service.profiles import check_profile, decode_size, fit_image, merge, to_en
 from service.settings import Settings
 from service.store import MapRecord, PlaceRecord, Pose, Store, check_map_name
 from service.timing import stage
-from vxp.fsio import remove_temporaries
+from common.fsio import remove_temporaries
 
 log = logging.getLogger("vxp.service")
 MODALITIES = ("image", "cloud")

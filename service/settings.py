@@ -7,7 +7,7 @@ from dataclasses import MISSING, dataclass, fields
 from pathlib import Path
 
 from service.errors import ConfigError
-from vxp.host import CORES
+from common.host import CORES
 
 ENV_PREFIX = "VXP_"
 ADMIN_TOKEN_ENV = "VXP_ADMIN_TOKEN"

@@ -23,7 +23,7 @@ from typing import Any
 import numpy as np
 
 from service.errors import BadInput, ConfigError, Conflict, NotFound
-from vxp.fsio import FolderInUse, FolderLock
+from common.fsio import FolderInUse, FolderLock
 
 log = logging.getLogger("vxp.service")
 

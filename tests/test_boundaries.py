@@ -1,8 +1,9 @@
 """The one-way rules between the packages, read from every import statement of the code (module level and inside
 functions), and the service's own import closure at run time.
 
-    service  -> vxp.fsio, vxp.host only    (the service knows the model only through the artifact folder)
-    model    -> vxp.fsio, vxp.host only    (training does not lean on the server or the command line)
+    common   -> nothing of the project         (the bottom: atomic files and locks, the host)
+    service  -> common only                    (the service knows the model only through the artifact folder)
+    model    -> common only                    (training does not lean on the server or the command line)
     export   -> model (not model.train)    (it loads networks through model.nets.loaders; it scores the image
                                             encoder variants with model.eval's recall, as `vxp eval` does)
     model.nets  -> model.data, config, errors   (networks do not know how they are trained or evaluated)
@@ -19,11 +20,11 @@ import sys
 from pathlib import Path
 
 REPOSITORY = Path(__file__).resolve().parents[1]
-PACKAGES = ("model", "export", "service", "vxp")
-SHARED = ("vxp.fsio", "vxp.host")  # file writes, and what machine this is
+PACKAGES = ("common", "model", "export", "service", "vxp")
 
 # module prefix -> prefixes it must not import (the first matching rule, longest prefix first, applies)
 FORBIDDEN: dict[str, tuple[str, ...]] = {
+    "common": ("model", "export", "service", "vxp"),
     "service": ("model", "export", "vxp"),
     "model.nets": ("model.train", "model.eval", "model.convert", "model.synth", "export", "service", "vxp"),
     "model.data": ("model.nets", "model.train", "model.eval", "export", "service", "vxp"),
@@ -62,7 +63,7 @@ def violations(module: str, source: str) -> list[str]:
     return [
         f"{line}: {module} imports {imported}"
         for line, imported in _imports(source)
-        if not (any(_within(imported, shared) for shared in SHARED) or imported == "vxp") and any(_within(imported, bad) for bad in rule)
+        if any(_within(imported, bad) for bad in rule)
     ]
 
 
@@ -81,7 +82,7 @@ def test_the_rules_catch_a_wrong_way_import() -> None:
         "5: model.nets.probe imports service.store",
     ]
     assert violations("vxp.bench.probe", source) == []  # the drivers may import anything
-    assert violations("model.train.probe", "from vxp.fsio import atomic_file\nimport vxp.cli\n") == [
+    assert violations("model.train.probe", "from common.fsio import atomic_file\nimport vxp.cli\n") == [
         "2: model.train.probe imports vxp.cli"
     ]
 
@@ -89,8 +90,7 @@ def test_the_rules_catch_a_wrong_way_import() -> None:
 def test_the_running_service_loads_neither_model_nor_export() -> None:
     code = (
         "import sys, service.main, service.cli, service.jobs, service.encoders, service.formats\n"
-        "bad = sorted(m for m in sys.modules if m.split('.')[0] in ('model', 'export') or"
-        f" (m.startswith('vxp') and m not in ('vxp', *{SHARED!r})))\n"
+        "bad = sorted(m for m in sys.modules if m.split('.')[0] in ('model', 'export', 'vxp'))\n"
         "print(','.join(bad))\n"
     )
     result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, cwd=REPOSITORY)

@@ -24,7 +24,7 @@ from typing import TYPE_CHECKING
 from model.errors import VxpError
 from service.errors import ConfigError
 from service.settings import Settings
-from vxp.fsio import add_tar_member
+from common.fsio import add_tar_member
 
 if TYPE_CHECKING:  # model.data needs the training dependencies, which plain `vxp serve` must not import
     from model.data.format import Sample

@@ -38,7 +38,7 @@ from service.georef import (
     scan_bytes,
 )
 from service.profiles import check_profile
-from vxp.fsio import add_tar_member, atomic_file
+from common.fsio import add_tar_member, atomic_file
 
 TAR_MODES = {".tar": "w", ".tar.gz": "w:gz", ".tgz": "w:gz", ".tar.bz2": "w:bz2", ".tar.xz": "w:xz"}
 

@@ -43,7 +43,7 @@ from model.nets.loaders import (
     load_image_network,
     run_dataset,
 )
-from vxp.fsio import atomic_file
+from common.fsio import atomic_file
 
 # mode -> (query modality, database modality)
 MODES: dict[str, tuple[str, str]] = {

@@ -26,7 +26,7 @@ from tqdm import tqdm
 
 from model.errors import VxpError
 from model.nets.loaders import CHECKPOINT_NAME
-from vxp.fsio import FolderInUse, FolderLock, atomic_file, remove_temporaries
+from common.fsio import FolderInUse, FolderLock, atomic_file, remove_temporaries
 
 PRECISIONS = ("fp32", "bf16", "fp16")
 LOW_PRECISION = {"bf16": torch.bfloat16, "fp16": torch.float16}
@@ -103,7 +103,7 @@ def on_cpu(obj: Any) -> Any:
 
 
 def atomic_torch_save(obj: Any, path: Path) -> None:
-    """A crash leaves the old checkpoint or the new, never half of one (vxp/fsio.py's atomic_file)."""
+    """A crash leaves the old checkpoint or the new, never half of one (common/fsio.py's atomic_file)."""
     with atomic_file(Path(path)) as fh:
         torch.save(obj, fh)
 

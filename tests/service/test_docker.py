@@ -27,7 +27,7 @@ def test_dockerfile_runs_the_service_safely() -> None:
 def test_dockerfile_installs_the_service_alone() -> None:
     text = (DOCKER / "Dockerfile").read_text()
     sources = copied_sources(text)
-    assert {"pyproject.toml", "README.md", "service", "vxp/fsio.py", "vxp/host.py"} <= set(sources)
+    assert {"pyproject.toml", "README.md", "service", "common"} <= set(sources)
     assert not [s for s in sources if s.split("/")[0] in ("model", "export", ".")], sources  # no training code
     # Two installs: the CPU torch, then the project with its base dependencies, which pip reads from pyproject.toml
     # (no extras, no hand-written list beside it).

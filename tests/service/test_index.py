@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from service.errors import ConfigError
-from vxp.fsio import remove_temporaries, write_atomic
+from common.fsio import remove_temporaries, write_atomic
 from service.index import HNSW_EF_SEARCH, IVF_MIN_PLACES, MapIndex, build_index, index_ids
 from service.store import Pose, Store
 

@@ -10,7 +10,7 @@ import argparse
 import importlib
 import os
 
-from vxp.host import cpu_model
+from common.host import cpu_model
 
 BENCHMARKS: dict[str, tuple[str, str]] = {
     "synthetic": ("vxp.bench.synthetic", "train and evaluate VXP and its ablations on the small synthetic town"),

@@ -35,7 +35,7 @@ from model.data.format import PlaceDataset, load_cloud, read_dataset
 from model.eval.recall import Evaluation, RunSamples, evaluate_run_pairs
 from service.georef import to_world_frame
 from vxp.bench import machine
-from vxp.fsio import add_tar_member
+from common.fsio import add_tar_member
 
 OFFSET_EASTING, OFFSET_NORTHING = 500_000.0, 5_000_000.0
 TOKEN = "bench-georef"

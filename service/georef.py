@@ -31,7 +31,8 @@ The points live in one float64 array sorted by a 2-D grid cell (`CELL_SIZE` m sq
 cut reads only the cells under its range box (one np.searchsorted slice per grid column).
 
 Bulk archives for a service job: a tar or zip with tiles (*.las, *.laz, *.ply, any folder) and `trajectory.csv` at
-its root; other members are ignored. The archive checks (listing limits, member names, links) are service.jobs'.
+its root; other members are ignored. The archive checks (listing limits, member names, links) are
+service.archives'.
 A tile that cannot be read or decoded fails the whole job, since the cuts would silently lack its points; a row
 whose pose falls outside the tiles or whose cut is empty fails alone.
 """
@@ -46,12 +47,10 @@ from pathlib import Path
 
 import numpy as np
 
+from service.archives import list_members, parse_csv, parse_pose, parse_tags, read_members, read_text_member, utf8_text
 from service.errors import BadInput, TooLarge
 from service.formats import Decoded, Limits, decode, detect
-from service.store import Pose
-
-# service.jobs and service.retrieval (check_pose, parse_tags, the archive helpers) are imported where used:
-# service.retrieval imports this module, and service.jobs imports service.retrieval.
+from service.store import Pose, check_pose
 
 MAX_TILE_STEP = 0.02  # metres: the coarsest coordinate step a tile may have
 CELL_SIZE = 20.0  # metres: the grid index's cell side
@@ -182,19 +181,13 @@ def georeferenced_message(name: str) -> str:
     )
 
 
-def query_cloud(decoded: Decoded, origin: Pose | None, point_cloud_range: Sequence[float],
-                name: str = "file", lidar: dict[str, float] | None = None) -> np.ndarray:
-    """A query cloud in the LiDAR frame, float32 [N, 3|4]: moved by the origin pose when one is given (which needs
-    northing, easting, height and yaw, and a file precise enough for map coordinates; then, with `lidar`, only what
-    that LiDAR would have seen of the range box: see TileMap.cut), else as decoded, refused when plainly
-    georeferenced."""
+def move_to_sensor(decoded: Decoded, origin: Pose, point_cloud_range: Sequence[float], name: str = "file",
+                   lidar: dict[str, float] | None = None) -> np.ndarray:
+    """A georeferenced cloud moved into the LiDAR frame of the sensor at `origin`, float32 [N, 3|4]: the origin needs
+    northing, easting, height and yaw, and the file a precision fit for map coordinates; with `lidar`, only what that
+    LiDAR would have seen of the range box is kept (see TileMap.cut). Refused when, so moved, it lies far from the
+    sensor (a cloud in the LiDAR frame already)."""
     box = check_range(point_cloud_range)
-    if origin is None:
-        if plainly_georeferenced(decoded.array, box):
-            raise BadInput(georeferenced_message(name))
-        return np.ascontiguousarray(decoded.array, dtype=np.float32)
-    from service.retrieval import check_pose
-
     check_pose(origin)
     if origin.height is None or origin.yaw is None:
         raise BadInput(f"{name}: a sensor pose needs all of {', '.join(ORIGIN_FIELDS)}")
@@ -304,8 +297,6 @@ class TileMap:
         (with `lidar`, a virtual_lidar profile part) only those that LiDAR would have seen: float32 [M, channels].
         The range box is convex and holds the sensor, so every point that hides one inside it is inside it too.
         BadInput, prefixed by `where`, when the pose lies outside every tile or no point lies within the range."""
-        from service.retrieval import check_pose
-
         box = check_range(point_cloud_range)
         try:
             check_pose(pose)
@@ -375,22 +366,16 @@ def scan_bytes(points: np.ndarray) -> bytes:
 
 
 def parse_trajectory(text: str, name: str = TRAJECTORY_NAME) -> list[TrajectoryRow]:
-    """Rows of a trajectory CSV; every problem names `name` and its line (service.jobs.parse_csv)."""
-    from service.jobs import parse_csv
-
+    """Rows of a trajectory CSV; every problem names `name` and its line (service.archives.parse_csv)."""
     return parse_csv(text, name, TRAJECTORY_COLUMNS, TRAJECTORY_OPTIONAL, _trajectory_row)
 
 
 def _trajectory_row(raw: dict[str, str | None], where: str, line: int) -> TrajectoryRow:
-    from service.jobs import parse_pose, parse_tags
-
     return TrajectoryRow(line, parse_pose(raw, where, TRAJECTORY_COLUMNS), parse_tags(raw.get("tags"), where))
 
 
 def read_trajectory(path: Path) -> list[TrajectoryRow]:
     """A trajectory CSV file's rows; errors name the file."""
-    from service.jobs import utf8_text
-
     try:
         data = path.read_bytes()
     except OSError as err:
@@ -410,10 +395,8 @@ class GeorefArchive:
 
 
 def inspect_georef_archive(path: Path, max_members: int, max_unpacked: int) -> GeorefArchive:
-    """Validate the archive's listing (service.jobs' limits and member checks), its trajectory.csv and that it has
-    tiles; cheap enough for submission (no tile is decoded)."""
-    from service.jobs import list_members, read_text_member
-
+    """Validate the archive's listing (service.archives' limits and member checks), its trajectory.csv and that it
+    has tiles; cheap enough for submission (no tile is decoded)."""
     members = list_members(path, max_members, max_unpacked)
     names = [m.name for m in members]
     if TRAJECTORY_NAME not in names:
@@ -429,8 +412,6 @@ def load_georef_archive(path: Path, max_members: int, max_unpacked: int, max_til
                         max_points: int | None = None) -> tuple[TileMap, list[TrajectoryRow]]:
     """Inspect the archive, then read and decode every tile in one pass: the tile map and the trajectory rows.
     A tile that cannot be read (larger than max_tile_bytes: TooLarge naming `limit`) or decoded raises, naming it."""
-    from service.jobs import read_members
-
     archive = inspect_georef_archive(path, max_members, max_unpacked)
     decoded = ((name, decode_tile(read(), name, max_tile_points))
                for name, read in read_members(path, set(archive.tiles), max_tile_bytes, limit))

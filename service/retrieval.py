@@ -23,11 +23,11 @@ from service import metrics
 from service.encoders import Encoders, Manifest
 from service.errors import BadInput, Conflict, NotFound, NotReady
 from service.formats import Decoded, Limits, check_layout, decode
-from service.georef import query_cloud
+from service.georef import georeferenced_message, move_to_sensor, plainly_georeferenced
 from service.index import INDEX_KINDS, MapIndex, exact_search
 from service.profiles import check_profile, decode_size, fit_image, merge, to_encoder_frame
 from service.settings import Settings
-from service.store import MapRecord, PlaceRecord, Pose, Store, check_map_name
+from service.store import MapRecord, PlaceRecord, Pose, Store, check_map_name, check_pose
 from service.timing import stage
 from common.fsio import remove_temporaries
 
@@ -81,14 +81,6 @@ def content_hash(data: bytes, pose: Pose, sensing: Sensing | None = None) -> str
     return digest.hexdigest()
 
 
-def check_pose(pose: Pose) -> Pose:
-    for name in ("northing", "easting", "height", "yaw", "timestamp"):
-        value = getattr(pose, name)
-        if value is not None and not math.isfinite(value):
-            raise BadInput(f"{name} must be a finite number, got {value}")
-    return pose
-
-
 def image_decode_size(manifest: Manifest, profile: dict[str, Any]) -> Callable[[int, int], tuple[int, int]]:
     """decode's `image_size` for this encoder and sensor profile: the size a JPEG of a given size is decoded at."""
 
@@ -102,6 +94,18 @@ def encoder_image(decoded: Decoded, manifest: Manifest, profile: dict[str, Any])
     """A decoded image as the image encoder's input: the training camera's view of it, at the encoder's size."""
     return fit_image(decoded.array, profile, manifest.camera, manifest.image_width, manifest.image_height,
                      decoded.source_size, decoded.scale)
+
+
+def encoder_cloud(decoded: Decoded, manifest: Manifest, sensing: Sensing, name: str = "file") -> np.ndarray:
+    """A decoded cloud as the cloud encoder's input, in the encoder's LiDAR frame: a georeferenced cloud moved by the
+    sensor's pose (georef.move_to_sensor; the pose defines that frame itself), else the cloud as decoded, refused
+    when plainly georeferenced, moved by the profile's lidar_to_encoder."""
+    if sensing.origin is not None:
+        return move_to_sensor(decoded, sensing.origin, manifest.point_cloud_range, name,
+                              sensing.profile.get("virtual_lidar"))
+    if plainly_georeferenced(decoded.array, manifest.point_cloud_range):
+        raise BadInput(georeferenced_message(name))
+    return to_encoder_frame(np.ascontiguousarray(decoded.array, dtype=np.float32), sensing.profile)
 
 
 class Retrieval:
@@ -221,10 +225,7 @@ class Retrieval:
                 descriptor, seconds = self.encoders.encode_image(rgb)
         else:
             with stage("decode"):
-                points = query_cloud(decoded, sensing.origin, manifest.point_cloud_range, name,
-                                     sensing.profile.get("virtual_lidar"))
-                if sensing.origin is None:  # with an origin the pose defines the encoder's frame itself
-                    points = to_encoder_frame(points, sensing.profile)
+                points = encoder_cloud(decoded, manifest, sensing, name)
             with stage("encode"):
                 descriptor, seconds = self.encoders.encode_cloud(points)
         metrics.ENCODE_SECONDS.observe(seconds, modality=decoded.modality)

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import logging
+import math
 import re
 import sqlite3
 import threading
@@ -107,6 +108,15 @@ class Pose:
     height: float | None = None
     yaw: float | None = None
     timestamp: float | None = None
+
+
+def check_pose(pose: Pose) -> Pose:
+    """The pose, if each of its values that is given is finite; else BadInput naming the value."""
+    for name in ("northing", "easting", "height", "yaw", "timestamp"):
+        value = getattr(pose, name)
+        if value is not None and not math.isfinite(value):
+            raise BadInput(f"{name} must be a finite number, got {value}")
+    return pose
 
 
 @dataclass(frozen=True)

@@ -10,8 +10,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from service.archives import inspect_archive
 from service.georef import TileMap, decode_tile
-from service.jobs import inspect_archive
 from service.store import Pose
 from tests.service.test_georef import E0, N0, RANGE, ground, las_bytes, ply64_bytes
 from vxp.cli import main

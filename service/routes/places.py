@@ -7,8 +7,9 @@ from typing import Annotated
 from fastapi import APIRouter, File, Form, Path, Query, Response, UploadFile
 from fastapi.responses import JSONResponse
 
+from service.archives import parse_tags
 from service.deps import Admin, JobRunnerDep, Reader, RetrievalDep, SettingsDep, read_upload
-from service.jobs import GEOREFERENCED, PLACES, JobRunner, parse_tags
+from service.jobs import GEOREFERENCED, PLACES, JobRunner
 from service.retrieval import Retrieval
 from service.routes import (
     BODY_ERROR,

@@ -11,6 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from service.encoders import Manifest
 from service.errors import BadInput, ServiceError
 from service.formats import Limits, decode
 from service.georef import (
@@ -20,11 +21,12 @@ from service.georef import (
     georeferenced_message,
     inspect_georef_archive,
     load_georef_archive,
+    move_to_sensor,
     parse_trajectory,
     plainly_georeferenced,
-    query_cloud,
     to_sensor_frame,
 )
+from service.retrieval import Sensing, encoder_cloud
 from service.store import Pose
 from tests.service.formats_util import npy_of, ply_bytes
 from tests.service.test_jobs import tar_archive, zip_archive
@@ -261,7 +263,9 @@ def test_a_bad_archive_fails_as_a_whole_naming_the_tile_or_the_problem(tmp_path:
         load_georef_archive(tmp_path / "damaged.tar", 100, 1 << 30, 1000)
 
 
-def test_a_georeferenced_query_is_recognised_and_moved_by_its_origin_pose() -> None:
+def test_a_georeferenced_query_is_recognised_and_moved_by_its_origin_pose(artifacts: Path) -> None:
+    manifest = Manifest.read(artifacts)
+    assert list(manifest.point_cloud_range) == RANGE
     limits = Limits(max_points=1_000_000, max_image_pixels=1)
     world = ground(E0, E0 + 100, seed=8)
     pose = Pose(northing=N0 + 50.0, easting=E0 + 40.0, height=101.0, yaw=0.4)
@@ -269,20 +273,21 @@ def test_a_georeferenced_query_is_recognised_and_moved_by_its_origin_pose() -> N
     assert plainly_georeferenced(world, RANGE) and not plainly_georeferenced(scan, RANGE)
     decoded = decode(npy_of(world), limits, "q.npy")
     with pytest.raises(BadInput, match="q.npy: the cloud's coordinates are georeferenced.*origin_northing"):
-        query_cloud(decoded, None, RANGE, "q.npy")
+        encoder_cloud(decoded, manifest, Sensing(), "q.npy")
     assert "origin_easting, origin_height" in georeferenced_message("q.npy")
-    moved = query_cloud(decoded, pose, RANGE, "q.npy")
-    assert moved.dtype == np.float32 and len(moved) == len(world)
-    np.testing.assert_allclose(moved[:, :3], to_sensor_frame(world, 50 + N0, 40 + E0, 101, 0.4)[:, :3], atol=2e-4)
+    expected = to_sensor_frame(world, 50 + N0, 40 + E0, 101, 0.4)[:, :3]
+    for moved in (move_to_sensor(decoded, pose, RANGE), encoder_cloud(decoded, manifest, Sensing(origin=pose))):
+        assert moved.dtype == np.float32 and len(moved) == len(world)
+        np.testing.assert_allclose(moved[:, :3], expected, atol=2e-4)
     local = decode(npy_of(scan.astype(np.float32)), limits, "s.npy")
-    np.testing.assert_array_equal(query_cloud(local, None, RANGE), scan.astype(np.float32))
+    np.testing.assert_array_equal(encoder_cloud(local, manifest, Sensing()), scan.astype(np.float32))
     with pytest.raises(BadInput, match="s.npy: moved by the given origin pose.*LiDAR frame already"):
-        query_cloud(local, pose, RANGE, "s.npy")
+        move_to_sensor(local, pose, RANGE, "s.npy")
     with pytest.raises(BadInput, match="needs all of origin_northing"):
-        query_cloud(decoded, Pose(northing=N0, easting=E0), RANGE, "q.npy")
+        move_to_sensor(decoded, Pose(northing=N0, easting=E0), RANGE, "q.npy")
     f32 = decode(npy_of(world.astype(np.float32)), limits, "f.npy")
     with pytest.raises(BadInput, match="f.npy: its coordinates are stored with a step of 0.5 m"):
-        query_cloud(f32, pose, RANGE, "f.npy")
+        move_to_sensor(f32, pose, RANGE, "f.npy")
 
 
 def test_the_virtual_lidar_keeps_the_nearest_point_per_beam_and_azimuth_step() -> None:

@@ -266,7 +266,7 @@ def test_bad_archives_are_refused_up_front(make_client, case: str) -> None:
 
 
 def test_manifest_over_its_limit_is_refused(client, monkeypatch) -> None:
-    monkeypatch.setattr("service.jobs.MAX_MANIFEST_BYTES", 100)
+    monkeypatch.setattr("service.archives.MAX_MANIFEST_BYTES", 100)
     make_map(client, "m", "cloud")
     response = submit(client, zip_archive(clouds(5)))
     assert response.status_code == 413, response.text

@@ -132,8 +132,7 @@ def bare_ms(artifacts: Path, files: dict[str, list[bytes]], settings: Settings, 
     in a loop, ad hoc)."""
     from service.encoders import Encoders
     from service.formats import Limits, decode
-    from service.georef import query_cloud
-    from service.retrieval import encoder_image, image_decode_size
+    from service.retrieval import Sensing, encoder_cloud, encoder_image, image_decode_size
 
     encoders = Encoders(artifacts, settings.threads, image_encoder=settings.image_encoder)
     m = encoders.manifest
@@ -151,7 +150,7 @@ def bare_ms(artifacts: Path, files: dict[str, list[bytes]], settings: Settings, 
                 rgb = encoder_image(decoded, m, {})
                 encodes += [encoders.encode_image(rgb)[1] for _ in range(repeats)]
             else:
-                points = query_cloud(decoded, None, m.point_cloud_range, "bench", None)
+                points = encoder_cloud(decoded, m, Sensing(), "bench")
                 encodes += [encoders.encode_cloud(points)[1] for _ in range(repeats)]
         out[kind] = (1e3 * float(np.median(decodes)), 1e3 * float(np.median(encodes)))
     encoders.close()

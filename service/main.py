@@ -10,21 +10,24 @@ from __future__ import annotations
 import logging
 import threading
 import time
-from collections.abc import AsyncIterator
+from collections.abc import AsyncIterator, Sequence
 from contextlib import asynccontextmanager
+from typing import get_type_hints
 
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
+from fastapi.routing import APIRoute
 from starlette.exceptions import HTTPException
 from starlette.formparsers import MultiPartParser
+from starlette.routing import BaseRoute, Match
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from service import metrics, timing
 from service.errors import ServiceError, TooLarge
 from service.jobs import JobRunner
 from service.retrieval import Retrieval
-from service.routes import jobs, maps, places, query, system
+from service.routes import Archive, jobs, maps, places, query, system
 from service.settings import Settings
 
 log = logging.getLogger("vxp.service")
@@ -89,19 +92,26 @@ def seed(retrieval: Retrieval, runner: JobRunner, settings: Settings) -> None:
     log.warning("filling map %r from %s: job %s, %d places", record.name, settings.seed_archive, job.id, job.total)
 
 
-class BodyLimit:
-    """Refuse bodies over the limit with 413, by Content-Length up front or by counting a streamed body."""
+def takes_archive(route: BaseRoute) -> bool:
+    """Whether the route's operation takes an archive upload (a parameter of type service.routes.Archive)."""
+    return isinstance(route, APIRoute) and Archive in get_type_hints(route.endpoint, include_extras=True).values()
 
-    def __init__(self, app: ASGIApp, settings: Settings) -> None:
-        self.app, self.settings = app, settings
+
+class BodyLimit:
+    """Refuse bodies over the limit with 413, by Content-Length up front or by counting a streamed body: the archive
+    limit on the routes that take an archive, the body limit on every other path."""
+
+    def __init__(self, app: ASGIApp, settings: Settings, archive_routes: Sequence[BaseRoute]) -> None:
+        self.app, self.settings, self.archive_routes = app, settings, archive_routes
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
         if scope["type"] != "http":
             await self.app(scope, receive, send)
             return
-        bulk = scope["path"].endswith("/places/bulk")
-        limit = self.settings.max_archive_bytes if bulk else self.settings.max_body_bytes
-        env = "VXP_MAX_ARCHIVE_BYTES" if bulk else "VXP_MAX_BODY_BYTES"
+        # Before routing: the path decides (any method; a wrong one is answered 405 without reading the body).
+        archive = any(route.matches(scope)[0] is not Match.NONE for route in self.archive_routes)
+        limit = self.settings.max_archive_bytes if archive else self.settings.max_body_bytes
+        env = "VXP_MAX_ARCHIVE_BYTES" if archive else "VXP_MAX_BODY_BYTES"
         message = f"the request body is larger than {limit} bytes ({env})"
         headers = dict(scope["headers"])
         length = headers.get(b"content-length")
@@ -210,9 +220,11 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app = FastAPI(title="VXP place recognition service", version="1", description=DESCRIPTION, lifespan=lifespan,
                   generate_unique_id_function=lambda route: route.name)
     app.state.settings = settings
+    routes: list[BaseRoute] = []
     for module in (system, maps, places, query, jobs):
-        app.include_router(module.router)
+        app.include_router(module.router)  # each router's routes carry its prefix, the app adds none
+        routes += module.router.routes
     install_error_handlers(app)
-    app.add_middleware(BodyLimit, settings=settings)
+    app.add_middleware(BodyLimit, settings=settings, archive_routes=[r for r in routes if takes_archive(r)])
     app.add_middleware(Metrics)
     return app

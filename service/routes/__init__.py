@@ -5,13 +5,14 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Annotated, Any
 
-from fastapi import Depends, Form, Path
+from fastapi import Depends, File, Form, Path, UploadFile
 from pydantic import ValidationError
 from pydantic.json_schema import SkipJsonSchema
 
 from service.errors import BadInput
 from service.retrieval import Sensing
 from service.schemas import LAYOUT_DOC, NAME_PATTERN, ErrorBody, PointLayout, SensorProfile
+from service.settings import Settings
 from service.store import MapRecord, Pose
 
 MapPath = Annotated[str, Path(pattern=NAME_PATTERN, description="The map's name.", examples=["town-day"])]
@@ -19,6 +20,12 @@ MapPath = Annotated[str, Path(pattern=NAME_PATTERN, description="The map's name.
 # "string"), not "or null"; None is only the Python default, kept out of the schema.
 Absent = SkipJsonSchema[None]
 OptionalForm = Annotated[float | Absent, Form(allow_inf_nan=False)]
+ARCHIVE_LIMIT = (f"The request may be up to VXP_MAX_ARCHIVE_BYTES ({Settings.max_archive_bytes >> 30} GiB by default),"
+                 f" where other uploads may be up to VXP_MAX_BODY_BYTES ({Settings.max_body_bytes >> 20} MiB);"
+                 " 413 above.")
+# An operation that takes an Archive gets VXP_MAX_ARCHIVE_BYTES as its body limit (service/main.py, BodyLimit).
+Archive = Annotated[UploadFile, File(
+    description="tar (optionally gzip/bzip2/xz) or zip archive, up to VXP_MAX_ARCHIVE_BYTES.")]
 
 _DESCRIPTIONS = {
     400: "The body cannot be parsed (malformed JSON or multipart form data).",

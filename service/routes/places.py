@@ -12,11 +12,13 @@ from service.deps import Admin, JobRunnerDep, Reader, RetrievalDep, SettingsDep,
 from service.jobs import GEOREFERENCED, PLACES, JobRunner
 from service.retrieval import Retrieval
 from service.routes import (
+    ARCHIVE_LIMIT,
     BODY_ERROR,
     OPTIONAL_AUTH,
     READ_ERRORS,
     WRITE_ERRORS,
     Absent,
+    Archive,
     MapPath,
     OptionalForm,
     SensingFormDep,
@@ -27,7 +29,6 @@ from service.store import Pose
 
 router = APIRouter(prefix="/v1/maps/{name}/places", tags=["places"])
 
-Archive = Annotated[UploadFile, File(description="tar (optionally gzip/bzip2/xz) or zip archive.")]
 PlaceId = Annotated[int, Path(ge=1, le=2**62, description="The place's id.")]
 UPLOAD_DOC = "An image (JPEG, PNG) or point cloud (LAS, LAZ, PLY, PCD, .npy, KITTI .bin); the format is detected from the bytes."
 
@@ -65,7 +66,7 @@ def add_place(
     responses=errors(BODY_ERROR, *WRITE_ERRORS),
     summary="Add many places from a tar or zip archive with a places.csv manifest, as a job",
     description="places.csv at the archive's root: `file,northing,easting[,height][,yaw][,timestamp][,tags]`."
-    " Follow the job's progress with GET /v1/jobs/{id}.",
+    " Follow the job's progress with GET /v1/jobs/{id}. " + ARCHIVE_LIMIT,
 )
 def add_places_bulk(name: MapPath, retrieval: RetrievalDep, runner: JobRunnerDep, archive: Archive) -> JobOut:
     return _submit(name, retrieval, runner, archive, PLACES)
@@ -79,7 +80,7 @@ def add_places_bulk(name: MapPath, retrieval: RetrievalDep, runner: JobRunnerDep
     " y = northing) and trajectory.csv at its root: `northing,easting,height,yaw[,timestamp][,tags]`, yaw the heading"
     " of the LiDAR's x axis counter-clockwise from grid east (radians), height the LiDAR origin's. For each row the"
     " points inside the encoder's range around the pose are moved into the LiDAR frame, encoded and stored"
-    " (service/georef.py). Cloud maps only. Follow the job's progress with GET /v1/jobs/{id}.",
+    " (service/georef.py). Cloud maps only. Follow the job's progress with GET /v1/jobs/{id}. " + ARCHIVE_LIMIT,
 )
 def add_places_georeferenced(name: MapPath, retrieval: RetrievalDep, runner: JobRunnerDep, archive: Archive) -> JobOut:
     return _submit(name, retrieval, runner, archive, GEOREFERENCED)

@@ -9,9 +9,11 @@ import numpy as np
 import pytest
 from PIL import Image
 
+from tests.service import test_georef
 from tests.service.conftest import ADMIN, READER, admin, cloud_array, npy_bytes
 from tests.service.formats_util import las_bytes, npy_of
 from tests.service.test_api import add, make_map
+from tests.service.test_jobs import clouds, tar_archive
 
 
 def test_writes_need_the_admin_token(client) -> None:
@@ -49,6 +51,32 @@ def test_body_size_limit_is_413(make_client) -> None:
     make_map(client, "m", "cloud")
     response = add(client, "m", npy_bytes(0, n=500), 0.0, 0.0)  # 8 kB
     assert response.status_code == 413 and "VXP_MAX_BODY_BYTES" in response.json()["error"]
+
+
+# An archive of each kind, larger than the body limit below (2000 bytes) and smaller than the archive limit (60 kB).
+ARCHIVES = {
+    "bulk": lambda: tar_archive(clouds(3), mode="w"),
+    "georeferenced": lambda: tar_archive({"tiles/a.las": test_georef.las_bytes(test_georef.ground(
+        test_georef.E0, test_georef.E0 + 20, seed=0)[::10]), "trajectory.csv": test_georef.TRAJECTORY}, mode="w"),
+}
+
+
+@pytest.mark.parametrize("route", sorted(ARCHIVES))
+def test_every_archive_route_takes_a_body_up_to_the_archive_limit(make_client, route: str) -> None:
+    """The routes that take an archive get VXP_MAX_ARCHIVE_BYTES, not VXP_MAX_BODY_BYTES (a tar of LAS tiles is far
+    larger than one file); above it, 413. The spec names the limit on each of them."""
+    client = make_client(max_body_bytes="2000", max_archive_bytes="60000")
+    make_map(client, "m", "cloud")
+    archive = ARCHIVES[route]()
+    assert 2000 < len(archive) < 60_000
+    url = f"/v1/maps/m/places/{route}"
+    accepted = client.post(url, files={"archive": ("a.tar", archive)}, headers=admin())
+    assert accepted.status_code == 202, accepted.text
+    refused = client.post(url, files={"archive": ("a.tar", archive + b"\0" * 60_000)}, headers=admin())
+    assert refused.status_code == 413, refused.text
+    assert refused.json()["error"] == "the request body is larger than 60000 bytes (VXP_MAX_ARCHIVE_BYTES)"
+    operation = client.get("/openapi.json").json()["paths"][f"/v1/maps/{{name}}/places/{route}"]["post"]
+    assert "VXP_MAX_ARCHIVE_BYTES" in operation["description"]
 
 
 def test_point_and_pixel_limits_are_413(make_client) -> None:

@@ -7,13 +7,19 @@ Command-line options override the VXP_* environment variables (service/settings.
 from __future__ import annotations
 
 import argparse
+import json
 import os
+import socket
 import sys
 from collections.abc import Mapping
 from pathlib import Path
 
+from service.encoders import check_artifacts, choose_image_encoder
 from service.errors import ConfigError
 from service.settings import ENV_PREFIX, Settings
+from service.store import StoreLock
+
+STARTUP_FAILURE = 3  # uvicorn's exit status for an app that did not start (its lifespan failed)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -62,30 +68,55 @@ def run(args: argparse.Namespace) -> int:
 
 
 def serve(settings: Settings, args: argparse.Namespace) -> int:
-    """Check the settings' folders, then run the service with them on args.host, args.port."""
+    """Take the port args.host, args.port and check the settings' folders, then run the service with them there.
+    The common mistakes are one line and exit status 2 here, before the model loads, not a trace from the lifespan."""
+    # FastAPI, FAISS and uvicorn take most of a second to import: not for `vxp serve --help` or an argument error
     import uvicorn
 
-    from service.encoders import check_artifacts, choose_image_encoder
     from service.main import create_app
-    from service.store import StoreLock
 
     try:
-        # the common mistakes as one line here, not a trace from the lifespan
-        manifest = check_artifacts(settings.artifacts)
-        image_encoder, image_file = choose_image_encoder(settings.artifacts, manifest, settings.image_encoder)
-        if settings.seed_archive is not None and not settings.seed_archive.is_file():
-            raise ConfigError(f"the seed archive {settings.seed_archive} does not exist")
-        StoreLock(settings.store).release()  # a store in use as one line here; the service takes it for good
-    except ConfigError as err:
-        return fail(str(err))
-    except OSError as err:
-        return fail(f"cannot use the store {settings.store}: {err.strerror}")
-    print(f"vxp serve: image encoder {image_encoder} ({image_file})", file=sys.stderr)
-    if not settings.admin_token:
-        print("vxp serve: no admin token (VXP_ADMIN_TOKEN): the service is read-only", file=sys.stderr)
-    uvicorn.run(create_app(settings), host=args.host, port=args.port, log_level=args.log_level, http=args.http,
-                loop=args.loop)
-    return 0
+        listener = listen(args.host, args.port)
+    except (OSError, OverflowError) as err:  # OverflowError: a port beyond 65535
+        return fail(f"cannot listen on {args.host}:{args.port}: {getattr(err, 'strerror', None) or err}")
+    with listener:
+        try:
+            manifest = check_artifacts(settings.artifacts)
+            image_encoder, image_file = choose_image_encoder(settings.artifacts, manifest, settings.image_encoder)
+            if settings.seed_archive is not None and not settings.seed_archive.is_file():
+                raise ConfigError(f"the seed archive {settings.seed_archive} does not exist")
+            StoreLock(settings.store).release()  # a store in use as one line here; the service takes it for good
+        except ConfigError as err:
+            return fail(str(err))
+        except OSError as err:
+            return fail(f"cannot use the store {settings.store}: {err.strerror}")
+        print(f"vxp serve: image encoder {image_encoder} ({image_file})", file=sys.stderr)
+        if not settings.admin_token:
+            print("vxp serve: no admin token (VXP_ADMIN_TOKEN): the service is read-only", file=sys.stderr)
+        host, port = listener.getsockname()[:2]
+        print(f"vxp serve: listening on http://{f'[{host}]' if ':' in host else host}:{port}", file=sys.stderr)
+        config = uvicorn.Config(create_app(settings), host=args.host, port=args.port, log_level=args.log_level,
+                                http=args.http, loop=args.loop)
+        server = uvicorn.Server(config)
+        try:
+            server.run(sockets=[listener])
+        except KeyboardInterrupt:  # as uvicorn.run: Ctrl+C before its signal handlers are in place
+            pass
+    return 0 if server.started else STARTUP_FAILURE
+
+
+def listen(host: str, port: int) -> socket.socket:
+    """A listening TCP socket on (host, port), bound as uvicorn binds its own (SO_REUSEADDR; IPv6 when the host
+    has a colon), and handed to it: a port in use shows before the model loads."""
+    listener = socket.socket(socket.AF_INET6 if ":" in host else socket.AF_INET, socket.SOCK_STREAM)
+    try:
+        listener.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        listener.bind((host, port))
+        listener.listen()
+    except BaseException:
+        listener.close()
+        raise
+    return listener
 
 
 def fail(message: str) -> int:
@@ -96,14 +127,12 @@ def fail(message: str) -> int:
 
 def openapi_spec() -> dict:
     """The app's OpenAPI document; the routes do not depend on the settings, so none are needed."""
-    from service.main import create_app
+    from service.main import create_app  # FastAPI and FAISS: imported only when the spec is asked for (see serve)
 
     return create_app(Settings(artifacts=Path("."), store=Path("."))).openapi()
 
 
 def write_openapi(path: Path) -> int:
-    import json
-
     try:
         path.write_text(json.dumps(openapi_spec(), indent=2, sort_keys=True) + "\n", encoding="utf-8")
     except OSError as err:

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import os
 import shutil
+import socket
 import subprocess
 import sys
 from pathlib import Path
@@ -77,23 +78,46 @@ def test_a_store_in_use_is_one_line(artifacts: Path, tmp_path: Path) -> None:
     assert result.stderr.strip().count("\n") == 0 and f"in use by another VXP service (pid {os.getpid()})" in result.stderr
 
 
+def free_port() -> int:
+    with socket.create_server(("127.0.0.1", 0)) as probe:
+        return probe.getsockname()[1]
+
+
 def test_options_reach_the_app_settings_without_touching_the_environment(
     artifacts: Path, tmp_path: Path, environ: pytest.MonkeyPatch
 ) -> None:
     served: dict = {}
-    environ.setattr(uvicorn, "run", lambda app, **options: served.update(app=app, **options))
+
+    def run(server: uvicorn.Server, sockets: list[socket.socket]) -> None:
+        served.update(config=server.config, bound=[s.getsockname() for s in sockets])
+        server.started = True
+
+    environ.setattr(uvicorn.Server, "run", run)
     environ.setenv("VXP_STORE", str(tmp_path / "from-env"))  # --store wins
     environ.setenv("VXP_MAX_POINTS", "10")  # no option: the variable counts
     before = dict(os.environ)
-    assert main(["--artifacts", str(artifacts), "--store", str(tmp_path / "store"), "--port", "9000"]) == 0
+    port = free_port()
+    assert main(["--artifacts", str(artifacts), "--store", str(tmp_path / "store"), "--port", str(port)]) == 0
     assert dict(os.environ) == before
-    settings = served["app"].state.settings
+    config = served["config"]
+    settings = config.app.state.settings
     assert (settings.artifacts, settings.store, settings.max_points) == (artifacts, tmp_path / "store", 10)
-    assert (served["host"], served["port"], served["log_level"]) == ("127.0.0.1", 9000, "info")
-    assert (served["http"], served["loop"]) == ("auto", "auto")
-    assert main(["--artifacts", str(artifacts), "--store", str(tmp_path / "store"), "--http", "h11",
-                 "--loop", "asyncio"]) == 0
-    assert (served["http"], served["loop"]) == ("h11", "asyncio")
+    assert served["bound"] == [("127.0.0.1", port)]  # the socket the service answers on, bound before it started
+    assert (config.host, config.port, config.log_level) == ("127.0.0.1", port, "info")
+    assert (config.http, config.loop) == ("auto", "auto")
+    assert main(["--artifacts", str(artifacts), "--store", str(tmp_path / "store"), "--port", str(port), "--http",
+                 "h11", "--loop", "asyncio"]) == 0
+    assert (served["config"].http, served["config"].loop) == ("h11", "asyncio")
+
+
+def test_a_port_in_use_is_one_line_before_the_artifacts_are_read(tmp_path: Path) -> None:
+    """The port is taken before anything else is checked or loaded: a missing artifact folder is not even reached."""
+    with socket.create_server(("127.0.0.1", 0)) as taken:
+        port = taken.getsockname()[1]
+        result = serve("--artifacts", str(tmp_path / "none"), "--store", str(tmp_path / "store"), "--port", str(port))
+    assert result.returncode == 2, result.stderr
+    line = f"vxp serve: error: cannot listen on 127.0.0.1:{port}: "  # then the system's words (Address already in use)
+    assert result.stderr.startswith(line) and result.stderr.count("\n") == 1 and "in use" in result.stderr
 
 
 def test_threads_default_to_the_cores_this_process_may_use() -> None:

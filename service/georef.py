@@ -31,8 +31,7 @@ The points live in one float64 array sorted by a 2-D grid cell (`CELL_SIZE` m sq
 cut reads only the cells under its range box (one np.searchsorted slice per grid column).
 
 Bulk archives for a service job: a tar or zip with tiles (*.las, *.laz, *.ply, any folder) and `trajectory.csv` at
-its root; other members are ignored. The archive checks (listing limits, member names, links) are
-service.archives'.
+its root; other members are ignored. The archive checks (listing limits, member names, links) are service.archives'.
 A tile that cannot be read or decoded fails the whole job, since the cuts would silently lack its points; a row
 whose pose falls outside the tiles or whose cut is empty fails alone.
 """

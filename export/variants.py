@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import dataclasses
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
@@ -113,7 +113,12 @@ def describe(sess, images: np.ndarray) -> np.ndarray:
                            for i in range(0, len(images), BATCH)]).astype(np.float32)
 
 
-def median_latencies(sessions: list, image: np.ndarray, rounds: int, calls: int) -> list[float]:
+# The measurement the bar's speed-up comes from: (ONNX sessions, fp32 first; the probe image) -> each one's median
+# batch-1 ms. Export times the sessions (median_latencies); tests give it figures, so no verdict rests on their speed.
+Timer = Callable[[list, np.ndarray], list[float]]
+
+
+def median_latencies(sessions: list, image: np.ndarray, rounds: int = 6, calls: int = 5) -> list[float]:
     """Median ms of one batch-1 call per session, the sessions timed in turn `rounds` times, `calls` calls each, so
     that the machine's drift falls on all of them alike."""
     feed = {IMAGE_INPUT: image[None]}
@@ -165,13 +170,14 @@ class VariantCheck:
 
 def check_variants(
     folder: Path, names: list[str], dataset: PlaceDataset, width: int, height: int,
-    clouds: dict[str, np.ndarray], threads: int, samples_per_run: int = SAMPLES_PER_RUN, rounds: int = 6,
-    calls: int = 5, progress: bool = True,
+    clouds: dict[str, np.ndarray], threads: int, samples_per_run: int = SAMPLES_PER_RUN, progress: bool = True,
+    timer: Timer | None = None,
 ) -> tuple[list[VariantCheck], dict[str, int]]:
     """Write each variant of folder/IMAGE_FILE into `folder` and measure it against fp32; also returns the queries
     each mode's R@1 was scored on. `clouds`: per run of the dataset, the cloud encoder's descriptors (one row per
-    sample, in the run's order). The images are read one run at a time and described by every encoder, so memory
-    holds one run's images."""
+    sample, in the run's order). `timer`: where the latencies come from (default median_latencies, on this
+    machine). The images are read one run at a time and described by every encoder, so memory holds one run's
+    images."""
     kept = {run: evenly(len(dataset.run_indices(run)), samples_per_run) for run in dataset.runs}
     runs = {run: dataclasses.replace(samples, positions=samples.positions[kept[run]], yaws=samples.yaws[kept[run]],
                                      times_s=samples.times_s[kept[run]], is_query=samples.is_query[kept[run]])
@@ -213,7 +219,7 @@ def check_variants(
     except VxpError as err:
         raise VxpError(f"export: the image encoder variants are judged by R@1 on the run's dataset, which cannot be"
                        f" measured here ({err}); pass --variants none to export fp32 alone") from None
-    latencies = dict(zip(sessions, median_latencies(list(sessions.values()), probe, rounds, calls)))
+    latencies = dict(zip(sessions, (timer or median_latencies)(list(sessions.values()), probe)))
     checks = []
     for name in names:
         agreement = min(float(cosine(described[name][run], described["fp32"][run]).min())

@@ -16,10 +16,17 @@ from tests.paths import KITTI_OBJECT
 from vxp.bench import encoders as bench
 
 
-def test_latency_reports_median_and_p95() -> None:
-    calls = []
-    median, p95 = bench.latency(lambda: calls.append(1), warmup=2, repeats=5)
-    assert len(calls) == 7 and 0 <= median <= p95
+def test_latency_reports_median_and_p95(monkeypatch: pytest.MonkeyPatch) -> None:
+    """On a fake clock: the warm-up calls are not timed; the timed calls took 5, 1, 4, 2 and 3 ms."""
+    clock, durations = [0.0], iter([0.1, 0.1, 0.005, 0.001, 0.004, 0.002, 0.003])
+    monkeypatch.setattr(bench.time, "perf_counter", lambda: clock[0])
+
+    def call() -> None:
+        clock[0] += next(durations)
+
+    median, p95 = bench.latency(call, warmup=2, repeats=5)
+    assert (median, p95) == pytest.approx((3.0, 4.8))
+    assert next(durations, None) is None  # 2 + 5 calls
 
 
 def test_every_image_variant_is_timed_and_the_fp32_ones_agree(artifacts: Path, trained: Path, tmp_path: Path) -> None:
@@ -31,7 +38,7 @@ def test_every_image_variant_is_timed_and_the_fp32_ones_agree(artifacts: Path, t
     assert [r.name for r in rows][0] == "eager PyTorch fp32" and len(rows) == 7
     assert rows[-1].name.startswith("ORT int8 static QDQ") and rows[-1].agreement > 0.8  # int8, calibrated on these images
     assert all(r.agreement >= 0.999 for r in rows if "fp32" in r.name)
-    assert all(-1.0 <= r.agreement <= 1.0 + 1e-9 and r.median_ms > 0 for r in rows)
+    assert all(-1.0 <= r.agreement <= 1.0 + 1e-9 and 0 <= r.median_ms <= r.p95_ms for r in rows)
     out = tmp_path / "encoders.md"
     manifest = {"source": {"run": "tiny"}, "model_hash": "ab" * 32, "image_encoder": {"width": 64, "height": 48}}
     bench.write_report(out, {"image, CPU preset": rows}, {}, 40.0, 1.0, "vxp bench encoders X", manifest, 3.0, 0.5)

@@ -3,9 +3,13 @@ on a real KITTI scan; spconv is a dev dependency, so the test fails, not skips, 
 
 from __future__ import annotations
 
+import argparse
+import re
+
 import pytest
 import torch
 
+from vxp.bench import sparse
 from vxp.cli import main
 
 CPU_LAYERS = ("conv_input.0", "encoder1.0", "encoder2_down", "encoder2.0", "encoder3_down", "encoder3.0", "conv_out")
@@ -21,13 +25,21 @@ def test_the_report_times_every_layer_of_the_stack_on_both_backends(tmp_path) ->
         torch.set_num_threads(threads)
     rows = [line for line in out.read_text().splitlines() if line.startswith("| ") and "---" not in line][1:]
     assert [r.split("|")[1].split(":")[0].strip() for r in rows[:-1]] == list(CPU_LAYERS)
-    for row in rows[:-1]:
-        cells = [c.strip() for c in row.split("|")[1:-1]]
-        ours_fwd, theirs_fwd, ratio = float(cells[2]), float(cells[3]), float(cells[4].rstrip("x"))
-        assert ours_fwd > 0 and theirs_fwd > 0 and ratio == pytest.approx(ours_fwd / theirs_fwd, rel=0.02), row
-        assert float(cells[5]) > ours_fwd * 0.5 and float(cells[6]) > 0, row  # forward + backward
+    timed = r"\d+\.\d\d \| \d+\.\d\d \| \d+\.\d\dx"  # ours, spconv, ratio (the arithmetic: the test below)
+    for row in rows[:-1]:  # every layer timed forward and forward + backward on both backends
+        assert re.fullmatch(rf"\| [^|]+ \| \d+ \| {timed} \| {timed} \|", row), row
     assert rows[0].split("|")[1].strip().endswith("(builds the pairs)")
     assert rows[-1].startswith("| network forward")
+
+
+def test_the_report_s_ratio_is_ours_over_spconv_and_nan_is_a_dash() -> None:
+    rows = [sparse.Row("encoder1.0", "1200", (3.0, 9.0), (1.5, 12.0)), sparse.Row("network forward", "-",
+                                                                              (2.5, float("nan")), (5.0, float("nan")))]
+    args = argparse.Namespace(presets=["cpu"], scans=1, repeats=3, threads=1)
+    lines = sparse.report({"cpu": (rows, "voxels 0.8 m")}, args, "a machine").splitlines()
+    assert "| encoder1.0 | 1200 | 3.00 | 1.50 | 2.00x | 9.00 | 12.00 | 0.75x |" in lines
+    assert "| network forward | - | 2.50 | 5.00 | 0.50x | - | - | - |" in lines
+    assert "## Preset `cpu` (voxels 0.8 m)" in lines
 
 
 def test_bad_counts_are_refused(tmp_path, capsys) -> None:

@@ -230,10 +230,10 @@ def test_encode_times_are_measured_and_reported(town, trained, tmp_path) -> None
     from model.data.format import read_dataset
     from vxp.bench.synthetic import MODES, _runs_of, encode_times, write_report
 
-    image_ms, cloud_ms = encode_times(trained, read_dataset(town), samples=3)
-    assert 0 < image_ms < 5_000 and 0 < cloud_ms < 5_000
+    times = encode_times(trained, read_dataset(town), samples=3)
+    assert len(times) == 2 and all(np.isfinite(ms) and ms >= 0 for ms in times)  # what they are is the machine's
     seeds = {"vxp": _runs_of("vxp", 0, [])}
     out = tmp_path / "report.md"
     write_report(out, {"vxp": {m: _evaluation(20.0, 40.0) for m in MODES}}, {}, seeds, tmp_path, "cmd", None, [],
-                 encode_ms={"vxp": (image_ms, cloud_ms)})
-    assert f"| vxp | {image_ms:.1f} | {cloud_ms:.1f} |" in out.read_text()
+                 encode_ms={"vxp": (12.34, 567.89)})
+    assert "| vxp | 12.3 | 567.9 |" in out.read_text()

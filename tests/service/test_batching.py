@@ -3,13 +3,16 @@ does not wait, errors reach every caller; batched image encodes and searches equ
 
 from __future__ import annotations
 
+import queue
 import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
+from typing import ClassVar
 
 import numpy as np
 import pytest
 
+from service import batching
 from service.batching import MicroBatcher
 from service.encoders import Encoders
 from service.errors import ConfigError
@@ -18,15 +21,18 @@ from tests.service.conftest import IMAGE_SIZE
 
 
 class Recorder:
-    """A batch function that doubles its items, records each batch and can be held back by an event."""
+    """A batch function that doubles its items, records each batch and can be held back by an event (`started`:
+    a batch has begun)."""
 
     def __init__(self) -> None:
         self.batches: list[list[int]] = []
+        self.started = threading.Event()
         self.release = threading.Event()
         self.release.set()
 
     def __call__(self, items: list[int]) -> list[int]:
-        self.release.wait(10)
+        self.started.set()
+        self.release.wait(60)
         self.batches.append(list(items))
         return [2 * i for i in items]
 
@@ -38,11 +44,14 @@ def test_items_waiting_behind_a_running_batch_form_the_next_one() -> None:
         run.release.clear()  # the first batch blocks, so the other submissions queue up behind it
         with ThreadPoolExecutor(9) as pool:
             first = pool.submit(batcher.submit, 0)
-            time.sleep(0.2)
+            assert run.started.wait(60)  # the worker holds item 0 alone
             rest = [pool.submit(batcher.submit, i) for i in range(1, 9)]
-            time.sleep(0.2)
+            deadline = time.monotonic() + 60
+            while batcher._queue.qsize() < 8:  # all eight queued behind it
+                assert time.monotonic() < deadline
+                time.sleep(0.01)
             run.release.set()
-            results = [first.result(10)] + [f.result(10) for f in rest]
+            results = [first.result(60)] + [f.result(60) for f in rest]
         assert results == [2 * i for i in range(9)]  # each caller its own result
         assert run.batches[0] == [0] and [len(b) for b in run.batches[1:]] == [4, 4]  # at most max_batch
         assert sorted(i for b in run.batches for i in b) == list(range(9))
@@ -50,19 +59,34 @@ def test_items_waiting_behind_a_running_batch_form_the_next_one() -> None:
         batcher.close()
 
 
-def test_a_lone_item_does_not_wait_and_a_window_collects_more() -> None:
+class WaitsRecorded(queue.SimpleQueue):
+    """The batcher's queue, recording every timeout the worker waits on for more items."""
+
+    timeouts: ClassVar[list[float]] = []
+
+    def get(self, block: bool = True, timeout: float | None = None):
+        if timeout is not None:
+            self.timeouts.append(timeout)
+        return super().get(block, timeout)
+
+
+def test_a_lone_item_does_not_wait_and_a_window_collects_more(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Without a window the worker takes only what is already queued (it never waits for more); with one it
+    waits, up to the window, for the batch to fill: here the window is long and the batch fills first."""
+    monkeypatch.setattr(batching.queue, "SimpleQueue", WaitsRecorded)
+    monkeypatch.setattr(WaitsRecorded, "timeouts", [])
     run = Recorder()
     batcher = MicroBatcher(run, max_batch=8, window_s=0.0, name="test")
-    start = time.perf_counter()
     assert batcher.submit(3) == 6
-    assert time.perf_counter() - start < 0.05
     batcher.close()
-    windowed = MicroBatcher(run, max_batch=8, window_s=0.3, name="test")
+    assert WaitsRecorded.timeouts == [] and run.batches == [[3]]
+    windowed = MicroBatcher(run, max_batch=3, window_s=600.0, name="test")
     try:
         with ThreadPoolExecutor(3) as pool:
             futures = [pool.submit(windowed.submit, i) for i in range(3)]
-            assert [f.result(10) for f in futures] == [0, 2, 4]
-        assert run.batches[-1] == sorted(run.batches[-1]) and len(run.batches[-1]) == 3  # one batch within the window
+            assert [f.result(60) for f in futures] == [0, 2, 4]
+        assert sorted(run.batches[-1]) == [0, 1, 2]  # one batch, closed by its size, not by the window
+        assert len(WaitsRecorded.timeouts) == 2 and all(0 < t <= 600.0 for t in WaitsRecorded.timeouts)
     finally:
         windowed.close()
 

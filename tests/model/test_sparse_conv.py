@@ -1,5 +1,6 @@
 
 import pytest
+import spconv.pytorch as spconv  # a dev dependency: missing, the comparisons fail here rather than skip
 import torch
 import torch.nn.functional as F
 
@@ -195,7 +196,6 @@ def test_empty_input_and_bad_input():
 
 def spconv_pair(kind: str, stride: int, c_in: int, c_out: int):
     """An spconv layer and ours with identical weights (spconv 2.x stores C_out x k x k x k x C_in)."""
-    spconv = pytest.importorskip("spconv.pytorch")
     torch.manual_seed(stride)
     if kind == "subm":
         ref = spconv.SubMConv3d(c_in, c_out, 3, bias=True)
@@ -205,10 +205,10 @@ def spconv_pair(kind: str, stride: int, c_in: int, c_out: int):
     with torch.no_grad():
         ours.weight.copy_(ref.weight.permute(0, 4, 1, 2, 3))
         ours.bias.copy_(ref.bias)
-    return spconv, ref, ours
+    return ref, ours
 
 
-def run_spconv_single_threaded(spconv, ref, x: SparseTensor):
+def run_spconv_single_threaded(ref, x: SparseTensor):
     """spconv 2.3.8's CPU submanifold rulebook races with several intra-op threads (one random site per run
     gets wrong neighbours); with one thread it is exact. It also reads the raw int32 index buffer, so the
     indices must be contiguous."""
@@ -221,8 +221,8 @@ def run_spconv_single_threaded(spconv, ref, x: SparseTensor):
 
 
 def assert_same_as_spconv(kind: str, stride: int, x: SparseTensor) -> None:
-    spconv, ref, ours = spconv_pair(kind, stride, x.features.shape[1], 8)
-    expected = run_spconv_single_threaded(spconv, ref, x)
+    ref, ours = spconv_pair(kind, stride, x.features.shape[1], 8)
+    expected = run_spconv_single_threaded(ref, x)
     got = ours(x)
     torch.testing.assert_close(got.features, at_sites(dense_reference(ours, x), got.indices), rtol=1e-4, atol=1e-5)
     assert got.spatial_shape == list(expected.spatial_shape)

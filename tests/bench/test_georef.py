@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 
 from model.data.format import load_cloud, read_dataset
+from model.synth.town import preset
 from service.georef import to_sensor_frame, to_world_frame
 from vxp.bench import georef
 
@@ -24,8 +25,22 @@ def test_placing_a_scan_in_the_world_is_undone_by_the_cut_transform(town: Path) 
 
 
 def test_the_virtual_lidar_is_the_towns(town: Path) -> None:
-    lidar = georef.synthetic_lidar(read_dataset(town))
-    assert lidar["beams"] in (16, 32, 64) and lidar["top_deg"] > lidar["bottom_deg"] and lidar["azimuth_steps"] > 0
+    """The profile is the LiDAR the town was generated with (tests/conftest.py: the tiny preset), and the town's
+    scans lie on its beams and azimuth steps."""
+    dataset = read_dataset(town)
+    lidar = georef.synthetic_lidar(dataset)
+    generated = preset("tiny", 0).lidar
+    assert (generated.beams, generated.azimuth_steps) == (16, 512)
+    assert lidar == {"beams": 16, "top_deg": 15.0, "bottom_deg": -15.0, "azimuth_steps": 512}  # 16 beams span +-15 deg
+    xyz = load_cloud(dataset.samples[0].cloud)[:, :3].astype(np.float64)
+    elevation = np.degrees(np.arctan2(xyz[:, 2], np.hypot(xyz[:, 0], xyz[:, 1])))
+    azimuth = np.degrees(np.arctan2(xyz[:, 1], xyz[:, 0])) % 360
+    beams = np.linspace(lidar["top_deg"], lidar["bottom_deg"], lidar["beams"])
+    assert np.abs(elevation[:, None] - beams).min(1).max() < 0.01
+    assert len(np.unique(np.abs(elevation[:, None] - beams).argmin(1))) > lidar["beams"] // 2  # most beams hit
+    step = 360 / lidar["azimuth_steps"]
+    off = np.abs(azimuth / step - np.round(azimuth / step))
+    assert off.max() * step < 0.01
 
 
 def test_the_benchmark_reports_every_database_for_both_modes(town: Path, artifacts: Path, tmp_path: Path) -> None:

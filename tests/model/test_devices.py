@@ -14,7 +14,7 @@ import torch
 from torch.overrides import TorchFunctionMode
 
 from model.data.format import read_dataset
-from model.data.loading import ImageCache
+from model.data.loading import ImageCache, cloud_tensor
 from model.device import resolve_device
 from model.errors import VxpError
 from model.nets.image_network import ImageNetworkConfig, build_image_network
@@ -76,16 +76,55 @@ def test_stages_2_and_3_forward_loss_and_backward_create_tensors_on_the_input_s_
     assert all(p.grad is not None for p in net.parameters() if p.requires_grad)
 
 
-def test_stage_3_fits_create_tensors_on_the_network_s_device(trained: Path, town: Path) -> None:
+def test_stage_3_fits_create_tensors_on_the_network_s_device_and_fit(trained: Path, town: Path) -> None:
+    """Under the mode, the fits run; afterwards their results are checked against what each must give: the head
+    solves the ridge normal equations on the train-mode features of its batches (its bias unpenalised), the
+    recalibrated bias leaves a zero mean residual, the masks are the pairs' distances and headings."""
     dataset = read_dataset(town)
     teacher, image_cfg = load_image_network(trained)
     net = load_cloud_network(checkpoint_path(trained, LOCAL_STAGE))
-    indices = np.arange(6)
+    indices = np.array([0, 1, 2, 20, 21, 22])  # two stretches of the route: positives within, negatives across
+    batches = [indices[:3], indices[3:]]
     images = ImageCache(dataset, indices, image_cfg.image_width, image_cfg.image_height, progress=False)
+    before = net.head.weight.detach().clone()
     with ExplicitDevice():
-        least_squares_head(net, dataset, teacher, images, [indices[:3], indices[3:]], progress=False)
-        recalibrate_bias(net, dataset, teacher, images, indices, batch_size=3, progress=False)
-        batch_masks(dataset, list(indices))  # masks are made on the CPU by the sampler, and moved by the stage
+        least_squares_head(net, dataset, teacher, images, batches, progress=False)
+        weight, bias = net.head.weight.detach().double(), net.head.bias.detach().clone()
+        shift = recalibrate_bias(net, dataset, teacher, images, indices, batch_size=3, progress=False)
+        positive, negative = batch_masks(dataset, list(indices))  # made on the CPU by the sampler, moved by the stage
+    assert not torch.equal(net.head.weight, before)
+
+    buffers = {name: b.clone() for name, b in net.named_buffers()}
+    net.train()
+    with torch.no_grad():
+        features = []
+        for batch in batches:
+            projected = net.local_features([cloud_tensor(dataset, i) for i in batch])
+            features.append(net.gem.pool_segments(projected.features, projected.batch, len(batch)).double())
+        x, y = torch.cat(features), teacher(images.batch(indices))[1].double()
+    for name, b in net.named_buffers():
+        b.copy_(buffers[name])
+    xc, yc = x - x.mean(0), y - y.mean(0)
+    gram = xc.T @ xc
+    ridge = 1e-3 * float(gram.diagonal().mean())  # least_squares_head's ridge, relative to the features' energy
+    normal = weight @ (gram + ridge * torch.eye(len(gram), dtype=gram.dtype)) - yc.T @ xc  # zero at the optimum
+    assert float(normal.abs().max()) < 1e-4 * float((yc.T @ xc).abs().max())
+    torch.testing.assert_close(bias.double(), y.mean(0) - weight @ x.mean(0), rtol=1e-4, atol=1e-5)
+
+    net.eval()
+    with torch.no_grad():
+        predicted = net([cloud_tensor(dataset, i) for i in indices])
+    torch.testing.assert_close(net.head.bias - bias, shift)
+    assert float(shift.abs().max()) > 0 and float((y - predicted.double()).mean(0).abs().max()) < 1e-5
+
+    xy, yaw, train = dataset.positions(indices), dataset.yaws(indices), dataset.header.train
+    distance = np.linalg.norm(xy[:, None] - xy[None], axis=2)
+    turn = np.abs((yaw[:, None] - yaw[None] + np.pi) % (2 * np.pi) - np.pi)
+    others = ~np.eye(len(indices), dtype=bool)
+    heading = turn < train.yaw_rad if train.yaw_rad is not None else True
+    assert np.array_equal(positive.numpy(), (distance < train.positive_m) & heading & others)
+    assert np.array_equal(negative.numpy(), (distance > train.negative_m) & others)
+    assert positive.any() and negative.any()  # both kinds occur among these samples
 
 
 def test_device_names_are_checked() -> None:

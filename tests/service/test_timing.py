@@ -16,7 +16,8 @@ def test_a_query_names_where_its_time_went(client) -> None:
     timing = parse_header(response.headers["server-timing"])
     assert list(timing) == ["parse", "read", "decode", "encode", "search", "serialise", "total"]
     assert all(ms >= 0 for ms in timing.values())
-    assert sum(v for k, v in timing.items() if k != "total") <= timing["total"] + 1e-3  # the stages do not overlap
+    # the stages do not overlap; each of the seven figures is rounded to 0.001 ms in the header
+    assert sum(v for k, v in timing.items() if k != "total") <= timing["total"] + 7 * 0.0005
     descriptor = client.post("/v1/maps/m/query/descriptor", json={"descriptor": [0.0] * DIM, "k": 1})
     assert descriptor.status_code == 200, descriptor.text
     assert list(parse_header(descriptor.headers["server-timing"])) == ["parse", "search", "serialise", "total"]

@@ -9,8 +9,8 @@ from __future__ import annotations
 import fcntl
 import io
 import os
+import secrets
 import tarfile
-import tempfile
 import time
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -44,7 +44,7 @@ def atomic_file(path: Path) -> Iterator[BinaryIO]:
     the last rename wins and whichever it is, `path` is whole. A kill mid-write leaves a `*.tmp` that
     `remove_temporaries` deletes at the next start; an exception deletes it at once.
     """
-    handle, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name + ".", suffix=TMP_SUFFIX)
+    handle, tmp = _create_temporary(path)
     try:
         with os.fdopen(handle, "wb") as out:
             yield out
@@ -55,6 +55,17 @@ def atomic_file(path: Path) -> Iterator[BinaryIO]:
         Path(tmp).unlink(missing_ok=True)
         raise
     fsync_folder(path.parent)
+
+
+def _create_temporary(path: Path) -> tuple[int, Path]:
+    """A new file of a unique name beside `path`, opened for writing. Its mode is 0666 less the umask, as open()
+    gives a file (tempfile.mkstemp's 0600 would keep a checkpoint or an archive from every other user)."""
+    while True:
+        tmp = path.parent / f"{path.name}.{secrets.token_hex(8)}{TMP_SUFFIX}"
+        try:
+            return os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_CLOEXEC, 0o666), tmp
+        except FileExistsError:
+            continue
 
 
 def remove_temporaries(folder: Path) -> None:

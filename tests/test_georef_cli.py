@@ -4,6 +4,8 @@ a row that cannot be cut is reported with its line and skipped; bad input is one
 from __future__ import annotations
 
 import io
+import os
+import stat
 import tarfile
 from pathlib import Path
 
@@ -73,6 +75,19 @@ def test_georef_takes_files_and_a_range(tiles: Path, tmp_path: Path) -> None:
     assert members(out)["places.csv"].decode().splitlines()[0] == "file,northing,easting,height,yaw"
     scan = np.load(io.BytesIO(members(out)["scans/000000.npy"]))
     assert 360 < len(scan) < 440 and (np.abs(scan[:, :2]) <= 10).all()  # a 1 m grid in a 20 m square, rotated
+
+
+def test_the_archive_has_the_mode_open_gives_a_file(tiles: Path, tmp_path: Path) -> None:
+    """0666 less the umask, as `tar` or `cp` would write it (the atomic write's temporary file was 0600)."""
+    csv = trajectory(tmp_path, [f"{N0 + 50},{E0 + 50},101,0.5"], header="northing,easting,height,yaw")
+    out = tmp_path / "scans.tar"
+    old = os.umask(0o022)
+    try:
+        assert main(["georef", str(tiles), "--trajectory", str(csv), "--out", str(out), "--range", "-10", "-10",
+                     "-5", "10", "10", "5"]) == 0
+    finally:
+        os.umask(old)
+    assert stat.S_IMODE(out.stat().st_mode) == 0o644
 
 
 @pytest.mark.parametrize("case, message", [

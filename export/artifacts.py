@@ -114,7 +114,7 @@ def export_cloud_encoder(network: nn.Module, path: Path) -> None:
                                capture_output=True, text=True, check=False)
     if child.returncode != 0:
         last = (child.stderr.strip().splitlines() or ["no output"])[-1]
-        raise VxpError(f"export: scripting the cloud encoder failed: {last}")
+        raise VxpError(f"scripting the cloud encoder failed: {last}")
 
 
 def onnx_session(path: Path, threads: int = 0, optimization: str = "all", spinning: bool = True):
@@ -176,7 +176,7 @@ class Parity:
 def parity_samples(dataset: PlaceDataset, count: int) -> np.ndarray:
     """`count` samples spread evenly over the whole dataset (every run, so the retrieval has revisits)."""
     if count < 2:
-        raise VxpError(f"export: parity needs at least 2 samples, got {count}")
+        raise VxpError(f"parity needs at least 2 samples, got {count}")
     return evenly(len(dataset.samples), count)
 
 

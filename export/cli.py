@@ -39,11 +39,11 @@ def run(args: argparse.Namespace) -> int:
     from export.folder import export_run
 
     if "none" in args.variants and len(args.variants) > 1:
-        raise VxpError("export: --variants none cannot be combined with variant names")
+        raise VxpError("--variants none cannot be combined with variant names")
     if args.threads < 1:
-        raise VxpError(f"export: --threads must be at least 1, got {args.threads}")
+        raise VxpError(f"--threads must be at least 1, got {args.threads}")
     if args.variant_samples < 2:
-        raise VxpError(f"export: --variant-samples must be at least 2, got {args.variant_samples}")
+        raise VxpError(f"--variant-samples must be at least 2, got {args.variant_samples}")
     device = resolve_device(args.device)
     variants = () if args.variants == ["none"] else tuple(dict.fromkeys(args.variants))
     manifest = export_run(args.run, args.out, args.samples, overwrite=args.force, progress=not args.quiet, device=device,
@@ -59,6 +59,6 @@ def run(args: argparse.Namespace) -> int:
     for name, figures in (checks["candidates"].items() if checks else ()):
         verdict = "shipped" if figures["shipped"] else f"not shipped: {figures['refused']}"
         print(f"image encoder {name}: {figures['speedup']:.2f}x fp32 ({figures['ms']:.1f} against {figures['fp32_ms']:.1f} ms,"
-              f" {checks['threads']} threads), R@1 change {figures['recall_change']:.1f} points"
+              f" {checks['threads']} threads), R@1 change {figures['recall_change']:.2f} points"
               f" ({min(checks['queries'].values())} queries or more), min cosine {figures['min_cosine']:.4f}: {verdict}")
     return 0

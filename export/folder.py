@@ -120,14 +120,14 @@ def export_run(
     `samples_per_run` samples of each run) by more than `max_recall_change` points (export/variants.py)."""
     run_dir, out = Path(run_dir), Path(out)
     if out.exists() and not overwrite:
-        raise VxpError(f"export: {out} already exists; remove it or pass --force to replace it")
+        raise VxpError(f"{out} already exists; remove it or pass --force to replace it")
     unknown = [name for name in variants if name not in CANDIDATES]
     if unknown:
-        raise VxpError(f"export: unknown image encoder variant {', '.join(unknown)}; choose from {', '.join(CANDIDATES)}")
+        raise VxpError(f"unknown image encoder variant {', '.join(unknown)}; choose from {', '.join(CANDIDATES)}")
     dataset_path = run_dataset(run_dir)
     for path in checkpoints(run_dir):
         if not path.is_file():
-            raise VxpError(f"export: {path} is missing; train every stage of the run first (`vxp train all`)")
+            raise VxpError(f"{path} is missing; train every stage of the run first (`vxp train all`)")
     dataset = read_dataset(dataset_path)
     indices = parity_samples(dataset, samples)
     image_net, image_cfg = load_image_network(run_dir)
@@ -143,7 +143,7 @@ def export_run(
         failures = parity.failures()
         if failures:
             shown = "; ".join(failures[:5]) + (f"; and {len(failures) - 5} more" if len(failures) > 5 else "")
-            raise VxpError(f"export: parity failed, nothing written to {out}: {shown}")
+            raise VxpError(f"parity failed, nothing written to {out}: {shown}")
         shipped, checks = {}, None
         if variants:
             clouds = run_descriptors(run_dir, dataset, "cloud", progress, device)

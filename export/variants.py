@@ -96,7 +96,7 @@ def calibration_images(dataset: PlaceDataset, width: int, height: int, count: in
     """`count` training-split images spread over the split, at the encoder's input size."""
     train, _ = train_test_split(dataset)
     if len(train) == 0:
-        raise VxpError("export: the dataset has no training-split sample to calibrate int8-static on")
+        raise VxpError("the dataset has no training-split sample to calibrate int8-static on")
     return ImageCache(dataset, train[evenly(len(train), count)], width, height, progress=False).images
 
 
@@ -152,7 +152,7 @@ class VariantCheck:
         if not self.speedup >= min_speedup:
             reasons.append(f"{self.speedup:.2f}x fp32 (< {min_speedup:g}x)")
         if not self.recall_change <= max_recall_change:  # NaN fails too
-            reasons.append(f"R@1 changes by {self.recall_change:.1f} points (> {max_recall_change:g})")
+            reasons.append(f"R@1 changes by {self.recall_change:.2f} points (> {max_recall_change:g})")
         return "; ".join(reasons) or None
 
     def entry(self) -> dict[str, object]:
@@ -199,7 +199,7 @@ def check_variants(
         if probe is None and len(images):
             probe = images[0].copy()
     if probe is None:
-        raise VxpError("export: the run's dataset has no image to judge the image encoder variants on")
+        raise VxpError("the run's dataset has no image to judge the image encoder variants on")
 
     def table(side: str, variant: str) -> dict[str, np.ndarray]:
         return clouds if side == "cloud" else described[variant if side == "variant" else "fp32"]
@@ -211,7 +211,7 @@ def check_variants(
     try:
         reference = {mode: recall(mode, "fp32") for mode in RECALL_MODES}
     except VxpError as err:
-        raise VxpError(f"export: the image encoder variants are judged by R@1 on the run's dataset, which cannot be"
+        raise VxpError(f"the image encoder variants are judged by R@1 on the run's dataset, which cannot be"
                        f" measured here ({err}); pass --variants none to export fp32 alone") from None
     latencies = dict(zip(sessions, median_latencies(list(sessions.values()), probe, rounds, calls)))
     checks = []

@@ -89,7 +89,7 @@ def test_refusal_names_each_failed_condition() -> None:
     recall = {"2D-3D": (50.0, 49.0), "3D-2D": (40.0, 40.2), "2D-2D": (90.0, 90.0)}
     fast = VariantCheck("int8-static", fp32_ms=3.0, ms=2.0, min_cosine=0.99, recall_at_1=recall)
     assert fast.speedup == 1.5 and fast.recall_change == pytest.approx(1.0)
-    assert fast.refusal(1.3, 0.5) == "R@1 changes by 1.0 points (> 0.5)"
+    assert fast.refusal(1.3, 0.5) == "R@1 changes by 1.00 points (> 0.5)"
     assert fast.refusal(1.3, 1.0) is None
     slow = VariantCheck("int8-dynamic", fp32_ms=3.0, ms=3.1, min_cosine=0.99, recall_at_1={"2D-3D": (50.0, float("nan"))})
     assert slow.refusal(1.3, 0.5) == "0.97x fp32 (< 1.3x); R@1 changes by nan points (> 0.5)"

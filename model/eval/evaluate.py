@@ -142,7 +142,6 @@ def evaluate_run(
     if unknown:
         raise VxpError(f"unknown mode(s) {', '.join(unknown)}; choose from {', '.join(MODES)}")
     out_dir = Path(run_dir) / "eval" if out_dir is None else Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
     runs = {run: RunSamples.from_dataset(dataset, run, queries) for run in dataset.runs}
     modalities = sorted({x for mode in modes for x in MODES[mode]})
     if is_artifact_folder(run_dir):  # a shipped model: its exported encoders, as the service runs them
@@ -150,6 +149,7 @@ def evaluate_run(
                        for m in modalities}
     else:
         descriptors = {m: run_descriptors(run_dir, dataset, m, progress, device) for m in modalities}
+    out_dir.mkdir(parents=True, exist_ok=True)  # after the descriptors: a run with no checkpoint gets no output folder
     results = {}
     for mode in modes:
         query, database = MODES[mode]

@@ -2,9 +2,11 @@
 (VXP: image, local, global; Cattaneo et al.: image, global; LIP-Loc: liploc; model/train/run_config.py).
 
 The first stage of a new run folder needs `--dataset` (and optionally `--preset`, `--set key=value`); the run's
-resolved config.yaml then fixes every later stage. A finished stage is skipped; an interrupted one resumes from
-its last checkpoint; one training process holds a run folder at a time (`lock_run`). `--image-from OTHER_RUN`
-reuses another run's trained image network (ablations train only the voxel branch differently).
+resolved config.yaml then fixes every later stage, so it is written only once every input has checked (the
+dataset read, the preset and overrides, the stage, --image-from, the device). A finished stage is skipped; an
+interrupted one resumes from its last checkpoint; one training process holds a run folder at a time (`lock_run`).
+`--image-from OTHER_RUN` reuses another run's trained image network (ablations train only the voxel branch
+differently).
 """
 
 from __future__ import annotations
@@ -45,27 +47,43 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--quiet", action="store_true", help="no progress bars")
 
 
-def prepare_run(run_dir: Path, dataset: Path | None, preset: str, overrides: list[str]) -> RunConfig:
-    """The run's config: created from the preset for a new folder, read back (and never changed) otherwise."""
-    if (Path(run_dir) / CONFIG_NAME).is_file():
+def prepare_run(
+    run_dir: Path, dataset: Path | None, preset: str, overrides: list[str], stage: str = "all",
+    image_from: Path | None = None,
+) -> tuple[RunConfig, PlaceDataset, bool]:
+    """The run's config, its dataset and whether the config is new: created from the preset for a new folder,
+    read back (and never changed) otherwise. Writes nothing: every input is checked first (the dataset read and
+    validated, the preset and overrides, the stage against the method, `image_from`), so a mistake leaves no
+    config.yaml to fix the run to it; `run` saves a new config once all of them hold."""
+    new = not (Path(run_dir) / CONFIG_NAME).is_file()
+    if not new:
         cfg = read_run_config(run_dir)
         if overrides or (dataset is not None and Path(dataset).resolve() != Path(cfg.dataset)):
             raise VxpError(f"{run_dir}: this run's config is fixed by its {CONFIG_NAME}; use a new run folder to change it")
-        return cfg
-    if dataset is None:
+    elif dataset is None:
         raise VxpError(f"{run_dir}: new run folder: pass --dataset")
-    cfg = new_run_config(dataset, preset, overrides)
-    save_run_config(run_dir, cfg)
-    return cfg
+    else:
+        cfg = new_run_config(dataset, preset, overrides)
+    if stage != "all":
+        cfg.check_stage(stage, run_dir)
+    if image_from is not None:
+        image_source(image_from, cfg)
+    return cfg, read_dataset(cfg.dataset), new
 
 
-def reuse_image_network(run_dir: Path, source: Path, cfg: RunConfig) -> None:
+def image_source(source: Path, cfg: RunConfig) -> Path:
+    """The finished image stage of run `source`, checked to match `cfg`'s image network and dataset."""
     source_cfg = read_run_config(source)
     if source_cfg.image != cfg.image or source_cfg.dataset != cfg.dataset:
         raise VxpError(f"--image-from {source}: its image network or dataset differs from this run's config")
-    src, dst = Path(source) / IMAGE_STAGE, Path(run_dir) / IMAGE_STAGE
+    src = Path(source) / IMAGE_STAGE
     if not (src / CHECKPOINT_NAME).is_file():
         raise VxpError(f"--image-from {source}: its image stage has not finished")
+    return src
+
+
+def reuse_image_network(run_dir: Path, source: Path, cfg: RunConfig) -> None:
+    src, dst = image_source(source, cfg), Path(run_dir) / IMAGE_STAGE
     if not (dst / CHECKPOINT_NAME).is_file():
         shutil.copytree(src, dst, dirs_exist_ok=True)
 
@@ -89,14 +107,15 @@ def train_stage(
 
 
 def run(args: argparse.Namespace) -> int:
-    device = resolve_device(args.device)
     if args.workers < 0:
         raise VxpError(f"--workers {args.workers}: must be 0 or more")
-    cfg = prepare_run(args.run, args.dataset, args.preset, args.overrides)
+    device = resolve_device(args.device)
+    cfg, dataset, new = prepare_run(args.run, args.dataset, args.preset, args.overrides, args.stage, args.image_from)
     with lock_run(args.run):
+        if new:
+            save_run_config(args.run, cfg)
         if args.image_from is not None:
             reuse_image_network(args.run, args.image_from, cfg)
-        dataset = read_dataset(cfg.dataset)
         for stage in cfg.stages if args.stage == "all" else (args.stage,):
             print(f"stage {stage}: {train_stage(args.run, dataset, cfg, stage, not args.quiet, device, args.workers)}")
     return 0

@@ -144,6 +144,12 @@ class RunConfig:
         """The training stages of the run's method, in order."""
         return METHOD_STAGES[self.method]
 
+    def check_stage(self, stage: str, run_dir: Path | str) -> None:
+        """VxpError unless `stage` is one of the method's."""
+        if stage not in self.stages:
+            raise VxpError(f"{run_dir}: method {self.method} has no {stage} stage"
+                           f" (its stages: {', '.join(self.stages)})")
+
     @property
     def cloud_network(self) -> CloudNetworkConfigs:
         """The config of the cloud network the run's global stage trains (VXP's or the Cattaneo student)."""

@@ -12,14 +12,14 @@ import importlib
 import os
 import sys
 
-# name -> (module, one-line help). The module is imported lazily.
+# name -> (module, one-line help, plain text: a % is a percent sign). The module is imported lazily.
 SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "synth": ("model.synth.cli", "generate a synthetic town place dataset (camera + LiDAR, several runs)"),
     "show": ("model.data.cli", "validate a place dataset and print its summary"),
     "split": ("model.data.validation", "write a validation dataset: the test places removed, validation regions in the training area"),
     "merge": ("model.data.merge", "merge place datasets (towns, cities) into one for training, each kept apart in space"),
-    "train": ("model.train.cli", "train a VXP stage (image, local, global) or all three on a place dataset"),
-    "eval": ("model.eval.evaluate", "evaluate a trained run: 2D-3D, 3D-2D, 2D-2D, 3D-3D Recall@N and Recall@1%%"),
+    "train": ("model.train.cli", "train a run on a place dataset: one stage (image, local, global, liploc) or all"),
+    "eval": ("model.eval.evaluate", "evaluate a trained run: 2D-3D, 3D-2D, 2D-2D, 3D-3D Recall@N and Recall@1%"),
     "serve": ("vxp.demo", "run the retrieval service over an artifact folder and a map store (--demo: a ready demo)"),
     "bench": ("vxp.bench", "run a benchmark (synthetic, training, encoders, service, jpeg, georef, sensitivity, sparse, gpu) and write its report under benchmarks/"),
     "export": ("export.cli", "turn a trained run into the artifact folder the service loads, checking parity"),
@@ -36,7 +36,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="vxp", description="VXP camera-LiDAR place recognition.")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for name, (module, help_text) in SUBCOMMANDS.items():
-        sub.add_parser(name, help=help_text, description=help_text)
+        # argparse %-formats an argument's help (not a description): a literal % is %% there
+        sub.add_parser(name, help=help_text.replace("%", "%%"), description=help_text)
     return parser
 
 

@@ -17,6 +17,7 @@ from pathlib import Path
 
 import torch
 
+from model.config import preset_names
 from model.data.format import PlaceDataset, read_dataset
 from model.device import DEVICE_HELP, resolve_device
 from model.errors import VxpError
@@ -36,7 +37,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="which stage to train ('all': every stage of the run's method, in order)")
     parser.add_argument("--run", required=True, type=Path, help="run folder (created on first use)")
     parser.add_argument("--dataset", type=Path, help="place-dataset folder (needed when the run folder is new)")
-    parser.add_argument("--preset", default="cpu", help="config preset name (paper, cpu) or a YAML file; new runs only")
+    parser.add_argument("--preset", default="cpu", help=f"config preset ({', '.join(preset_names())}: model/presets/)"
+                        " or a YAML file; new runs only (default cpu)")
     parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                         help="override a config value, e.g. train_image.epochs=5 (new runs only; repeatable)")
     parser.add_argument("--image-from", type=Path, help="reuse the trained image network of another run folder")

@@ -12,7 +12,6 @@ never leaves a folder the service could load.
 from __future__ import annotations
 
 import dataclasses
-import json
 import os
 import shutil
 import tempfile
@@ -20,6 +19,8 @@ from pathlib import Path
 
 import torch
 
+from common.host import CORES
+from common.manifest import Camera, CloudEncoder, ImageEncoder, ImageVariant, Manifest, write_manifest
 from export.artifacts import (
     CLOUD_FILE,
     IMAGE_FILE,
@@ -50,58 +51,48 @@ from model.nets.loaders import (
     load_image_network,
     run_dataset,
 )
-from common.host import CORES
-
-# 2 (issue 22): `method`, and the cloud encoder's preprocessing per method; 3 (issue 23): image_encoder.variants
-# and variant_checks. The service reads 1, 2 and 3.
-FORMAT = "vxp-artifacts/3"
-MANIFEST_FILE = "manifest.json"
 
 
-def cloud_encoder_entry(cloud_cfg: CloudNetworkConfigs) -> dict[str, object]:
+def cloud_encoder_entry(cloud_cfg: CloudNetworkConfigs) -> CloudEncoder:
     """The manifest's cloud_encoder: the file and the preprocessing baked into it. `point_cloud_range` is the box
     outside which no point reaches the network (the service refuses a cloud with no point inside it)."""
-    entry: dict[str, object] = {"file": CLOUD_FILE}
     if isinstance(cloud_cfg, RangeImageNetworkConfig):
         reach = cloud_cfg.range_image.max_range_m
-        entry["point_cloud_range"] = [-reach, -reach, -reach, reach, reach, reach]
-        entry["range_image"] = dataclasses.asdict(cloud_cfg.range_image)
-        return entry
+        return CloudEncoder(CLOUD_FILE, (-reach, -reach, -reach, reach, reach, reach),
+                            {"range_image": dataclasses.asdict(cloud_cfg.range_image)})
     voxel = cloud_cfg.voxel
-    entry.update({"point_cloud_range": [*voxel.range_min, *voxel.range_max], "voxel_size": list(voxel.voxel_size),
-                  "max_points_per_voxel": voxel.max_points, "max_voxels": voxel.max_voxels})
+    preprocessing: dict[str, object] = {"voxel_size": list(voxel.voxel_size), "max_points_per_voxel": voxel.max_points,
+                                        "max_voxels": voxel.max_voxels}
     if isinstance(cloud_cfg, CloudNetworkConfig):
-        entry["projection"] = cloud_cfg.projection
-    return entry
+        preprocessing["projection"] = cloud_cfg.projection
+    return CloudEncoder(CLOUD_FILE, (*voxel.range_min, *voxel.range_max), preprocessing)
 
 
 def build_manifest(
     run_dir: Path, cloud_cfg: CloudNetworkConfigs, image_cfg: ImageNetworkConfig, calibration: Calibration,
     folder: Path, parity: Parity, variants: dict[str, object], variant_checks: dict[str, object] | None,
-) -> dict[str, object]:
-    manifest = {
-        "format": FORMAT,
-        "method": cloud_network_name(cloud_cfg),
-        "descriptor_dim": image_cfg.descriptor_dim,
-        "metric": "l2",
-        "normalized": image_cfg.normalize,
-        "image_encoder": {"file": IMAGE_FILE, "input": IMAGE_INPUT, "output": IMAGE_OUTPUT,
-                          "width": image_cfg.image_width, "height": image_cfg.image_height, "variants": variants},
-        "cloud_encoder": cloud_encoder_entry(cloud_cfg),
-        "camera": {k: (list(map(list, v)) if k == "lidar_to_camera" else v) for k, v in dataclasses.asdict(calibration).items()},
-        "model_hash": sha256_of(folder / IMAGE_FILE, folder / CLOUD_FILE),
-        "source": {
+) -> Manifest:
+    image = ImageEncoder(IMAGE_FILE, IMAGE_INPUT, IMAGE_OUTPUT, image_cfg.image_width, image_cfg.image_height,
+                         {name: ImageVariant.from_json(entry, f"image_encoder.variants.{name}")
+                          for name, entry in variants.items()})
+    return Manifest(
+        method=cloud_network_name(cloud_cfg),
+        descriptor_dim=image_cfg.descriptor_dim,
+        normalized=image_cfg.normalize,
+        image_encoder=image,
+        cloud_encoder=cloud_encoder_entry(cloud_cfg),
+        camera=Camera(**dataclasses.asdict(calibration)),
+        model_hash=sha256_of(folder / IMAGE_FILE, folder / CLOUD_FILE),
+        source={
             "run": Path(run_dir).resolve().name,
             "path": str(Path(run_dir).resolve()),
             "config_sha256": sha256_of(Path(run_dir) / CONFIG_NAME),
             # the two checkpoints the encoders come from, image then cloud, hashed in that order
             "checkpoint_sha256": sha256_of(*checkpoints(run_dir)),
         },
-        "parity": parity.figures(),
-    }
-    if variant_checks is not None:
-        manifest["variant_checks"] = variant_checks
-    return manifest
+        parity=parity.figures(),
+        variant_checks=variant_checks,
+    )
 
 
 def checkpoints(run_dir: Path) -> tuple[Path, Path]:
@@ -151,8 +142,8 @@ def export_run(
                                             image_cfg.image_height, clouds, threads, samples_per_run, progress=progress)
             shipped, checks = variants_entry(staging, tried, queries, min_speedup, max_recall_change, threads,
                                              samples_per_run)
-        manifest = build_manifest(run_dir, cloud_cfg, image_cfg, calibration, staging, parity, shipped, checks)
-        (staging / MANIFEST_FILE).write_text(json.dumps(manifest, indent=2) + "\n", encoding="utf-8")
+        manifest = write_manifest(staging, build_manifest(run_dir, cloud_cfg, image_cfg, calibration, staging,
+                                                          parity, shipped, checks))
         _move_into_place(staging, out)
     finally:
         shutil.rmtree(staging, ignore_errors=True)

@@ -7,37 +7,26 @@ ONNX graph expects and the point-cloud range the TorchScript module crops to.
 from __future__ import annotations
 
 import hashlib
-import json
 import time
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
+from common.manifest import MANIFEST_FILE, ImageVariant, ManifestError, read_manifest
 from service import metrics
 from service.batching import MicroBatcher
 from service.errors import BadInput, ConfigError
 from service.profiles import TrainingCamera
 
-# format -> the methods it can hold: 1 is VXP's alone (written before the baselines, issue 22), 2 names its method,
-# 3 may ship faster variants of the image encoder (issue 23)
-ALL_METHODS = ("vxp", "cattaneo", "liploc")
-ARTIFACT_FORMATS = {"vxp-artifacts/1": ("vxp",), "vxp-artifacts/2": ALL_METHODS, "vxp-artifacts/3": ALL_METHODS}
 FP32 = "fp32"  # the name of image_encoder.onnx among the variants
 AUTO = "auto"  # the shipped variant with the largest measured speed-up, else fp32
 
 
 @dataclass(frozen=True)
-class ImageVariant:
-    """A faster form of the image encoder that `vxp export` measured and shipped (export/variants.py)."""
-
-    file: str
-    sha256: str
-    speedup: float  # x fp32, on the exporting machine
-
-
-@dataclass(frozen=True)
 class Manifest:
+    """What the service takes from the artifact folder's manifest (common/manifest.py defines and checks it)."""
+
     method: str  # vxp, or a baseline: cattaneo | liploc
     descriptor_dim: int
     metric: str
@@ -54,38 +43,21 @@ class Manifest:
 
     @classmethod
     def read(cls, folder: Path) -> Manifest:
-        path = folder / "manifest.json"
+        path = folder / MANIFEST_FILE
         try:
-            raw = json.loads(path.read_text())
-            methods = ARTIFACT_FORMATS.get(raw.get("format"))
-            if methods is None:
-                raise ConfigError(f"{path}: format is {raw.get('format')!r}, expected one of {', '.join(ARTIFACT_FORMATS)}")
-            method = raw.get("method", "vxp") if raw["format"] == "vxp-artifacts/1" else raw["method"]
-            if method not in methods:
-                raise ConfigError(f"{path}: method {method!r} is not one of {', '.join(methods)} ({raw['format']})")
-            if raw["metric"] != "l2":
-                raise ConfigError(f"{path}: metric {raw['metric']!r} is not supported (only 'l2')")
-            image, cloud = raw["image_encoder"], raw["cloud_encoder"]
-            return cls(
-                method=method,
-                descriptor_dim=int(raw["descriptor_dim"]),
-                metric=raw["metric"],
-                image_file=image["file"],
-                image_input=image["input"],
-                image_output=image["output"],
-                image_width=int(image["width"]),
-                image_height=int(image["height"]),
-                cloud_file=cloud["file"],
-                point_cloud_range=tuple(float(v) for v in cloud["point_cloud_range"]),  # type: ignore[arg-type]
-                camera=TrainingCamera(**{key: raw["camera"][key] for key in TrainingCamera.__dataclass_fields__}),
-                model_hash=str(raw["model_hash"]).removeprefix("sha256:"),
-                image_variants={name: ImageVariant(str(v["file"]), str(v["sha256"]), float(v["speedup"]))
-                                for name, v in image.get("variants", {}).items()},
-            )
+            read = read_manifest(folder)
         except FileNotFoundError:
             raise ConfigError(f"{path} does not exist: --artifacts must be a folder written by `vxp export`") from None
-        except (json.JSONDecodeError, KeyError, TypeError, ValueError, AttributeError) as err:
-            raise ConfigError(f"{path} is not a valid artifact manifest: {err!r}") from None
+        except ManifestError as err:
+            raise ConfigError(str(err)) from None
+        image, cloud, camera = read.image_encoder, read.cloud_encoder, read.camera
+        return cls(
+            method=read.method, descriptor_dim=read.descriptor_dim, metric=read.metric, image_file=image.file,
+            image_input=image.input, image_output=image.output, image_width=image.width, image_height=image.height,
+            cloud_file=cloud.file, point_cloud_range=cloud.point_cloud_range,
+            camera=TrainingCamera(camera.image_width, camera.image_height, camera.fx, camera.fy, camera.cx, camera.cy),
+            model_hash=read.model_hash, image_variants=image.variants,
+        )
 
 
 def model_hash(folder: Path, manifest: Manifest) -> str:

@@ -5,22 +5,20 @@ resized them (the dataset's camera is the training camera's); clouds go in as st
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import numpy as np
 import torch
 from tqdm import tqdm
 
+from common.manifest import MANIFEST_FILE, ManifestError, read_manifest
 from model.data.format import PlaceDataset
 from model.data.loading import ImageCache, cloud_tensor
 from model.errors import VxpError
 
-MANIFEST_NAME = "manifest.json"
-
 
 def is_artifact_folder(path: Path) -> bool:
-    return (Path(path) / MANIFEST_NAME).is_file()
+    return (Path(path) / MANIFEST_FILE).is_file()
 
 
 def artifact_descriptors(folder: Path, dataset: PlaceDataset, modality: str, progress: bool = True,
@@ -28,25 +26,25 @@ def artifact_descriptors(folder: Path, dataset: PlaceDataset, modality: str, pro
     """Per run of the dataset, one descriptor row per sample (in the run's sample order). `image_encoder`: fp32
     (image_encoder.onnx) or a variant the folder ships (its manifest's image_encoder.variants)."""
     try:
-        manifest = json.loads((Path(folder) / MANIFEST_NAME).read_text())
-        image, cloud = manifest["image_encoder"], manifest["cloud_encoder"]
-    except (OSError, json.JSONDecodeError, KeyError, TypeError) as err:
-        raise VxpError(f"{folder}: not an artifact folder of `vxp export` ({err!r})") from None
+        manifest = read_manifest(folder)
+    except (OSError, ManifestError) as err:
+        raise VxpError(f"{folder}: not an artifact folder of `vxp export` ({err})") from None
+    image, cloud = manifest.image_encoder, manifest.cloud_encoder
     if modality == "image":
         import onnxruntime
 
-        shipped = image.get("variants", {})
-        if image_encoder != "fp32" and image_encoder not in shipped:
-            raise VxpError(f"{folder} ships no image encoder {image_encoder!r}; it has {', '.join(['fp32', *shipped])}")
-        file = image["file"] if image_encoder == "fp32" else shipped[image_encoder]["file"]
+        if image_encoder != "fp32" and image_encoder not in image.variants:
+            raise VxpError(f"{folder} ships no image encoder {image_encoder!r}; it has"
+                           f" {', '.join(['fp32', *image.variants])}")
+        file = image.file if image_encoder == "fp32" else image.variants[image_encoder].file
         session = onnxruntime.InferenceSession(str(Path(folder) / file), providers=["CPUExecutionProvider"])
 
         def encode(indices: np.ndarray) -> np.ndarray:
-            images = ImageCache(dataset, indices, image["width"], image["height"], progress=False).images
-            return np.concatenate([session.run([image["output"]], {image["input"]: images[start:start + batch_size]})[0]
+            images = ImageCache(dataset, indices, image.width, image.height, progress=False).images
+            return np.concatenate([session.run([image.output], {image.input: images[start:start + batch_size]})[0]
                                    for start in range(0, len(images), batch_size)])
     else:
-        module = torch.jit.load(str(Path(folder) / cloud["file"]), map_location="cpu").eval()
+        module = torch.jit.load(str(Path(folder) / cloud.file), map_location="cpu").eval()
 
         def encode(indices: np.ndarray) -> np.ndarray:
             with torch.inference_mode():

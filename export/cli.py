@@ -6,6 +6,7 @@ import argparse
 from pathlib import Path
 
 from export.artifacts import MIN_COSINE
+from export.folder import export_run
 from export.variants import CANDIDATES, MAX_RECALL_CHANGE, MIN_SPEEDUP, SAMPLES_PER_RUN
 from model.device import DEVICE_HELP, resolve_device
 from model.errors import VxpError
@@ -36,8 +37,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from export.folder import export_run
-
     if "none" in args.variants and len(args.variants) > 1:
         raise VxpError("export: --variants none cannot be combined with variant names")
     if args.threads < 1:

@@ -12,6 +12,8 @@ import importlib
 import os
 import sys
 
+from model.errors import VxpError
+
 # name -> (module, one-line help). The module is imported lazily.
 SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "synth": ("model.synth.cli", "generate a synthetic town place dataset (camera + LiDAR, several runs)"),
@@ -63,8 +65,6 @@ def _run(name: str, argv: list[str]) -> int:
     sub_parser = argparse.ArgumentParser(prog=f"vxp {name}", description=SUBCOMMANDS[name][1])
     module.add_arguments(sub_parser)
     args = sub_parser.parse_args(argv)
-    from model.errors import VxpError
-
     try:
         result = module.run(args)
         sys.stdout.flush()  # a closed pipe raises here, inside the handlers, not at exit

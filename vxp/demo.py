@@ -22,6 +22,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 from model.errors import VxpError
+from service import cli as service_cli
 from service.errors import ConfigError
 from service.settings import Settings
 from common.fsio import add_tar_member
@@ -37,9 +38,7 @@ DEMO_TOWN_SEED = 7  # not a training town of demo/artifacts (demo/README.md list
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from service.cli import add_arguments as service_arguments
-
-    service_arguments(parser)
+    service_cli.add_arguments(parser)
     parser.add_argument("--demo", action="store_true",
                         help="serve demo/artifacts with a map of a synthetic run (generated on first start into .demo/)")
 
@@ -96,18 +95,14 @@ def prepare_demo() -> tuple[Path, Sample]:
 def demo_settings(args: argparse.Namespace, archive: Path) -> Settings:
     """The service settings of the demo: the VXP_* environment variables, with demo/artifacts, a store for its model
     and the map 'demo' filled from `archive` in their place (--artifacts and --store still choose those folders)."""
-    from service.cli import build_settings
-
     artifacts = args.artifacts or DEMO_ARTIFACTS
-    return build_settings({"artifacts": artifacts, "store": args.store or demo_store(artifacts),
-                           "seed_archive": archive, "seed_map": "demo", "seed_modality": "cloud"})
+    return service_cli.build_settings({"artifacts": artifacts, "store": args.store or demo_store(artifacts),
+                                       "seed_archive": archive, "seed_map": "demo", "seed_modality": "cloud"})
 
 
 def run(args: argparse.Namespace) -> int:
-    from service import cli
-
     if not args.demo:
-        return cli.run(args)
+        return service_cli.run(args)
     archive, query = prepare_demo()
     url = f"http://{args.host}:{args.port}"
     print(
@@ -117,9 +112,9 @@ def run(args: argparse.Namespace) -> int:
         f"It was taken at northing {query.northing:.1f}, easting {query.easting:.1f}."
     )
     if args.openapi is not None:  # the spec needs no settings
-        return cli.write_openapi(args.openapi)
+        return service_cli.write_openapi(args.openapi)
     try:
         settings = demo_settings(args, archive)
     except ConfigError as err:
-        return cli.fail(str(err))
-    return cli.serve(settings, args)
+        return service_cli.fail(str(err))
+    return service_cli.serve(settings, args)

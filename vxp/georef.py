@@ -25,6 +25,7 @@ from pathlib import Path
 from tqdm import tqdm
 
 from model.errors import VxpError
+from service.encoders import Manifest
 from service.errors import ConfigError, ServiceError
 from service.formats import Decoded
 from service.georef import (
@@ -74,8 +75,6 @@ def _run(args: argparse.Namespace) -> int:
     if mode is None:
         raise VxpError(f"--out {args.out}: the archive's name must end in one of {', '.join(TAR_MODES)}")
     if args.artifacts is not None:
-        from service.encoders import Manifest
-
         point_cloud_range = check_range(Manifest.read(args.artifacts).point_cloud_range)
     else:
         point_cloud_range = check_range(args.range)

@@ -6,6 +6,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from model.convert import kitti, kitti360, nuscenes, oxford, vivid
 from model.errors import VxpError
 
 
@@ -118,43 +119,33 @@ def _paths(parser: argparse.ArgumentParser, raw_help: str) -> None:
 
 def run(args: argparse.Namespace) -> int:
     if args.dataset == "kitti":
-        from model.convert.kitti import PAPER_SEQUENCES, convert_kitti, read_regions, release_regions
-
         regions = []
         if args.release_origin is not None:
-            regions += release_regions(*args.release_origin)
+            regions += kitti.release_regions(*args.release_origin)
         if args.regions is not None:
-            regions += read_regions(args.regions)
-        sequences = tuple(f"{int(s):02d}" if s.isdigit() else s for s in (args.sequences or PAPER_SEQUENCES))
+            regions += kitti.read_regions(args.regions)
+        sequences = tuple(f"{int(s):02d}" if s.isdigit() else s for s in (args.sequences or kitti.PAPER_SEQUENCES))
         if not regions:
             raise VxpError(
                 "KITTI test regions unknown: pass --release-origin EASTING NORTHING (places the reference's "
                 "sequence-00 boxes) and/or --regions FILE (boxes in the poses frame)"
             )
-        convert_kitti(args.raw, args.out, sequences, regions)
+        kitti.convert_kitti(args.raw, args.out, sequences, regions)
     elif args.dataset == "oxford":
-        from model.convert.oxford import convert_oxford
-
-        convert_oxford(args.raw, args.out, args.sdk, tuple(args.runs) if args.runs else None)
+        oxford.convert_oxford(args.raw, args.out, args.sdk, tuple(args.runs) if args.runs else None)
     elif args.dataset == "vivid":
-        from model.convert.vivid import convert_vivid
-
-        convert_vivid(args.raw, args.out, args.extrinsic, args.lidar_topic)
+        vivid.convert_vivid(args.raw, args.out, args.extrinsic, args.lidar_topic)
     elif args.dataset == "nuscenes":
-        from model.convert.nuscenes import convert_nuscenes, read_regions
-
-        convert_nuscenes(
+        nuscenes.convert_nuscenes(
             args.raw,
             args.out,
             args.version,
             tuple(args.location) if args.location else None,
-            read_regions(args.regions) if args.regions is not None else None,
+            nuscenes.read_regions(args.regions) if args.regions is not None else None,
             **_given(args, "step_m", "positive_m"),
             **({} if args.yaw_rad is None else {"yaw_rad": args.yaw_rad if args.yaw_rad > 0 else None}),
         )
     elif args.dataset == "kitti360":
-        from model.convert.kitti360 import convert_kitti360
-
         given = _given(args, "train_drives", "test_drives", "step_m", "query_offset_m", "positive_m")
-        convert_kitti360(args.raw, args.out, **given)
+        kitti360.convert_kitti360(args.raw, args.out, **given)
     return 0

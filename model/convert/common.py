@@ -16,6 +16,7 @@ import yaml
 from PIL import Image
 from scipy.spatial.transform import Rotation
 
+from model.data.contact_sheet import write_contact_sheet
 from model.data.format import Calibration, Header, PlaceDataset, Region, Sample, read_dataset, write_dataset
 from model.data.geometry import in_test_regions
 from model.errors import DatasetError
@@ -224,8 +225,6 @@ class Summary:
 def finish(out_dir: Path, header: Header, samples: list[Sample], summary: Summary) -> PlaceDataset:
     """Write the header and CSVs, read the result back through the validating reader, draw the contact sheet
     and print the summary."""
-    from model.data.contact_sheet import write_contact_sheet
-
     if not samples:
         raise DatasetError(f"{summary.dataset}: no sample could be made from the download (see the skipped frames)")
     write_dataset(out_dir, header, samples)

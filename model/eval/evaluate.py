@@ -21,7 +21,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from model.data.format import PlaceDataset
+from model.data.format import PlaceDataset, read_dataset
 from model.data.loading import ImageCache, cloud_tensor
 from model.device import DEVICE_HELP, resolve_device
 from model.errors import VxpError
@@ -32,6 +32,7 @@ from model.eval.recall import (
     Evaluation,
     RunSamples,
     evaluate_run_pairs,
+    markdown_tables,
     write_results_json,
     write_results_markdown,
 )
@@ -184,9 +185,6 @@ def add_arguments(parser) -> None:
 
 
 def run(args) -> int:
-    from model.data.format import read_dataset
-    from model.eval.recall import markdown_tables
-
     if args.dataset is None and is_artifact_folder(args.run):
         raise VxpError(f"{args.run} is an artifact folder: give the dataset to evaluate it on with --dataset")
     if args.image_encoder != "fp32" and not is_artifact_folder(args.run):

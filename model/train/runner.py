@@ -26,6 +26,7 @@ from tqdm import tqdm
 
 from model.errors import VxpError
 from model.nets.loaders import CHECKPOINT_NAME
+from model.train.loss_curve import plot_loss_curve
 from common.fsio import FolderInUse, FolderLock, atomic_file, remove_temporaries
 
 PRECISIONS = ("fp32", "bf16", "fp16")
@@ -209,8 +210,6 @@ class StageRun:
                ) -> None:
         """Save the trained weights (and `also`, path -> weights of more networks, first: the stage is finished
         once model_path exists), the loss curve and the summary."""
-        from model.train.loss_curve import plot_loss_curve
-
         for path, more in (also or {}).items():
             Path(path).parent.mkdir(parents=True, exist_ok=True)
             atomic_torch_save(on_cpu(more), Path(path))

@@ -40,12 +40,16 @@ from export.artifacts import (
     onnx_session,
 )
 from export.variants import calibration_images, quantize_dynamic, quantize_static
+from model.convert.kitti import camera2_calibration, object_lidar_to_camera2, parse_calib
 from model.data.format import Calibration, PlaceDataset, load_cloud, read_dataset
 from model.data.loading import ImageCache, cloud_tensor, resize_image
 from model.errors import VxpError
+from model.eval.evaluate import run_descriptors
+from model.eval.recall import RunSamples, evaluate_run_pairs
 from model.nets.cloud_network import CloudNetwork
 from model.nets.image_network import ImageNetwork, ImageNetworkConfig, build_image_network
 from model.nets.loaders import GLOBAL_STAGE, checkpoint_path, load_cloud_network, load_image_network, run_dataset
+from model.synth.town import generate, preset
 from vxp.bench import machine
 
 VIT_S8_GFLOP = 45.0  # per 224 x 224 image (the issue's figure)
@@ -148,9 +152,6 @@ def time_clouds(eager: CloudNetwork, scripted: torch.jit.ScriptModule, scan: tor
 
 def recall_changes(run_dir: Path, dataset: PlaceDataset, variants: list[ImageVariant], width: int, height: int, progress: bool) -> dict[str, tuple[float, float]]:
     """Per variant, (2D-3D R@1, 3D-2D R@1) with its image descriptors against the run's stage-3 cloud descriptors."""
-    from model.eval.evaluate import run_descriptors
-    from model.eval.recall import RunSamples, evaluate_run_pairs
-
     clouds = run_descriptors(run_dir, dataset, "cloud", progress)  # cached in RUN/eval like `vxp eval`'s
     runs = {run: RunSamples.from_dataset(dataset, run) for run in dataset.runs}
     images = {run: ImageCache(dataset, dataset.run_indices(run), width, height, progress=False).images for run in dataset.runs}
@@ -165,8 +166,6 @@ def recall_changes(run_dir: Path, dataset: PlaceDataset, variants: list[ImageVar
 
 def kitti_scan_and_camera(kitti: Path) -> tuple[torch.Tensor, Calibration]:
     """Frame 000000 of a KITTI object-benchmark folder (calib/, velodyne/) and its left colour camera."""
-    from model.convert.kitti import camera2_calibration, object_lidar_to_camera2, parse_calib
-
     calib_path = kitti / "calib" / "000000.txt"
     scan_path = kitti / "velodyne" / "000000.bin"
     for path in (calib_path, scan_path):
@@ -179,8 +178,6 @@ def kitti_scan_and_camera(kitti: Path) -> tuple[torch.Tensor, Calibration]:
 
 def synthetic_scan(work: Path) -> torch.Tensor:
     """A scan of the small town's 32-beam LiDAR (HDL-32E layout): the tiny town generated with that sensor."""
-    from model.synth.town import generate, preset
-
     config = dataclasses.replace(preset("tiny", 0), lidar=preset("small", 0).lidar)
     town = generate(config, work / "town-32-beam", progress=False)
     return cloud_tensor(read_dataset(town), 0)

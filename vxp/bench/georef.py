@@ -31,11 +31,15 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
+from common.fsio import add_tar_member
 from model.data.format import PlaceDataset, load_cloud, read_dataset
 from model.eval.recall import Evaluation, RunSamples, evaluate_run_pairs
+from model.synth.lidar import VERTICAL_FOV_DEG
 from service.georef import to_world_frame
+from service.main import create_app
+from service.settings import Settings
+from service.store import Store
 from vxp.bench import machine
-from common.fsio import add_tar_member
 
 OFFSET_EASTING, OFFSET_NORTHING = 500_000.0, 5_000_000.0
 TOKEN = "bench-georef"
@@ -113,8 +117,6 @@ def synthetic_lidar(dataset: PlaceDataset) -> dict[str, float]:
     """The town's LiDAR scan pattern as a virtual_lidar profile part (its synth_config.yaml and beam layout)."""
     import yaml
 
-    from model.synth.lidar import VERTICAL_FOV_DEG
-
     lidar = yaml.safe_load((dataset.root / "synth_config.yaml").read_text())["lidar"]
     top, bottom = VERTICAL_FOV_DEG[int(lidar["beams"])]
     return {"beams": int(lidar["beams"]), "top_deg": top, "bottom_deg": bottom,
@@ -136,8 +138,6 @@ def _wait(client, job_id: str) -> dict:
 
 def _map_descriptors(store_folder: Path, names: list[str], dim: int) -> dict[str, np.ndarray]:
     """Each map's descriptors in row order (its places' `row` tags), read from the store after the service closed."""
-    from service.store import Store
-
     store = Store(store_folder)
     try:
         out = {}
@@ -154,9 +154,6 @@ def _map_descriptors(store_folder: Path, names: list[str], dim: int) -> dict[str
 
 def run(args: argparse.Namespace) -> int:
     from fastapi.testclient import TestClient
-
-    from service.main import create_app
-    from service.settings import Settings
 
     dataset = read_dataset(args.data)
     runs = {run: RunSamples.from_dataset(dataset, run) for run in dataset.runs}

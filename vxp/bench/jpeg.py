@@ -19,6 +19,14 @@ import numpy as np
 from PIL import Image
 from tqdm import tqdm
 
+from export.artifacts import cosine
+from model.data.format import read_dataset
+from model.eval.artifacts import artifact_descriptors
+from model.eval.recall import RunSamples, evaluate_run_pairs, one_percent_k
+from service.encoders import Encoders
+from service.formats import Limits, decode
+from service.retrieval import encoder_image, image_decode_size
+from vxp.bench import machine
 from vxp.bench.load import image_size
 
 
@@ -34,9 +42,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def service_descriptors(encoders, jpegs: list[bytes], draft: bool) -> tuple[np.ndarray, list[float]]:
     """Descriptors of JPEG uploads through the service's decode, fit and encoder; the decode scales used."""
-    from service.formats import Limits, decode
-    from service.retrieval import encoder_image, image_decode_size
-
     limits = Limits(max_points=1, max_image_pixels=200_000_000)
     size = image_decode_size(encoders.manifest, {}) if draft else None
     rows, scales = [], []
@@ -48,13 +53,6 @@ def service_descriptors(encoders, jpegs: list[bytes], draft: bool) -> tuple[np.n
 
 
 def run(args: argparse.Namespace) -> int:
-    from export.artifacts import cosine
-    from model.data.format import read_dataset
-    from model.eval.artifacts import artifact_descriptors
-    from model.eval.recall import RunSamples, evaluate_run_pairs, one_percent_k
-    from service.encoders import Encoders
-    from vxp.bench import machine
-
     dataset = read_dataset(args.dataset)
     encoders = Encoders(args.artifacts, threads=2)
     clouds = artifact_descriptors(args.artifacts, dataset, "cloud")

@@ -29,6 +29,10 @@ import numpy as np
 from PIL import Image
 
 from model.errors import VxpError
+from service.encoders import Encoders
+from service.formats import Limits, decode
+from service.georef import query_cloud
+from service.retrieval import encoder_image, image_decode_size
 from service.settings import Settings
 from service.timing import parse_header
 
@@ -130,11 +134,6 @@ def bare_ms(artifacts: Path, files: dict[str, list[bytes]], settings: Settings, 
     adds to. Each is timed in a
     loop of its own, so the floor is a lower bound (a KITTI scan's decode after an encode took 1.4 against 0.6 ms
     in a loop, ad hoc)."""
-    from service.encoders import Encoders
-    from service.formats import Limits, decode
-    from service.georef import query_cloud
-    from service.retrieval import encoder_image, image_decode_size
-
     encoders = Encoders(artifacts, settings.threads, image_encoder=settings.image_encoder)
     m = encoders.manifest
     limits = Limits(max_points=2_000_000, max_image_pixels=50_000_000)

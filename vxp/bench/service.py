@@ -31,7 +31,9 @@ import numpy as np
 from tqdm import tqdm
 
 from model.errors import VxpError
+from service.encoders import Manifest
 from service.index import HNSW_EF_SEARCH, INDEX_KINDS, IVF_NPROBE, build_index, set_search_parameters
+from service.settings import Settings
 from vxp.bench import machine
 from vxp.bench.load import (
     KINDS,
@@ -140,8 +142,6 @@ def http_rows(artifacts: Path, http_queries: int, clients: int) -> list[dict[str
     """Latency and throughput over loopback against a fresh server process with a 200-place cloud map."""
     import httpx
     from PIL import Image
-
-    from service.encoders import Manifest
 
     manifest = Manifest.read(artifacts)
     low, high = np.array(manifest.point_cloud_range[:3]), np.array(manifest.point_cloud_range[3:])
@@ -256,9 +256,6 @@ def report(faiss_table: list[dict[str, object]], http_table: list[dict[str, obje
 
 def run_http(args: argparse.Namespace) -> int:
     """The load test: per path a fresh server (or the one at --url), the same inputs, the report."""
-    from service.encoders import Manifest
-    from service.settings import Settings
-
     if args.url is None and args.artifacts is None:
         raise VxpError("--http needs --artifacts DIR (servers are started here) or --url URL (a running service)")
     files = query_files(args.image_size)

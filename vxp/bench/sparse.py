@@ -18,6 +18,16 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+import torch
+
+from model.config import load_config
+from model.errors import VxpError
+from model.nets.sparse_conv import SparseTensor
+from model.nets.spconv_backend import import_spconv
+from model.nets.voxel_network import SubMStage, VoxelNetwork
+from model.nets.voxelize import Voxelizer
+from model.train.run_config import RunConfig
+from vxp.bench import machine
 
 KITTI_SCANS = Path(__file__).resolve().parents[2] / "tests" / "data" / "kitti_object" / "velodyne"
 
@@ -53,10 +63,6 @@ def median_ms(calls: dict[str, Callable[[], object]], repeats: int) -> dict[str,
 
 
 def voxelised_batch(voxel_config, scans: int):
-    import torch
-
-    from model.nets.voxelize import Voxelizer
-
     clouds = [torch.from_numpy(np.fromfile(p, dtype="<f4").reshape(-1, 4).copy())
               for p in sorted(KITTI_SCANS.glob("*.bin"))[:scans]]
     return Voxelizer(voxel_config).batch(clouds)
@@ -64,11 +70,6 @@ def voxelised_batch(voxel_config, scans: int):
 
 def layer_cases(network, voxels, num_points, coords, batch_size: int):
     """(name, our layer, its input, stage rulebook builder or None, first of its stage) in network order."""
-    import torch
-
-    from model.nets.sparse_conv import SparseTensor
-    from model.nets.voxel_network import SubMStage
-
     cases = []
     with torch.no_grad():
         x = SparseTensor(network.vfe(voxels, num_points, coords), coords, network.input_shape, batch_size)
@@ -93,10 +94,6 @@ def layer_of(network, stage: str, block: int | None):
 def timed_calls(network, stage: str, block: int | None, x):
     """(forward, forward + backward) calls of one layer on its network input, pairs built or reused as in the
     network."""
-    import torch
-
-    from model.nets.sparse_conv import SparseTensor
-
     layer = layer_of(network, stage, block)
     if block is None:
         def run(features):
@@ -126,12 +123,6 @@ def timed_calls(network, stage: str, block: int | None, x):
 
 
 def preset_rows(preset: str, scans: int, repeats: int) -> tuple[list[Row], str]:
-    import torch
-
-    from model.config import load_config
-    from model.nets.voxel_network import VoxelNetwork
-    from model.train.run_config import RunConfig
-
     cloud = load_config(RunConfig, preset, {"dataset": "."}).cloud
     torch.manual_seed(0)
     ours = VoxelNetwork(cloud.voxel, cloud.network, "torch").eval()
@@ -191,12 +182,6 @@ def report(tables: dict[str, tuple[list[Row], str]], args: argparse.Namespace, m
 
 
 def run(args: argparse.Namespace) -> int:
-    import torch
-
-    from model.errors import VxpError
-    from model.nets.spconv_backend import import_spconv
-    from vxp.bench import machine
-
     if args.repeats < 1 or args.threads < 1:
         raise VxpError("--repeats and --threads must be at least 1")
     import_spconv()  # a missing spconv is one line, before any work

@@ -47,6 +47,7 @@ from model.eval.evaluate import MODES, evaluate_run, run_descriptors
 from model.eval.plots import plot_recall_panels
 from model.eval.recall import Evaluation
 from model.nets.loaders import checkpoint_path, load_cloud_network, load_image_network
+from model.synth import town
 from model.train.cli import reuse_image_network, train_stage
 from model.train.run_config import CONFIG_NAME, new_run_config, read_run_config, save_run_config
 from model.train.runner import lock_run
@@ -129,10 +130,8 @@ def ensure_town(folder: Path, seed: int, progress: bool) -> tuple[PlaceDataset, 
     """The town in `folder`, generated first (seconds returned) when missing."""
     seconds = None
     if not (folder / HEADER_NAME).is_file():
-        from model.synth.town import generate, preset
-
         start = time.time()
-        generate(preset("small", seed), folder, progress)
+        town.generate(town.preset("small", seed), folder, progress)
         seconds = time.time() - start
     return read_dataset(folder), seconds
 

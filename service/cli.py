@@ -67,18 +67,19 @@ def run(args: argparse.Namespace) -> int:
     return serve(settings, args)
 
 
-def serve(settings: Settings, args: argparse.Namespace) -> int:
-    """Take the port args.host, args.port and check the settings' folders, then run the service with them there.
-    The common mistakes are one line and exit status 2 here, before the model loads, not a trace from the lifespan."""
+def serve(settings: Settings, args: argparse.Namespace, listener: socket.socket | None = None) -> int:
+    """Take the port args.host, args.port (unless the caller took it: `listener`) and check the settings' folders,
+    then run the service with them there. The common mistakes are one line and exit status 2 here, before the model
+    loads, not a trace from the lifespan."""
     # FastAPI, FAISS and uvicorn take most of a second to import: not for `vxp serve --help` or an argument error
     import uvicorn
 
     from service.main import create_app
 
     try:
-        listener = listen(args.host, args.port)
-    except (OSError, OverflowError) as err:  # OverflowError: a port beyond 65535
-        return fail(f"cannot listen on {args.host}:{args.port}: {getattr(err, 'strerror', None) or err}")
+        listener = listener or listen(args.host, args.port)
+    except ConfigError as err:
+        return fail(str(err))
     with listener:
         try:
             manifest = check_artifacts(settings.artifacts)
@@ -107,12 +108,15 @@ def serve(settings: Settings, args: argparse.Namespace) -> int:
 
 def listen(host: str, port: int) -> socket.socket:
     """A listening TCP socket on (host, port), bound as uvicorn binds its own (SO_REUSEADDR; IPv6 when the host
-    has a colon), and handed to it: a port in use shows before the model loads."""
+    has a colon), and handed to it: a port in use shows before the model loads. A ConfigError names the address."""
     listener = socket.socket(socket.AF_INET6 if ":" in host else socket.AF_INET, socket.SOCK_STREAM)
     try:
         listener.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
         listener.bind((host, port))
         listener.listen()
+    except (OSError, OverflowError) as err:  # OverflowError: a port beyond 65535
+        listener.close()
+        raise ConfigError(f"cannot listen on {host}:{port}: {getattr(err, 'strerror', None) or err}") from err
     except BaseException:
         listener.close()
         raise

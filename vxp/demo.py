@@ -103,6 +103,10 @@ def demo_settings(args: argparse.Namespace, archive: Path) -> Settings:
 def run(args: argparse.Namespace) -> int:
     if not args.demo:
         return service_cli.run(args)
+    try:  # a port in use is told before the demo town is generated (minutes on the first start)
+        listener = None if args.openapi is not None else service_cli.listen(args.host, args.port)
+    except ConfigError as err:
+        return service_cli.fail(str(err))
     archive, query = prepare_demo()
     url = f"http://{args.host}:{args.port}"
     print(
@@ -117,4 +121,4 @@ def run(args: argparse.Namespace) -> int:
         settings = demo_settings(args, archive)
     except ConfigError as err:
         return service_cli.fail(str(err))
-    return service_cli.serve(settings, args)
+    return service_cli.serve(settings, args, listener)

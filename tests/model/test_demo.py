@@ -7,6 +7,7 @@ import csv
 import io
 import json
 import os
+import socket
 import tarfile
 from pathlib import Path
 
@@ -15,6 +16,7 @@ import pytest
 
 from model.data.format import load_cloud, read_dataset
 from model.synth.town import generate, preset
+from vxp import demo
 from vxp.demo import (
     DEMO_ARTIFACTS,
     DEMO_CACHE,
@@ -73,3 +75,17 @@ def test_the_demo_settings_take_the_place_of_the_environment_but_not_of_the_fold
     assert settings.max_points == 10
     chosen = demo_settings(parser.parse_args(["--demo", "--artifacts", "a", "--store", "s"]), archive)
     assert (chosen.artifacts, chosen.store) == (Path("a"), Path("s"))
+
+
+def test_a_port_in_use_is_told_before_the_demo_town_is_generated(monkeypatch, capsys) -> None:
+    def generated() -> None:
+        raise AssertionError("the demo town was generated for a port that is in use")
+
+    monkeypatch.setattr(demo, "prepare_demo", generated)
+    parser = argparse.ArgumentParser()
+    add_arguments(parser)
+    with socket.create_server(("127.0.0.1", 0)) as taken:
+        port = taken.getsockname()[1]
+        assert demo.run(parser.parse_args(["--demo", "--port", str(port)])) == 2
+    err = capsys.readouterr().err
+    assert err.startswith(f"vxp serve: error: cannot listen on 127.0.0.1:{port}: ") and err.count("\n") == 1

@@ -33,7 +33,15 @@ from export.artifacts import (
     parity_samples,
     sha256_of,
 )
-from export.variants import CANDIDATES, MAX_RECALL_CHANGE, MIN_SPEEDUP, SAMPLES_PER_RUN, check_variants, variants_entry
+from export.variants import (
+    CANDIDATES,
+    MAX_RECALL_CHANGE,
+    MIN_SPEEDUP,
+    SAMPLES_PER_RUN,
+    Timer,
+    check_variants,
+    variants_entry,
+)
 from model.data.format import Calibration, read_dataset
 from model.errors import VxpError
 from model.eval.evaluate import run_descriptors
@@ -103,12 +111,14 @@ def export_run(
     run_dir: Path, out: Path, samples: int = 16, overwrite: bool = False, progress: bool = True,
     device: torch.device | str = "cpu", variants: tuple[str, ...] = CANDIDATES, min_speedup: float = MIN_SPEEDUP,
     max_recall_change: float = MAX_RECALL_CHANGE, threads: int = CORES, samples_per_run: int = SAMPLES_PER_RUN,
+    timer: Timer | None = None,
 ) -> dict[str, object]:
     """Write the artifact folder of a trained run to `out` once parity holds; returns the manifest. The encoders are
     exported from the CPU, so the artifacts load on a CPU; `device` runs the eager side of the parity check (and
     encodes the dataset's clouds for the variants' recall). Each of `variants` is shipped where it is at least
     `min_speedup` times faster than fp32 on `threads` intra-op threads and changes no R@1 (on at most
-    `samples_per_run` samples of each run) by more than `max_recall_change` points (export/variants.py)."""
+    `samples_per_run` samples of each run) by more than `max_recall_change` points (export/variants.py); `timer`
+    measures the encoders' latencies (default: timing them here, export/variants.py's median_latencies)."""
     run_dir, out = Path(run_dir), Path(out)
     if out.exists() and not overwrite:
         raise VxpError(f"{out} already exists; remove it or pass --force to replace it")
@@ -139,7 +149,8 @@ def export_run(
         if variants:
             clouds = run_descriptors(run_dir, dataset, "cloud", progress, device)
             tried, queries = check_variants(staging, list(variants), dataset, image_cfg.image_width,
-                                            image_cfg.image_height, clouds, threads, samples_per_run, progress=progress)
+                                            image_cfg.image_height, clouds, threads, samples_per_run, timer=timer,
+                                            progress=progress)
             shipped, checks = variants_entry(staging, tried, queries, min_speedup, max_recall_change, threads,
                                              samples_per_run)
         manifest = write_manifest(staging, build_manifest(run_dir, cloud_cfg, image_cfg, calibration, staging,

@@ -22,7 +22,5 @@ def latencies(fp32_ms: float, variant_ms: float) -> variants.Timer:
 @pytest.fixture(scope="session")
 def artifacts(trained: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
     out = tmp_path_factory.mktemp("exported") / "artifacts"
-    with pytest.MonkeyPatch.context() as patch:  # export_run's default timer: export/variants.py's median_latencies
-        patch.setattr(variants, "median_latencies", latencies(FP32_MS, FP32_MS))
-        export_run(trained, out, samples=12, progress=False)
+    export_run(trained, out, samples=12, progress=False, timer=latencies(FP32_MS, FP32_MS))
     return out

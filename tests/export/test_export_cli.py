@@ -9,7 +9,7 @@ from pathlib import Path
 
 import pytest
 
-from export import folder
+from export import cli as export_cli
 from export.variants import VariantCheck, variant_file, variants_entry
 from model.train.run_config import new_run_config, save_run_config
 from vxp.cli import main
@@ -33,7 +33,7 @@ def test_a_variants_figures_are_printed_as_the_manifest_records_them(tmp_path: P
     _, checks = variants_entry(tmp_path, [check], {"2D-3D": 26, "3D-2D": 26, "2D-2D": 26}, 1.3, 0.5, 2, 1000)
     manifest = {"model_hash": "0" * 64, "variant_checks": checks,
                 "parity": {"samples": 4, "image_min_cosine": 1.0, "cloud_min_cosine": 1.0, "rankings": "identical"}}
-    monkeypatch.setattr(folder, "export_run", lambda *args, **kwargs: json.loads(json.dumps(manifest)))
+    monkeypatch.setattr(export_cli, "export_run", lambda *args, **kwargs: json.loads(json.dumps(manifest)))
     assert main(["export", str(tmp_path / "run"), "--out", str(tmp_path / "artifacts"), "--quiet"]) == 0
     line = next(line for line in capsys.readouterr().out.splitlines() if line.startswith("image encoder int8-static"))
     assert checks["candidates"]["int8-static"]["recall_change"] == pytest.approx(19.05)

@@ -75,7 +75,7 @@ def test_the_bar_ships_a_variant_at_the_bar_and_refuses_one_past_it_with_the_rea
     assert candidates["at-bar"]["shipped"] is True and "refused" not in candidates["at-bar"]
     assert candidates["slower"] == {**checks[1].entry(), "shipped": False, "refused": "1.29x fp32 (< 1.3x)"}
     assert candidates["further"] == {**checks[2].entry(), "shipped": False,
-                                     "refused": "R@1 changes by 0.8 points (> 0.5)"}
+                                     "refused": "R@1 changes by 0.75 points (> 0.5)"}
     assert (bar["min_speedup"], bar["max_recall_change"], bar["threads"], bar["samples_per_run"]) == (1.3, 0.5, 2, 10)
     assert bar["queries"] == {"2D-3D": 7}
 
@@ -102,11 +102,11 @@ def test_the_default_timer_times_each_session_in_turn(monkeypatch: pytest.Monkey
 
 
 def test_a_variant_past_the_bar_is_shipped_and_the_service_loads_it(trained: Path, artifacts: Path,
-                                                                     tmp_path: Path, monkeypatch) -> None:
+                                                                     tmp_path: Path) -> None:
     out = tmp_path / "artifacts"
-    monkeypatch.setattr(variants, "median_latencies", latencies(FP32_MS, FP32_MS / 2))  # 2.00x fp32
     manifest = export_run(trained, out, samples=4, progress=False, variants=("int8-dynamic",),
-                          max_recall_change=100.0, threads=1, samples_per_run=10)
+                          max_recall_change=100.0, threads=1, samples_per_run=10,
+                          timer=latencies(FP32_MS, FP32_MS / 2))  # 2.00x fp32
     assert manifest["variant_checks"]["candidates"]["int8-dynamic"]["speedup"] == 2.0
     full = json.loads((artifacts / "manifest.json").read_text())["variant_checks"]["queries"]
     scored = manifest["variant_checks"]["queries"]  # 10 samples of each run, fewer queries among them

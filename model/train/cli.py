@@ -10,21 +10,14 @@ reuses another run's trained image network (ablations train only the voxel branc
 from __future__ import annotations
 
 import argparse
-import shutil
 from pathlib import Path
 
-import torch
-
-from model.data.format import PlaceDataset, read_dataset
+from model.data.format import read_dataset
 from model.device import DEVICE_HELP, resolve_device
 from model.errors import VxpError
-from model.nets.loaders import CHECKPOINT_NAME, IMAGE_STAGE
-from model.train.global_stage import train_global
-from model.train.image_stage import train_image
-from model.train.liploc_stage import train_liploc
-from model.train.local_stage import train_local
 from model.train.run_config import CONFIG_NAME, RunConfig, new_run_config, read_run_config, save_run_config
 from model.train.runner import lock_run
+from model.train.steps import reuse_image_network, train_stage
 
 STAGES = ("image", "local", "global", "liploc")
 
@@ -57,35 +50,6 @@ def prepare_run(run_dir: Path, dataset: Path | None, preset: str, overrides: lis
     cfg = new_run_config(dataset, preset, overrides)
     save_run_config(run_dir, cfg)
     return cfg
-
-
-def reuse_image_network(run_dir: Path, source: Path, cfg: RunConfig) -> None:
-    source_cfg = read_run_config(source)
-    if source_cfg.image != cfg.image or source_cfg.dataset != cfg.dataset:
-        raise VxpError(f"--image-from {source}: its image network or dataset differs from this run's config")
-    src, dst = Path(source) / IMAGE_STAGE, Path(run_dir) / IMAGE_STAGE
-    if not (src / CHECKPOINT_NAME).is_file():
-        raise VxpError(f"--image-from {source}: its image stage has not finished")
-    if not (dst / CHECKPOINT_NAME).is_file():
-        shutil.copytree(src, dst, dirs_exist_ok=True)
-
-
-def train_stage(
-    run_dir: Path, dataset: PlaceDataset, cfg: RunConfig, stage: str, progress: bool = True,
-    device: torch.device | str = "cpu", workers: int = 0,
-) -> Path:
-    """Train (or resume, or skip when finished) one stage of a run on a device, its batches prepared by `workers`
-    input-pipeline processes; returns its model.pt."""
-    if stage not in cfg.stages:
-        raise VxpError(f"{run_dir}: method {cfg.method} has no {stage} stage (its stages: {', '.join(cfg.stages)})")
-    if stage == "image":
-        return train_image(run_dir, dataset, cfg.image, cfg.train_image, cfg.seed, progress, device, workers)
-    if stage == "local":
-        return train_local(run_dir, dataset, cfg.cloud, cfg.train_local, cfg.seed, progress, device, workers)
-    if stage == "liploc":
-        return train_liploc(run_dir, dataset, cfg.image, cfg.liploc, cfg.train_liploc, cfg.seed, progress, device,
-                            workers)
-    return train_global(run_dir, dataset, cfg.cloud_network, cfg.train_global, cfg.seed, progress, device, workers)
 
 
 def run(args: argparse.Namespace) -> int:

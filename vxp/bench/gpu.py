@@ -4,7 +4,7 @@ It times, on one device (a CUDA GPU, or the CPU):
 - one training step of each stage with the paper preset (model/presets/paper.yaml: ViT-S/8 at 224 x 224, the
   paper's voxel stack) in the stage's two halves: its input pipeline's work for a batch on the CPU (augmentation,
   cloud reads, voxelisation), and its step on a prepared batch (copies to the device, forward under
-  `model.train.runner.autocast`, loss, backward, Adam update); stage 1 is the image network on a positive-pair
+  `model.train.autocast`, loss, backward, Adam update); stage 1 is the image network on a positive-pair
   batch, stages 2 and 3 the cloud network (torch sparse backend) with the frozen image network as teacher; fp32,
   bf16 autocast where the device runs bf16 natively, and fp16 autocast on CUDA (--fp16; through fit's gradient
   scaler, torch.amp.GradScaler);
@@ -53,19 +53,24 @@ from model.data.pipeline import batch_generator
 from model.device import DEVICE_HELP, resolve_device
 from model.nets.cloud_network import CloudNetwork
 from model.nets.image_network import build_image_network
-from model.train.global_stage import global_forward, prepare_global_batch
-from model.train.image_stage import image_forward, prepare_image_batch
-from model.train.local_stage import local_forward, prepare_local_batch
-from model.train.run_config import RunConfig, new_run_config
-from model.train.runner import (
+from model.train import (
     PRECISIONS,
+    PositivePairBatchSampler,
+    RunConfig,
     adam_with_step_decay,
     autocast,
+    global_forward,
     gradient_scaler,
+    image_forward,
+    local_forward,
+    new_run_config,
     optimizer_step,
+    prepare_global_batch,
+    prepare_image_batch,
+    prepare_local_batch,
     shuffled_batches,
+    training_positives,
 )
-from model.train.sampler import PositivePairBatchSampler, training_positives
 from vxp.bench import machine
 from vxp.bench.training import NEGLIGIBLE, output_and_gradients, parity
 

@@ -130,7 +130,7 @@ def preset_rows(preset: str, scans: int, repeats: int) -> tuple[list[Row], str]:
 
     from model.config import load_config
     from model.nets.voxel_network import VoxelNetwork
-    from model.train.run_config import RunConfig
+    from model.train import RunConfig
 
     cloud = load_config(RunConfig, preset, {"dataset": "."}).cloud
     torch.manual_seed(0)

@@ -47,9 +47,15 @@ from model.eval.evaluate import MODES, evaluate_run, run_descriptors
 from model.eval.plots import plot_recall_panels
 from model.eval.recall import Evaluation
 from model.nets.loaders import checkpoint_path, load_cloud_network, load_image_network
-from model.train.cli import reuse_image_network, train_stage
-from model.train.run_config import CONFIG_NAME, new_run_config, read_run_config, save_run_config
-from model.train.runner import lock_run
+from model.train import (
+    CONFIG_NAME,
+    lock_run,
+    new_run_config,
+    read_run_config,
+    reuse_image_network,
+    save_run_config,
+    train_stage,
+)
 from vxp.bench import machine
 
 

@@ -29,8 +29,7 @@ from model.data.format import HEADER_NAME, read_dataset
 from model.data.loading import ImageCache, cloud_tensor
 from model.nets.cloud_network import CloudNetwork
 from model.nets.image_network import ImageNetwork, build_image_network
-from model.train.run_config import new_run_config
-from model.train.runner import autocast
+from model.train import autocast, new_run_config
 from vxp.bench import machine
 
 VARIANTS = [("fp32", 1), ("bf16", 1), ("fp32", 2), ("bf16", 2)]

@@ -28,6 +28,7 @@ from tqdm import tqdm
 
 from model.data.format import PlaceDataset
 from model.data.loading import ImageCache, cloud_tensor
+from model.data.subsample import evenly
 from model.errors import VxpError
 from model.nets.image_network import ImageNetwork, ImageNetworkConfig
 
@@ -178,14 +179,6 @@ def parity_samples(dataset: PlaceDataset, count: int) -> np.ndarray:
     if count < 2:
         raise VxpError(f"export: parity needs at least 2 samples, got {count}")
     return evenly(len(dataset.samples), count)
-
-
-def evenly(count: int, most: int) -> np.ndarray:
-    """Row indices: at most `most` of `count` rows, spread evenly from the first to the last (all of them when
-    there are no more)."""
-    if count == 0:
-        return np.zeros(0, np.int64)
-    return np.unique(np.linspace(0, count - 1, min(count, most)).round().astype(np.int64))
 
 
 def check_parity(

@@ -12,6 +12,7 @@ from matplotlib.figure import Figure
 from matplotlib.patches import Rectangle
 
 from model.data.format import PlaceDataset, load_cloud, load_image
+from model.data.subsample import evenly
 
 MAX_DEPTH_M = 40.0
 
@@ -24,8 +25,7 @@ def pick_samples(dataset: PlaceDataset, per_condition: int) -> dict[str, list[in
     picks = {}
     for condition in sorted(by_condition):
         idx = by_condition[condition]
-        chosen = np.unique(np.linspace(0, len(idx) - 1, min(per_condition, len(idx))).round().astype(int))
-        picks[condition] = [idx[j] for j in chosen]
+        picks[condition] = [idx[j] for j in evenly(len(idx), per_condition)]
     return picks
 
 

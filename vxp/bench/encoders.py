@@ -42,6 +42,7 @@ from export.artifacts import (
 from export.variants import calibration_images, quantize_dynamic, quantize_static
 from model.data.format import Calibration, PlaceDataset, load_cloud, read_dataset
 from model.data.loading import ImageCache, cloud_tensor, resize_image
+from model.data.subsample import evenly
 from model.errors import VxpError
 from model.nets.cloud_network import CloudNetwork
 from model.nets.image_network import ImageNetwork, ImageNetworkConfig, build_image_network
@@ -187,7 +188,7 @@ def synthetic_scan(work: Path) -> torch.Tensor:
 
 
 def sample_images(dataset: PlaceDataset, count: int, width: int, height: int) -> np.ndarray:
-    indices = np.linspace(0, len(dataset.samples) - 1, count).round().astype(np.int64)
+    indices = evenly(len(dataset.samples), count)
     return ImageCache(dataset, indices, width, height, progress=False).images
 
 

@@ -50,6 +50,7 @@ from model.data.format import HEADER_NAME, PlaceDataset, read_dataset
 from model.data.geometry import train_test_split
 from model.data.loading import ImageCache, cloud_tensor
 from model.data.pipeline import batch_generator
+from model.data.subsample import evenly
 from model.device import DEVICE_HELP, resolve_device
 from model.nets.cloud_network import CloudNetwork
 from model.nets.image_network import build_image_network
@@ -450,7 +451,7 @@ def cloud_encoders(timer: Timer, cfg: RunConfig, dataset: PlaceDataset, eval_bat
 def scan_statistics(cfg: RunConfig, dataset: PlaceDataset, count: int = 8) -> tuple[float, float]:
     """Mean points and non-empty voxels per scan over `count` scans spread over the dataset."""
     voxelizer = CloudNetwork(dataset.header.calibration, cfg.cloud).voxelizer
-    indices = np.linspace(0, len(dataset) - 1, min(count, len(dataset))).astype(int)
+    indices = evenly(len(dataset), count)
     clouds = [cloud_tensor(dataset, i)[:, :3] for i in indices]
     voxels = [int(voxelizer(cloud)[0].shape[0]) for cloud in clouds]
     return float(np.mean([len(c) for c in clouds])), float(np.mean(voxels))

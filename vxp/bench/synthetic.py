@@ -41,6 +41,7 @@ from model.data.format import HEADER_NAME, PlaceDataset, read_dataset
 from model.data.geometry import train_test_split
 from model.data.loading import ImageCache, cloud_tensor
 from model.data.merge import merge
+from model.data.subsample import evenly
 from model.device import DEVICE_HELP, resolve_device
 from model.errors import VxpError
 from model.eval.evaluate import MODES, evaluate_run, run_descriptors
@@ -224,7 +225,7 @@ def encode_times(run_dir: Path, dataset: PlaceDataset, samples: int = ENCODE_SAM
     over `samples` samples spread over the dataset."""
     image_net, cfg = load_image_network(run_dir)
     cloud_net = load_cloud_network(checkpoint_path(run_dir, "global"))
-    indices = np.unique(np.linspace(0, len(dataset.samples) - 1, samples).round().astype(np.int64))
+    indices = evenly(len(dataset.samples), samples)
     images = ImageCache(dataset, indices, cfg.image_width, cfg.image_height, progress=False)
     image_ms, cloud_ms = [], []
     with torch.inference_mode():

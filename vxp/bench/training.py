@@ -27,6 +27,7 @@ from tqdm import tqdm
 
 from model.data.format import HEADER_NAME, read_dataset
 from model.data.loading import ImageCache, cloud_tensor
+from model.data.subsample import evenly
 from model.nets.cloud_network import CloudNetwork
 from model.nets.image_network import ImageNetwork, build_image_network
 from model.train import autocast, new_run_config
@@ -89,7 +90,7 @@ def image_steps(cfg, dataset, batch: int, rounds: int) -> tuple[dict[tuple[str, 
     the two formats' descriptors of one batch."""
     torch.manual_seed(0)
     net = build_image_network(cfg.image).train()
-    indices = np.linspace(0, len(dataset) - 1, batch).astype(int)
+    indices = np.resize(evenly(len(dataset), batch), batch)  # a dataset smaller than the batch: its rows repeated
     images = ImageCache(dataset, indices, cfg.image.image_width, cfg.image.image_height, progress=False).batch(indices)
 
     def step(memory_format: str, x: torch.Tensor) -> None:

@@ -21,7 +21,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         type=float,
         metavar=("EASTING", "NORTHING"),
         help="where the first camera-0 pose of sequence 00 lies in the release's UTM frame; places the "
-        "reference's four sequence-00 test regions",
+        "release's four sequence-00 test regions (docs/reference.md#kitti-odometry)",
     )
     kitti.add_argument(
         "--regions",
@@ -128,7 +128,7 @@ def run(args: argparse.Namespace) -> int:
         sequences = tuple(f"{int(s):02d}" if s.isdigit() else s for s in (args.sequences or PAPER_SEQUENCES))
         if not regions:
             raise VxpError(
-                "KITTI test regions unknown: pass --release-origin EASTING NORTHING (places the reference's "
+                "KITTI test regions unknown: pass --release-origin EASTING NORTHING (places the release's "
                 "sequence-00 boxes) and/or --regions FILE (boxes in the poses frame)"
             )
         convert_kitti(args.raw, args.out, sequences, regions)

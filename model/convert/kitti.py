@@ -18,14 +18,14 @@ camera-0 frame (its forward and right axes), height = -y; yaw is the heading of 
 northing towards easting. Sequences are separate drives with their own origins, so sequence k is shifted by
 k * 10 km in easting: different drives never overlap and positives stay within one drive.
 
-Protocol (vxp-reference.md): train on 03-10 plus 00/02 outside the test regions; queries and database every
-20 m, the queries starting 5 m in; a positive within 20 m, |yaw difference| < 0.5 rad and at least 10 s older
-than the query. A sequence with test regions is written as two runs, "NN" (database, from 0 m) and
+Protocol (docs/reference.md#kitti-odometry): train on 03-10 plus 00/02 outside the test regions; queries and
+database every 20 m, the queries starting 5 m in; a positive within 20 m, |yaw difference| < 0.5 rad and at
+least 10 s older than the query. A sequence with test regions is written as two runs, "NN" (database, from 0 m) and
 "NN_query" (from 5 m), so a (query run, database run) evaluator finds the revisits through the time rule.
 
-Test regions: the reference gives sequence 00's four boxes (+-50 m) in the release's UTM frame. We assume that
+Test regions: the release gives sequence 00's four boxes (+-50 m) in the release's UTM frame. We assume that
 frame differs from the poses frame above only by a translation: `--release-origin EASTING NORTHING` says where
-the first camera-0 pose of 00 lies in it. Boxes for any sequence (02's are not in the reference) can be given
+the first camera-0 pose of 00 lies in it. Boxes for any sequence (02's are not given) can be given
 in the poses frame with `--regions FILE`, a YAML list of {sequence, name, northing, easting, half_size_m}.
 """
 
@@ -58,7 +58,7 @@ SEQUENCE_SPACING_M = 10_000.0  # easting shift between drives; every KITTI drive
 STEP_M = 20.0
 QUERY_OFFSET_M = 5.0
 REGION_HALF_SIZE_M = 50.0
-# Sequence 00's test-region centres (easting, northing) in the release's UTM frame (vxp-reference.md).
+# Sequence 00's test-region centres (easting, northing) in the release's UTM frame (docs/reference.md#kitti-odometry).
 RELEASE_CENTRES_00 = ((613180.0, 4116330.0), (613050.0, 4116230.0), (613050.0, 4116570.0), (613135.0, 4116455.0))
 TRAIN = Thresholds(positive_m=10.0, negative_m=25.0, yaw_rad=0.5)
 EVAL = Thresholds(positive_m=20.0, yaw_rad=0.5, min_time_gap_s=10.0)

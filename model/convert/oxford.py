@@ -56,7 +56,7 @@ from model.errors import DatasetError
 RUN_NAME = re.compile(r"^\d{4}-\d{2}-\d{2}-\d{2}-\d{2}-\d{2}$")
 INS_COLUMNS = ("timestamp", "northing", "easting", "down", "roll", "pitch", "yaw")
 CAMERA_MODEL = "stereo_narrow_left"  # the SDK's model for stereo/centre
-# Test-region centres (northing, easting), boxes of +-150 m (vxp-reference.md).
+# Test-region centres (northing, easting), boxes of +-150 m (docs/reference.md#oxford-robotcar).
 REGION_CENTRES = {
     "P1": (5735712.768124, 620084.402381),
     "P2": (5735611.299219, 620540.270327),

@@ -13,7 +13,7 @@ dataset's calibration as a 4 x 4 matrix file (--extrinsic), for that rotated cam
 
 Positions: GPS latitude/longitude projected to UTM (WGS84, the zone of the first fix); yaw is the heading of
 the trajectory (GPS has none) over +-2.5 m of travel. A sample every 5 m at a camera image, with the Ouster scan
-nearest in time (within 50 ms). Protocol (vxp-reference.md): train on day1; evaluate day1 -> day2 and
+nearest in time (within 50 ms). Protocol (docs/reference.md#vivid): train on day1; evaluate day1 -> day2 and
 night -> day2 per environment; positives within 25 m. Written as two place datasets: OUT/eval (the day1, day2
 and night runs; one test region around each environment, so every sample of a query run is a query; the
 evaluation pairs are its header's eval_pairs) and OUT/train (the day1 runs, no test regions, hard links to

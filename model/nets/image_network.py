@@ -5,7 +5,8 @@ L2-normalised).
 
 Input: RGB in [0, 1], B x 3 x H x W. ImageNet mean/std normalisation happens inside the module so an exported
 graph (ONNX) carries it. Output: (local map B x D x h x w, descriptor B x 256). The local map is what stage 2
-projects voxels onto; VXP's descriptor is NOT L2-normalised (the reference retrieves by Euclidean distance).
+projects voxels onto; VXP's descriptor is NOT L2-normalised (retrieval is by Euclidean distance:
+docs/reference.md#image-network).
 """
 
 from __future__ import annotations

@@ -4,9 +4,9 @@ camera's view, as a 3-channel image that an image backbone reads.
     pixel (row, column) of a point: row = floor((fov_up - elevation) / (fov_up - fov_down) * rows)
                                     column = floor(0.5 * (1 - azimuth / pi) * columns)   (azimuth 0: +x, forward)
 Each pixel keeps its nearest point; its value is range / max_range in [0, 1] (0: no return), the same in all three
-channels. Points farther than max_range, or outside the vertical field of view, belong to no pixel (the reference
+channels. Points farther than max_range, or outside the vertical field of view, belong to no pixel (LIP-Loc
 clamps the latter onto the edge rows, which folds the rays of a sensor with a wider field of view onto them). The
-crop keeps the top `crop_rows` rows and the `crop_azimuth_deg` around forward: the reference's 64 x 900 image,
+crop keeps the top `crop_rows` rows and the `crop_azimuth_deg` around forward: LIP-Loc's 64 x 900 image,
 +3 / -25 degrees, cropped to the top 32 rows and the middle third (120 degrees).
 The module compiles with torch.jit.script (the exported cloud encoder starts from raw points).
 """

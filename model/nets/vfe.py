@@ -19,7 +19,7 @@ from torch import Tensor, nn
 from model.errors import VxpError
 from model.nets.voxelize import VoxelConfig
 
-BN_EPS = 1e-3  # the BatchNorm settings of the reference (VFE and sparse convolutions)
+BN_EPS = 1e-3  # the BatchNorm settings of VFE and the sparse convolutions (docs/reference.md#voxel-branch)
 BN_MOMENTUM = 0.01
 
 

@@ -1,4 +1,5 @@
-"""The 3D network of the VXP student: VFE, then the sparse convolution stack of the reference table.
+"""The 3D network of the VXP student: VFE, then the sparse convolution stack of
+docs/reference.md#sparse-convolution-table.
 
     conv_input  submanifold 128 -> 16               grid 110
     encoder1    submanifold 16 -> 16                grid 110
@@ -38,7 +39,7 @@ KERNEL = 3
 
 @dataclass(frozen=True)
 class VoxelNetworkConfig:
-    """Channel widths of the 3D network (the defaults are the reference table)."""
+    """Channel widths of the 3D network (the defaults: docs/reference.md#sparse-convolution-table)."""
 
     vfe_channels: tuple[int, ...] = (16, 64, 128)  # per VFE layer; all but the last double by the concatenated max
     conv_input: int = 16

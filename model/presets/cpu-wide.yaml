@@ -5,8 +5,8 @@
 # in benchmarks/training.md, its test-region study in benchmarks/synthetic-cpu-wide.md). Those studies used the
 # stride-8 MobileNetV2 image network, `cpu`'s at the time; `cpu` now has the stride-16 one at 40 stage-1 epochs
 # (which this preset inherits), untested here.
-# Widths: VFE 16-64 (cpu 16-32), encoder2 32-64-64 (cpu 32-32; the reference's own), encoder3 64-64-64 (cpu 32-32;
-# the reference 128-256-256): 613k parameters (cpu 155k, paper 5.9M).
+# Widths: VFE 16-64 (cpu 16-32), encoder2 32-64-64 (cpu 32-32; the paper's own), encoder3 64-64-64 (cpu 32-32;
+# the paper 128-256-256; docs/reference.md#sparse-convolution-table): 613k parameters (cpu 155k, paper 5.9M).
 extends: cpu
 cloud:
   network:

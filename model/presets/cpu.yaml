@@ -12,9 +12,9 @@
 #   of stages 1 and 2 raised 10x for the short schedules. At stride 16, 40 stage-1 epochs beat stride 8 at 100;
 #   longer stride-16 runs are untested. 16 stage-2 epochs were not better than 8.
 # - stage 3: the head starts at the least-squares fit to the teacher's descriptors on the stage-2 features
-#   (`head: least_squares`; the reference does not say how the new head starts) and the encoder is fine-tuned
-#   at the paper's 1e-4: a random head's first steps undo what stage 2 taught (model/train/global_stage.py).
-# - stage 3 ends with `recalibrate_bias` (not in the reference): the head's bias is shifted by the training
+#   (`head: least_squares`; how the new head starts is not given: docs/reference.md#optimisers) and the encoder is
+#   fine-tuned at the paper's 1e-4: a random head's first steps undo what stage 2 taught (model/train/global_stage.py).
+# - stage 3 ends with `recalibrate_bias` (not in the paper or its release): the head's bias is shifted by the training
 #   samples' mean residual as evaluation computes the descriptors (eval mode, no augmentation), which removes the
 #   common offset between cloud and image descriptors that cross-modal retrieval suffers from.
 # - precision: fp32, as the paper. `bf16` (autocast of the cloud encoder in stages 2 and 3) makes the encoder's

@@ -3,7 +3,7 @@
 # 256, trained together with the CLIP loss on batches of image-scan pairs, only the same timestamp a positive. The
 # LiDAR input is the range image of the authors' KITTI setting: 64 x 900, +3 / -25 degrees, 50 m, cropped to the
 # top 32 rows and the middle third (120 degrees) for the camera's view, as 3 channels, resized to 224 x 224. The
-# batch, learning rate and epochs are not given in docs/vxp-reference.md: these are the CLIP recipe LIP-Loc builds
+# batch, learning rate and epochs are not given (docs/reference.md#lip-loc): these are the CLIP recipe LIP-Loc builds
 # on (batch 32, Adam 1e-4).
 extends: paper
 method: liploc

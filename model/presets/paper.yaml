@@ -1,5 +1,6 @@
-# The paper's values (from the paper and its authors' release). Every field is written out so this file is the
-# protocol at a glance; the cloud network's output channels and feature-map size follow the image network.
+# The paper's values (from the paper and its authors' release, docs/reference.md). Every field is written out so
+# this file is the protocol at a glance; the cloud network's output channels and feature-map size follow the image
+# network.
 seed: 0
 image:
   backbone: vit            # DINO ViT-S/8

@@ -1,11 +1,12 @@
-"""Training augmentations of the reference, in plain torch (torchvision does not import beside this torch build).
+"""Training augmentations (docs/reference.md#augmentation), in plain torch (torchvision does not import beside this
+torch build).
 
 Images (stage 1): ColorJitter(brightness 0.1, contrast 0.1, saturation 0.1, hue 0.1) and
 RandomAffine(+-5 deg, translate 0.1), same semantics as torchvision's transforms.
 Clouds (stage 3): random rigid transform (+-1.5 m, yaw +-10 deg, pitch/roll +-2 deg), and the joint mirror of
 image and cloud with p = 0.5 (image horizontal flip, cloud y -> -y).
-Scans (stage 2, not in the reference; off unless a preset sets it): point dropout and intensity scaling, which
-leave every kept point where it was, so the voxels still project onto the pixels whose features they regress.
+Scans (stage 2, not in the paper or its release; off unless a preset sets it): point dropout and intensity scaling,
+which leave every kept point where it was, so the voxels still project onto the pixels whose features they regress.
 All take an explicit torch.Generator so a run is reproducible.
 """
 

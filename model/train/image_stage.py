@@ -1,7 +1,7 @@
 """Stage 1: train the image network with the batch-hard triplet loss (paper Sec. "Image Network", eq. 1).
 
 Batches come from positive pairs with dynamic batch expansion; the whole backbone is fine-tuned; Adam with
-LambdaLR factor max(decay ** (epoch // every), 1e-6 / lr) as in the reference.
+LambdaLR factor max(decay ** (epoch // every), 1e-6 / lr) (docs/reference.md#optimisers).
 """
 
 from __future__ import annotations

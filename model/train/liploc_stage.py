@@ -1,8 +1,8 @@
 """LIP-Loc's training (Shubodh et al., 2024), the baseline's one stage: the image encoder and the range-image
 encoder trained together with the CLIP loss (model/train/losses.py clip_loss) on batches of image-scan pairs of
 the training split. Only the pair of one timestamp is a positive: two samples of one place from different runs
-are each other's negatives, as in the reference (what the VXP paper holds responsible for LIP-Loc's sensitivity
-to the sampling of the data). Both encoders start from their backbone's pretrained weights.
+are each other's negatives, as in LIP-Loc (docs/reference.md#lip-loc; what the VXP paper holds responsible for
+LIP-Loc's sensitivity to the sampling of the data). Both encoders start from their backbone's pretrained weights.
 
 When done, the image encoder is written where stage 1's checkpoint lies and the LiDAR encoder where stage 3's
 does (model/nets/loaders.py), so that evaluation and export read a LIP-Loc run as any other; RUN/liploc/ holds

@@ -1,6 +1,6 @@
 """The configuration of a run: the method, its networks and its training stages, read from a preset.
 
-Presets live in model/presets/: `paper` holds every value of the reference; `cpu` is the CPU-sized variant that
+Presets live in model/presets/: `paper` holds every value of docs/reference.md; `cpu` is the CPU-sized variant that
 trains all three stages on the `small` synthetic town on 2 cores (what it shrinks is written in the file).
 The cloud network's output channels and feature-map size are not configured: they are derived from the image
 network (D and h x w of its local map), since stage 2 regresses exactly that map.
@@ -40,10 +40,12 @@ def check_sparse_backend(backend: str, section: str) -> None:
 
 @dataclass(frozen=True)
 class LocalTrainConfig(OptimizerConfig):
-    """Stage 2 (reference: Adam lr 1e-4, weight decay 1e-6, batch 8, 30 epochs, x0.95 every 2 epochs)."""
+    """Stage 2 (docs/reference.md#optimisers: Adam lr 1e-4, weight decay 1e-6, batch 8, 30 epochs, x0.95 every 2
+    epochs)."""
 
     batch_size: int = 8
-    augment: ScanAugmentConfig = field(default_factory=ScanAugmentConfig)  # none by default, as the reference
+    # no augmentation by default (docs/reference.md#augmentation)
+    augment: ScanAugmentConfig = field(default_factory=ScanAugmentConfig)
     precision: str = "fp32"  # fp32 | bf16 | fp16: the cloud encoder under autocast (model/train/runner.py)
     sparse_backend: str = "torch"  # torch (this project's, exports to TorchScript) | spconv (where installed)
 
@@ -54,14 +56,14 @@ class LocalTrainConfig(OptimizerConfig):
 
 @dataclass(frozen=True)
 class GlobalTrainConfig(OptimizerConfig):
-    """Stage 3. The reference gives no optimiser values for this stage; stage 2's are used.
+    """Stage 3. No optimiser values are given for this stage (docs/reference.md#optimisers); stage 2's are used.
     init: "local" starts from the stage-2 weights (VXP); "scratch" is the paper's global-only ablation.
-    head: how the Linear head (new in stage 3) starts: "random" (PyTorch's default; the reference says
-    nothing) or "least_squares", fitted in closed form to the teacher's descriptors on the encoder's pooled
+    head: how the Linear head (new in stage 3) starts: "random" (PyTorch's default; the paper and its
+    release say nothing) or "least_squares", fitted in closed form to the teacher's descriptors on the encoder's pooled
     features before fine-tuning (model/train/global_stage.py says why).
     recalibrate_bias: after the last epoch, shift the head's bias by the mean residual (teacher minus cloud
     descriptor) of the training samples as evaluation computes them (eval mode, no augmentation), the
-    least-squares bias for the trained weights. Not in the reference; model/train/global_stage.py says why.
+    least-squares bias for the trained weights. Not in the paper or its release; model/train/global_stage.py says why.
     contrast: the weight of a cross-modal InfoNCE term beside eq. 5's regression (0: the paper's loss alone;
     model/train/losses.py cross_modal_contrast), against every training image's descriptor, at
     `contrast_temperature` (in squared descriptor distance)."""

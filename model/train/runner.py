@@ -120,7 +120,8 @@ def lock_run(run_dir: Path) -> FolderLock:
 
 @dataclass(frozen=True)
 class OptimizerConfig:
-    """Every stage's schedule and optimiser; each stage's config extends it (defaults: the reference's stage 2)."""
+    """Every stage's schedule and optimiser; each stage's config extends it (defaults: stage 2's,
+    docs/reference.md#optimisers)."""
 
     epochs: int = 30
     lr: float = 1e-4
@@ -130,8 +131,8 @@ class OptimizerConfig:
 
 
 def adam_with_step_decay(params, cfg: OptimizerConfig) -> tuple[torch.optim.Adam, torch.optim.lr_scheduler.LambdaLR]:
-    """The reference's optimiser for every stage: Adam, and a LambdaLR factor lr_decay ** (epoch // lr_decay_every)
-    that never takes the learning rate below 1e-6."""
+    """The optimiser of every stage (docs/reference.md#optimisers): Adam, and a LambdaLR factor
+    lr_decay ** (epoch // lr_decay_every) that never takes the learning rate below 1e-6."""
     optimizer = torch.optim.Adam(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
     factor = lambda epoch: max(cfg.lr_decay ** (epoch // cfg.lr_decay_every), 1e-6 / cfg.lr)  # noqa: E731
     return optimizer, torch.optim.lr_scheduler.LambdaLR(optimizer, factor)

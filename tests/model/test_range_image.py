@@ -41,7 +41,7 @@ def test_kitti_scan_fills_the_reference_crop_with_its_nearest_returns() -> None:
     cfg = RangeImageConfig()
     points = _kitti_scan()
     image = RangeImage(cfg)(points)
-    # the reference's crop: the top 32 of 64 rows, the middle third of 900 columns; one value in three channels
+    # LIP-Loc's crop: the top 32 of 64 rows, the middle third of 900 columns; one value in three channels
     assert image.shape == (3, 32, 300) and torch.equal(image[0], image[1]) and torch.equal(image[0], image[2])
     assert float(image.min()) >= 0 and float(image.max()) <= 1
     # a 64-beam scan fills nearly every pixel of a 64-row image's upper half in front of the car

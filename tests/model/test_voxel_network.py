@@ -22,7 +22,8 @@ def run(net: VoxelNetwork, clouds: list[torch.Tensor]):
 
 
 def expected_paper_parameters() -> int:
-    """VFE Linear (no bias) + BN, then 3^3 conv kernels (no bias) + BN along the reference table."""
+    """VFE Linear (no bias) + BN, then 3^3 conv kernels (no bias) + BN along
+    docs/reference.md#sparse-convolution-table."""
     vfe = sum(i * o + 2 * o for i, o in [(6, 16), (32, 64), (128, 128)])
     convs = [(128, 16), (16, 16), (16, 32), (32, 64), (64, 64), (64, 128), (128, 256), (256, 256), (256, 384)]
     return vfe + sum(27 * i * o + 2 * o for i, o in convs)

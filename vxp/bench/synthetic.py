@@ -79,8 +79,8 @@ VARIANTS: dict[str, Variant] = {
     "vit-image": Variant(
         ("image.backbone=vit", "image.pretrained=null", "image.vit_patch_size=16", "image.vit_embed_dim=192",
          "image.vit_depth=6", "image.vit_num_heads=3",
-         # the reference's ViT learning rate: the preset's raised one collapsed the from-scratch ViT in an earlier
-         # study (benchmarks/synthetic-one-town.md)
+         # stage 1's learning rate (docs/reference.md#optimisers): the preset's raised one collapsed the from-scratch
+         # ViT in an earlier study (benchmarks/synthetic-one-town.md)
          "train_image.lr=1e-5"),
         ("image",),
     ),

@@ -43,6 +43,7 @@ from export.variants import calibration_images, quantize_dynamic, quantize_stati
 from model.convert.kitti import camera2_calibration, object_lidar_to_camera2, parse_calib
 from model.data.format import Calibration, PlaceDataset, load_cloud, read_dataset
 from model.data.loading import ImageCache, cloud_tensor, resize_image
+from model.data.subsample import evenly
 from model.errors import VxpError
 from model.eval.evaluate import run_descriptors
 from model.eval.recall import RunSamples, evaluate_run_pairs
@@ -184,7 +185,7 @@ def synthetic_scan(work: Path) -> torch.Tensor:
 
 
 def sample_images(dataset: PlaceDataset, count: int, width: int, height: int) -> np.ndarray:
-    indices = np.linspace(0, len(dataset.samples) - 1, count).round().astype(np.int64)
+    indices = evenly(len(dataset.samples), count)
     return ImageCache(dataset, indices, width, height, progress=False).images
 
 

@@ -41,6 +41,7 @@ from model.data.format import HEADER_NAME, PlaceDataset, read_dataset
 from model.data.geometry import train_test_split
 from model.data.loading import ImageCache, cloud_tensor
 from model.data.merge import merge
+from model.data.subsample import evenly
 from model.device import DEVICE_HELP, resolve_device
 from model.errors import VxpError
 from model.eval.evaluate import MODES, evaluate_run, run_descriptors
@@ -48,9 +49,15 @@ from model.eval.plots import plot_recall_panels
 from model.eval.recall import Evaluation
 from model.nets.loaders import checkpoint_path, load_cloud_network, load_image_network
 from model.synth import town
-from model.train.cli import reuse_image_network, train_stage
-from model.train.run_config import CONFIG_NAME, new_run_config, read_run_config, save_run_config
-from model.train.runner import lock_run
+from model.train import (
+    CONFIG_NAME,
+    lock_run,
+    new_run_config,
+    read_run_config,
+    reuse_image_network,
+    save_run_config,
+    train_stage,
+)
 from vxp.bench import machine
 
 
@@ -73,8 +80,8 @@ VARIANTS: dict[str, Variant] = {
     "vit-image": Variant(
         ("image.backbone=vit", "image.pretrained=null", "image.vit_patch_size=16", "image.vit_embed_dim=192",
          "image.vit_depth=6", "image.vit_num_heads=3",
-         # the reference's ViT learning rate: the preset's raised one collapsed the from-scratch ViT in an earlier
-         # study (benchmarks/synthetic-one-town.md)
+         # stage 1's learning rate (docs/reference.md#optimisers): the preset's raised one collapsed the from-scratch
+         # ViT in an earlier study (benchmarks/synthetic-one-town.md)
          "train_image.lr=1e-5"),
         ("image",),
     ),
@@ -217,7 +224,7 @@ def encode_times(run_dir: Path, dataset: PlaceDataset, samples: int = ENCODE_SAM
     over `samples` samples spread over the dataset."""
     image_net, cfg = load_image_network(run_dir)
     cloud_net = load_cloud_network(checkpoint_path(run_dir, "global"))
-    indices = np.unique(np.linspace(0, len(dataset.samples) - 1, samples).round().astype(np.int64))
+    indices = evenly(len(dataset.samples), samples)
     images = ImageCache(dataset, indices, cfg.image_width, cfg.image_height, progress=False)
     image_ms, cloud_ms = [], []
     with torch.inference_mode():

@@ -26,7 +26,7 @@ from model.nets.sparse_conv import SparseTensor
 from model.nets.spconv_backend import import_spconv
 from model.nets.voxel_network import SubMStage, VoxelNetwork
 from model.nets.voxelize import Voxelizer
-from model.train.run_config import RunConfig
+from model.train import RunConfig
 from vxp.bench import machine
 
 KITTI_SCANS = Path(__file__).resolve().parents[2] / "tests" / "data" / "kitti_object" / "velodyne"

@@ -1,3 +1,3 @@
 """The bottom of the house: what every package shares and nothing else. fsio.py (atomic, durable writes and folder
-locks) and host.py (the machine's CPU and cores). It imports nothing of the project, so `model`, `export`, `service`
-and `vxp` may all import it without importing each other."""
+locks), host.py (the machine's CPU and cores) and report.py (Markdown tables and benchmark reports). It imports
+nothing of the project, so `model`, `export`, `service` and `vxp` may all import it without importing each other."""

@@ -25,6 +25,7 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
+from common import report
 from model.data.format import PlaceDataset, Thresholds
 from model.data.geometry import in_test_regions, positives
 from model.errors import VxpError
@@ -329,20 +330,16 @@ def markdown_tables(results: Mapping[str, Evaluation]) -> str:
     """The mean per mode, then the per-condition-pair breakdown, as markdown tables."""
     if not results:
         raise VxpError("no evaluation results to tabulate")
-    lines = [
-        "| Mode | R@1 | R@5 | R@10 | R@25 | R@1% | Pairs | Queries evaluated | Queries skipped |",
-        "|---|---|---|---|---|---|---|---|---|",
-    ]
+    means = []
     for mode, ev in results.items():
         m, r = ev.mean, ev.mean.recall_at
         at = [_pct(r[n - 1]) if n <= len(r) else "n/a" for n in (1, 5, 10, 25)]
-        counts = f"{m.num_pairs} | {m.num_evaluated} | {m.num_skipped}"
-        lines.append(f"| {mode} | {' | '.join(at)} | {_pct(m.recall_at_1_percent)} | {counts} |")
-    lines += ["", "| Mode | Query condition | Database condition | R@1 | R@1% | Pairs |", "|---|---|---|---|---|---|"]
-    for mode, ev in results.items():
-        for (q, d), m in ev.by_condition.items():
-            recalls = f"{_pct(m.recall_at[0])} | {_pct(m.recall_at_1_percent)}"
-            lines.append(f"| {mode} | {q} | {d} | {recalls} | {m.num_pairs} |")
+        means.append([mode, *at, _pct(m.recall_at_1_percent), m.num_pairs, m.num_evaluated, m.num_skipped])
+    conditions = [[mode, q, d, _pct(m.recall_at[0]), _pct(m.recall_at_1_percent), m.num_pairs]
+                  for mode, ev in results.items() for (q, d), m in ev.by_condition.items()]
+    headers = ["Mode", "R@1", "R@5", "R@10", "R@25", "R@1%", "Pairs", "Queries evaluated", "Queries skipped"]
+    lines = [*report.table(headers, means), "",
+             *report.table(["Mode", "Query condition", "Database condition", "R@1", "R@1%", "Pairs"], conditions)]
     return "\n".join(lines) + "\n"
 
 

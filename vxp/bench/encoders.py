@@ -28,6 +28,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from common import report
 from export.artifacts import (
     CLOUD_FILE,
     IMAGE_FILE,
@@ -228,8 +229,9 @@ def run(args: argparse.Namespace) -> int:
         scans = {f"synthetic 32-beam scan ({len(synthetic)} pts)": synthetic, f"KITTI 64-beam scan ({len(kitti)} pts)": kitti}
         sections, recall, images = _cpu_preset_sections(args, run_dir, dataset, scans, work, with_bf16, progress)
         sections.update(_paper_sections(args, images, scans, kitti_camera, work, with_bf16, progress))
-    command = f"vxp bench encoders {args.artifacts} --threads {args.threads} --repeats {args.repeats} --paper-repeats {args.paper_repeats}" + (" --recall" if args.recall else "")
-    write_report(args.out, sections, recall, fp32, bf16, command, manifest, time.time() - started, load)
+    line = report.command("vxp bench encoders", args.artifacts, "--threads", args.threads, "--repeats", args.repeats,
+                          "--paper-repeats", args.paper_repeats, *(["--recall"] if args.recall else []))
+    write_report(args.out, sections, recall, fp32, bf16, line, manifest, time.time() - started, load)
     print(f"wrote {args.out}")
     return 0
 
@@ -295,22 +297,21 @@ def write_report(
     ]
     for title, rows in sections.items():
         base = rows[0].median_ms
-        lines += ["", f"## {title}", "", "| variant | p50 ms | p95 ms | speed-up vs first row | agreement (min cosine) |", "|---|---|---|---|---|"]
-        for row in rows:
-            agreement = "-" if row.agreement is None else f"{row.agreement:.6f}"
-            lines.append(f"| {row.name} | {row.median_ms:.1f} | {row.p95_ms:.1f} | {base / row.median_ms:.2f}x | {agreement} |")
+        lines += ["", f"## {title}", "",
+                  *report.table(["variant", "p50 ms", "p95 ms", "speed-up vs first row", "agreement (min cosine)"],
+                                [[row.name, f"{row.median_ms:.1f}", f"{row.p95_ms:.1f}", f"{base / row.median_ms:.2f}x",
+                                  "-" if row.agreement is None else f"{row.agreement:.6f}"] for row in rows])]
     if PAPER_IMAGE in sections:
         lines += ["", "## Against the targets (paper-size image encoder)", "", _verdict(sections[PAPER_IMAGE], fp32)]
     lines += ["", "## R@1 change (CPU preset network, run's dataset)", ""]
     if recall:
         ref = next(iter(recall.values()))
-        lines += ["| variant | 2D-3D R@1 | change | 3D-2D R@1 | change |", "|---|---|---|---|---|"]
-        for name, (a, b) in recall.items():
-            lines.append(f"| {name} | {a:.1f} | {a - ref[0]:+.1f} | {b:.1f} | {b - ref[1]:+.1f} |")
+        lines += report.table(["variant", "2D-3D R@1", "change", "3D-2D R@1", "change"],
+                              [[name, f"{a:.1f}", f"{a - ref[0]:+.1f}", f"{b:.1f}", f"{b - ref[1]:+.1f}"]
+                               for name, (a, b) in recall.items()])
     else:
         lines.append("Not measured in this run (pass --recall with a trained run of the synthetic benchmark).")
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text("\n".join(lines) + "\n", encoding="utf-8")
+    report.write_report(path, lines)
 
 
 def _verdict(rows: list[Timing], fp32: float) -> str:

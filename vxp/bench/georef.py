@@ -31,6 +31,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
+from common.report import command, table, write_report
 from model.data.format import PlaceDataset, load_cloud, read_dataset
 from model.eval.recall import Evaluation, RunSamples, evaluate_run_pairs
 from service.georef import to_world_frame
@@ -195,10 +196,7 @@ def run(args: argparse.Namespace) -> int:
     results = {(mode, kind): evaluate_run_pairs(queries[mode], database, runs, dataset.header.eval,
                                                 pairs=dataset.header.eval_pairs)
                for mode in queries for kind, database in databases.items()}
-    report = _report(args, dataset, results, stats, seconds, lidar)
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(report)
-    print(report)
+    print(write_report(args.out, _report(args, dataset, results, stats, seconds, lidar)))
     return 0
 
 
@@ -213,27 +211,21 @@ def _report(args: argparse.Namespace, dataset: PlaceDataset, results: dict[tuple
     lines = [
         "# A georeferenced LAZ map against per-scan maps",
         "",
-        (f"`vxp bench georef --data {args.data} --artifacts {args.artifacts}` ({time.strftime('%Y-%m-%d')}, commit"
-        f" {commit or 'unknown'}; {machine()}). Model: {args.artifacts} (run {manifest['source']['run']!r},"
-        f" model {manifest['model_hash'][:12]}). Dataset: {dataset.header.name}, {len(dataset.runs)} runs,"
-        f" {scans} scans. How the maps are built: vxp/bench/georef.py."),
+        (f"`{command('vxp bench georef --data', args.data, '--artifacts', args.artifacts)}`"
+         f" ({time.strftime('%Y-%m-%d')}, commit {commit or 'unknown'}; {machine()}). Model:"
+         f" {command(args.artifacts)} (run {manifest['source']['run']!r}, model {manifest['model_hash'][:12]})."
+         f" Dataset: {dataset.header.name}, {len(dataset.runs)} runs, {scans} scans. How the maps are built:"
+         " vxp/bench/georef.py."),
         "",
-        "| Mode | Database | R@1 | R@5 | R@1% | Queries evaluated |",
-        "|---|---|---|---|---|---|",
-    ]
-    for (mode, kind), ev in results.items():
-        r = ev.mean.recall_at
-        lines.append(f"| {mode} | {kind} | {r[0]:.1f} | {r[4]:.1f} | {ev.mean.recall_at_1_percent:.1f}"
-                     f" | {ev.mean.num_evaluated} |")
-    lines += [
+        *table(["Mode", "Database", "R@1", "R@5", "R@1%", "Queries evaluated"],
+               [[mode, kind, f"{ev.mean.recall_at[0]:.1f}", f"{ev.mean.recall_at[4]:.1f}",
+                 f"{ev.mean.recall_at_1_percent:.1f}", ev.mean.num_evaluated] for (mode, kind), ev in results.items()]),
         "",
-        "| Run | Scans | Points merged | LAZ tiles | LAZ MB |",
-        "|---|---|---|---|---|",
-        *[f"| {run} | {s['scans']} | {s['points']:,} | {s['tiles']} | {s['laz_mb']:.1f} |" for run, s in stats.items()],
+        *table(["Run", "Scans", "Points merged", "LAZ tiles", "LAZ MB"],
+               [[run, s["scans"], f"{s['points']:,}", s["tiles"], f"{s['laz_mb']:.1f}"] for run, s in stats.items()]),
         "",
         ("Job time, upload to done, all runs (tile decoding, cutting and encoding; "
          f"{args.threads} encoder threads): " + ", ".join(f"{kind} {t:.0f} s" for kind, t in seconds.items())
          + f". Virtual LiDAR of the last kind: {lidar}."),
-        "",
     ]
     return "\n".join(lines)

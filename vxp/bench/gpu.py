@@ -45,6 +45,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from common.report import command, table, write_report
 from export.artifacts import export_cloud_encoder
 from model.data.format import HEADER_NAME, PlaceDataset, read_dataset
 from model.data.geometry import train_test_split
@@ -495,19 +496,19 @@ def network_line(cfg: RunConfig) -> str:
             f"{cfg.cloud.voxel.max_voxels})")
 
 
-def paper_row(label: str, result: Result, paper_ms: float) -> str:
+def paper_row(label: str, result: Result, paper_ms: float) -> list[str]:
     if result.seconds is None:
-        return f"| {label} | failed | {paper_ms:.0f} | - |"
-    return f"| {label} | {ms(result)} | {paper_ms:.0f} | {1000 * result.seconds / paper_ms:.2f}x |"
+        return [label, "failed", f"{paper_ms:.0f}", "-"]
+    return [label, ms(result), f"{paper_ms:.0f}", f"{1000 * result.seconds / paper_ms:.2f}x"]
 
 
-def parity_row(stage: str, output: str, precision: str, result: Parity) -> str:
+def parity_row(stage: str, output: str, precision: str, result: Parity) -> list[str]:
     if result.error is not None or result.note is not None:
         text = "failed" if result.error is not None else "n/a"
-        return f"| {stage} | {precision} | {output} | {text} | {text} | - | - |"
+        return [stage, precision, output, text, text, "-", "-"]
     scale = "-" if result.loss_scale is None else f"{result.loss_scale:.0f}"
-    return (f"| {stage} | {precision} | {output} | {result.relative_error:.2e} | {result.cosine:.6f} | "
-            f"{result.compared} of {result.parameters} | {scale} |")
+    return [stage, precision, output, f"{result.relative_error:.2e}", f"{result.cosine:.6f}",
+            f"{result.compared} of {result.parameters}", scale]
 
 
 def run(args: argparse.Namespace) -> int:
@@ -550,29 +551,26 @@ def run(args: argparse.Namespace) -> int:
     shrink = " **Shrunk (`--set` overrides, see Reproduce): not the paper's networks.**" if args.overrides else ""
     small = (f" **--small: {SMALL.stage1} images / {SMALL.stage23} scans per training step, evaluation batches "
              f"{SMALL.eval_images} / {SMALL.eval_clouds}: not the paper's batches.**" if args.small else "")
-    reproduce = " ".join(
-        ["vxp bench gpu", "--data", str(args.data), "--device", args.device, "--steps", str(args.steps),
-         "--warmup", str(args.warmup)]
-        + (["--small"] if args.small else []) + (["--bf16", args.bf16] if args.bf16 != "auto" else [])
-        + (["--fp16", args.fp16] if args.fp16 != "auto" else [])
-        + [f"--set {shlex.quote(o)}" for o in args.overrides] + ["--out", str(args.out)]
+    reproduce = command(
+        "vxp bench gpu", "--data", args.data, "--device", args.device, "--steps", args.steps, "--warmup", args.warmup,
+        *(["--small"] if args.small else []), *(["--bf16", args.bf16] if args.bf16 != "auto" else []),
+        *(["--fp16", args.fp16] if args.fp16 != "auto" else []),
+        *(f"--set {shlex.quote(o)}" for o in args.overrides), "--out", args.out,
     )
     stage_rows, stage_results = [], []
     for stage, (timings, _) in stages.items():
         batch, unit = (sizes.stage1, "images") if stage == "1 image" else (sizes.stage23, "scans")
         for precision, t in timings.items():
-            stage_rows.append(f"| {stage} | {precision} | {batch} | {ms(t.prepare)} | {ms(t.step)} | "
-                              f"{rate(t.step, batch)} {unit} | {memory(t.step)} |")
+            stage_rows.append([stage, precision, batch, ms(t.prepare), ms(t.step), f"{rate(t.step, batch)} {unit}",
+                               memory(t.step)])
             stage_results += [t.step] + ([t.prepare] if precision == precisions[0] else [])
     outputs = {"1 image": "image descriptors", "2 local": "projected features", "3 global": "cloud descriptors"}
     parity_rows = [parity_row(stage, outputs[stage], precision, result)
                    for stage, (_, parities) in stages.items() for precision, result in parities.items()]
     parity_errors = [Result(error=r.error) for _, parities in stages.values() for r in parities.values()]
     parity_notes = sorted({r.note for _, parities in stages.values() for r in parities.values() if r.note})
-    image_rows = [
-        f"| {precision} | {batch} | {ms(result)} | {ms(result, batch)} | {rate(result, batch)} | {memory(result)} |"
-        for (precision, batch), result in image.items()
-    ]
+    image_rows = [[precision, batch, ms(result), ms(result, batch), rate(result, batch), memory(result)]
+                  for (precision, batch), result in image.items()]
     eval_image, eval_cloud = image[("fp32", sizes.eval_images)], cloud["eager batch"]
     paper_rows = [
         paper_row("image, eager fp32, 1 per call", image[("fp32", 1)], PAPER_MS["image"]),
@@ -593,8 +591,8 @@ def run(args: argparse.Namespace) -> int:
         "",
         f"Sparse convolutions: the torch backend (model/nets/sparse_conv.py); spconv: {spconv}.",
         "",
-        (f"Data: `{args.data}`, {len(dataset)} samples; {points:.0f} points and {voxels:.0f} voxels per scan on "
-         f"average (8 scans).{small}"),
+        (f"Data: `{command(args.data)}`, {len(dataset)} samples; {points:.0f} points and {voxels:.0f} voxels per scan"
+         f" on average (8 scans).{small}"),
         "",
         (f"Each figure: the median of {args.steps} calls after {args.warmup} warm-up calls "
          f"({SCRIPT_WARMUP * args.warmup} for TorchScript, whose executor specialises over its first calls), "
@@ -612,9 +610,8 @@ def run(args: argparse.Namespace) -> int:
          "torch.amp.GradScaler); stages 2 and 3 include the frozen image network's forward. Per second: samples "
          "through the step."),
         "",
-        "| stage | precision | batch | input (ms) | step (ms) | per second | peak memory (MiB) |",
-        "|---|---|---|---|---|---|---|",
-        *stage_rows,
+        *table(["stage", "precision", "batch", "input (ms)", "step (ms)", "per second", "peak memory (MiB)"],
+               stage_rows),
         "",
         *errors(stage_results),
         "## Precision parity",
@@ -636,8 +633,8 @@ def run(args: argparse.Namespace) -> int:
          "gives the scale used."
          + ("" if parity_rows else " Only fp32 is timed here: nothing to compare.")),
         "",
-        *([("| stage | precision | output | output relative L2 error | lowest gradient cosine | parameters compared "
-            "| loss scale |"), "|---|---|---|---|---|---|---|", *parity_rows, ""] if parity_rows else []),
+        *([*table(["stage", "precision", "output", "output relative L2 error", "lowest gradient cosine",
+                   "parameters compared", "loss scale"], parity_rows), ""] if parity_rows else []),
         *(line for note in parity_notes for line in (f"No figure: {note}.", "")),
         *errors(parity_errors),
         "## Eval encoders",
@@ -645,10 +642,10 @@ def run(args: argparse.Namespace) -> int:
         ("Eager networks in eval mode, fp32, at evaluation's batch sizes (model/eval/evaluate.py), input from the CPU "
          "and descriptors back to it."),
         "",
-        "| encoder | batch | per call (ms) | descriptors per second | peak memory (MiB) |",
-        "|---|---|---|---|---|",
-        *(f"| {name} | {batch} | {ms(r)} | {rate(r, batch)} | {memory(r)} |"
-          for name, batch, r in (("image", sizes.eval_images, eval_image), ("cloud", sizes.eval_clouds, eval_cloud))),
+        *table(["encoder", "batch", "per call (ms)", "descriptors per second", "peak memory (MiB)"],
+               [[name, batch, ms(r), rate(r, batch), memory(r)]
+                for name, batch, r in (("image", sizes.eval_images, eval_image),
+                                       ("cloud", sizes.eval_clouds, eval_cloud))]),
         "",
         *errors([eval_image, eval_cloud]),
         "## TorchScript cloud encoder",
@@ -656,19 +653,17 @@ def run(args: argparse.Namespace) -> int:
         ("The cloud encoder as `vxp export` writes it (export/artifacts.py `export_cloud_encoder`, scripted on the "
          "CPU), loaded onto the device; one scan per call (N x 4 points in, descriptor out), as the service calls it."),
         "",
-        "| cloud encoder | batch | per call (ms) | scans per second | peak memory (MiB) |",
-        "|---|---|---|---|---|",
-        f"| TorchScript | 1 | {ms(cloud['script'])} | {rate(cloud['script'], 1)} | {memory(cloud['script'])} |",
-        f"| eager | 1 | {ms(cloud['eager 1'])} | {rate(cloud['eager 1'], 1)} | {memory(cloud['eager 1'])} |",
+        *table(["cloud encoder", "batch", "per call (ms)", "scans per second", "peak memory (MiB)"],
+               [[name, 1, ms(cloud[key]), rate(cloud[key], 1), memory(cloud[key])]
+                for name, key in (("TorchScript", "script"), ("eager", "eager 1"))]),
         "",
         *errors([cloud["script"], cloud["eager 1"]]),
         "## ViT-S/8 image encoder",
         "",
         "The eager image network in eval mode (autocast for bf16), one image per call and evaluation's batch.",
         "",
-        "| precision | batch | per call (ms) | per image (ms) | images per second | peak memory (MiB) |",
-        "|---|---|---|---|---|---|",
-        *image_rows,
+        *table(["precision", "batch", "per call (ms)", "per image (ms)", "images per second", "peak memory (MiB)"],
+               image_rows),
         "",
         *errors(list(image.values())),
         "## Against the paper",
@@ -676,12 +671,8 @@ def run(args: argparse.Namespace) -> int:
         (f"One sample per call here vs the paper's {PAPER_MS['image']:.0f} ms per image and {PAPER_MS['scan']:.0f} ms "
          "per scan (RTX 3080; another GPU, so a ratio, not a verdict)."),
         "",
-        "| inference | here (ms) | paper (ms) | here / paper |",
-        "|---|---|---|---|",
-        *paper_rows,
-        "",
+        *table(["inference", "here (ms)", "paper (ms)", "here / paper"], paper_rows),
     ]
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text("\n".join(lines))
+    write_report(args.out, lines)
     print(f"wrote {args.out}")
     return 1 if timer.failed else 0

@@ -19,6 +19,7 @@ import numpy as np
 from PIL import Image
 from tqdm import tqdm
 
+from common.report import command, table, write_report
 from vxp.bench.load import image_size
 
 
@@ -82,23 +83,24 @@ def run(args: argparse.Namespace) -> int:
         lowest = min(float(cosine(descriptors[True][run], descriptors[False][run]).min()) for run in dataset.runs)
         rows.append(((width, height), result, lowest))
     database = min(len(d) for d in clouds.values())
-    lines = ["# JPEG draft decode: retrieval through the service's decode, whole against draft", "",
-             f"Command: `vxp bench jpeg {args.artifacts} --dataset {args.dataset} --sizes"
-             f" {' '.join(f'{w}x{h}' for w, h in args.sizes)} --queries {args.queries}`",
-             f"Date: {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}; machine: {machine()}.",
-             f"Dataset: {dataset.header.name} ({len(dataset)} samples, {len(dataset.runs)} runs); 2D-3D: image queries"
-             f" (JPEG quality 90 at each size, through the service's decode, fit and ONNX encoder) against the"
-             f" artifacts' cloud descriptors; R@1% = R@{one_percent_k(database)}. Mean over the dataset's run pairs.",
-             "", "| JPEG size | decode scale (draft) | whole R@1 | draft R@1 | change | whole R@1% | draft R@1% |"
-             " lowest cosine, draft vs whole |", "|---|---|---:|---:|---:|---:|---:|---:|"]
+    table_rows = []
     for (width, height), result, lowest in rows:
         whole_mean, draft_mean = result[False][0], result[True][0]
         scales = ", ".join(f"1/{round(1 / s)}" if s < 1 else "1" for s in result[True][1])
         change = draft_mean.recall_at[0] - whole_mean.recall_at[0]  # recalls in percent
-        lines.append(f"| {width} x {height} | {scales} | {whole_mean.recall_at[0]:.1f} |"
-                     f" {draft_mean.recall_at[0]:.1f} | {change:+.1f} | {whole_mean.recall_at_1_percent:.1f} | {draft_mean.recall_at_1_percent:.1f} |"
-                     f" {lowest:.4f} |")
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text("\n".join(lines) + "\n")
-    print(args.out.read_text())
+        table_rows.append([f"{width} x {height}", scales, f"{whole_mean.recall_at[0]:.1f}",
+                           f"{draft_mean.recall_at[0]:.1f}", f"{change:+.1f}", f"{whole_mean.recall_at_1_percent:.1f}",
+                           f"{draft_mean.recall_at_1_percent:.1f}", f"{lowest:.4f}"])
+    sizes = " ".join(f"{w}x{h}" for w, h in args.sizes)
+    line = command("vxp bench jpeg", args.artifacts, "--dataset", args.dataset, "--sizes", sizes,
+                   "--queries", args.queries)
+    lines = ["# JPEG draft decode: retrieval through the service's decode, whole against draft", "",
+             f"Command: `{line}`",
+             f"Date: {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}; machine: {machine()}.",
+             f"Dataset: {dataset.header.name} ({len(dataset)} samples, {len(dataset.runs)} runs); 2D-3D: image queries"
+             f" (JPEG quality 90 at each size, through the service's decode, fit and ONNX encoder) against the"
+             f" artifacts' cloud descriptors; R@1% = R@{one_percent_k(database)}. Mean over the dataset's run pairs.",
+             "", *table(["JPEG size", "decode scale (draft)", "whole R@1", "draft R@1", "change", "whole R@1%",
+                         "draft R@1%", "lowest cosine, draft vs whole"], table_rows, align="llrrrrrr")]
+    print(write_report(args.out, lines))
     return 0

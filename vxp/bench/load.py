@@ -28,6 +28,7 @@ from pathlib import Path
 import numpy as np
 from PIL import Image
 
+from common.report import table
 from model.errors import VxpError
 from service.settings import Settings
 from service.timing import parse_header
@@ -300,37 +301,38 @@ def report(results: dict[str, dict[str, tuple[Outcome, Outcome]]], bare: dict[st
              "## Lone requests (one at a time)", "",
              "Latency end to end over loopback; the bare decode and the bare encode are the service's decode of the"
              " upload (with the path's JPEG setting) and the encoder call alone on the decoded, fitted input, each"
-             " in the benchmark's process with the path's thread count: their sum is the floor of a request. Server:"
+             " in the benchmark's process with the path's thread count: their sum is a lower bound of a request"
+             " (each is timed in a loop of its own). Server:"
              " mean ms of " + " / ".join(STAGES) + " from its Server-Timing header; server CPU: ms of CPU time per"
-             " request of the server process, all its threads (idle threads that spin count here).", "",
-             "| path | kind | requests | p50 ms | p95 ms | bare decode ms | bare encode ms | p50 / bare encode |"
-             " p50 / (decode + encode) | server ms | server CPU ms |",
-             "|---|---|---:|---:|---:|---:|---:|---:|---:|---|---:|"]
+             " request of the server process, all its threads (idle threads that spin count here).", ""]
+    lone = []
     for path, kinds in results.items():
         for kind, (alone, _) in kinds.items():
             p50 = alone.percentile_ms(50)
             if kind in bare.get(path, {}):
                 decode, encode = bare[path][kind]
-                cells = f"{decode:.1f} | {encode:.1f} | {p50 / encode:.1f}x | {p50 / (decode + encode):.1f}x"
+                cells = [f"{decode:.1f}", f"{encode:.1f}", f"{p50 / encode:.1f}x", f"{p50 / (decode + encode):.1f}x"]
             else:
-                cells = "- | - | - | -"
-            lines.append(f"| {path} | {kind} | {len(alone.latencies)} | {p50:.1f} | {alone.percentile_ms(95):.1f} |"
-                         f" {cells} | {_stages_cell(alone)} | {alone.cpu_ms(alone.server_cpu)} |")
+                cells = ["-"] * 4
+            lone.append([path, kind, len(alone.latencies), f"{p50:.1f}", f"{alone.percentile_ms(95):.1f}", *cells,
+                         _stages_cell(alone), alone.cpu_ms(alone.server_cpu)])
+    lines += table(["path", "kind", "requests", "p50 ms", "p95 ms", "bare decode ms", "bare encode ms",
+                    "p50 / bare encode", "p50 / (decode + encode)", "server ms", "server CPU ms"], lone,
+                   align="llrrrrrrrlr")
     lines += ["", f"## {clients} concurrent clients for {seconds:g} s", "",
               "Each client its own connection, requests back to back; throughput counts the successful ones. CPU: ms of"
               " CPU time per request (user + system) of the server process and of the load generator (this process),"
-              " whose sum over 2 cores bounds the throughput.", "",
-              "| path | kind | requests | errors | requests/s | p50 ms | p95 ms | p99 ms | server ms |"
-              " server CPU ms | generator CPU ms |",
-              "|---|---|---:|---|---:|---:|---:|---:|---|---:|---:|"]
+              " whose sum over 2 cores bounds the throughput.", ""]
+    load = []
     for path, kinds in results.items():
         for kind, (_, loaded) in kinds.items():
             errors = ", ".join(f"{n} x {status}" for status, n in loaded.errors.items()) or "0"
             rate = len(loaded.latencies) / loaded.seconds if loaded.seconds else float("nan")
-            lines.append(f"| {path} | {kind} | {len(loaded.latencies) + sum(loaded.errors.values())} | {errors} |"
-                         f" {rate:.1f} | {loaded.percentile_ms(50):.0f} | {loaded.percentile_ms(95):.0f} |"
-                         f" {loaded.percentile_ms(99):.0f} | {_stages_cell(loaded)} |"
-                         f" {loaded.cpu_ms(loaded.server_cpu)} | {loaded.cpu_ms(loaded.client_cpu)} |")
+            load.append([path, kind, len(loaded.latencies) + sum(loaded.errors.values()), errors, f"{rate:.1f}",
+                         *(f"{loaded.percentile_ms(q):.0f}" for q in (50, 95, 99)), _stages_cell(loaded),
+                         loaded.cpu_ms(loaded.server_cpu), loaded.cpu_ms(loaded.client_cpu)])
+    lines += table(["path", "kind", "requests", "errors", "requests/s", "p50 ms", "p95 ms", "p99 ms", "server ms",
+                    "server CPU ms", "generator CPU ms"], load, align="llrlrrrrlrr")
     if "new" in results and "old" in results:
         lines += ["", "New path against old, throughput under load:", ""]
         for kind in results["new"]:

@@ -25,6 +25,7 @@ import numpy as np
 import yaml
 from matplotlib.figure import Figure
 
+from common.report import command, relative, table, write_report
 from model.data.format import PlaceDataset, read_dataset
 from model.data.geometry import positives
 from model.errors import VxpError
@@ -195,28 +196,26 @@ def run(args: argparse.Namespace) -> int:
                 for mode in CROSS_MODAL:
                     offsets.setdefault(name, {}).setdefault(offset, {}).setdefault(mode, []).append(recall[mode])
     pictures = args.out.with_suffix("")
-    command = ("vxp bench sensitivity --runs " + shlex.join(args.runs)
-               + " --dataset " + " ".join(map(str, args.dataset))
-               + f" --intervals {' '.join(f'{i:g}' for i in args.intervals)} --database-offset {args.database_offset:g}"
-               + (f" --offset-towns {' '.join(map(str, args.offset_towns))}" if args.offset_towns else "")
-               + f" --out {args.out}")
-    lines = ["# Sensitivity to sampling and to the camera-LiDAR offset", "", f"Command: `{command}`",
+    specs = [shlex.quote(f"{label}={','.join(relative(f) for f in folders)}") for label, folders in methods.items()]
+    line = command("vxp bench sensitivity --runs", *specs, "--dataset", *args.dataset,
+                   "--intervals", *(f"{i:g}" for i in args.intervals), "--database-offset", f"{args.database_offset:g}",
+                   *(["--offset-towns", *args.offset_towns] if args.offset_towns else []), "--out", args.out)
+    lines = ["# Sensitivity to sampling and to the camera-LiDAR offset", "", f"Command: `{line}`",
              f"Machine: {machine()}.", "", "Methods (each the mean over its runs, its training seeds):", ""]
-    lines += [f"- {name}: {', '.join(map(str, runs))}" for name, runs in methods.items()]
+    lines += [f"- {name}: {', '.join(map(relative, runs))}" for name, runs in methods.items()]
     lines += ["", "## (a) Query and database sampling interval", "",
-              (f"{', '.join(f'`{t}`' for t in args.dataset)}, every run thinned to one sample per interval travelled,"
-               f" database runs starting {args.database_offset:g} m later; every kept query-run sample a query; R@1 /"
-               " R@1%, mean over ordered run pairs, then over the towns and the method's runs. Positives (the same"
-               " for every method): their nearest and farthest distance over all queries of all towns, and their"
-               " mean number per query. R@1% is R@1 where the thinned database holds fewer than 150 samples."), "",
-              "| method | interval (m) | 2D-3D | 3D-2D | positives' range (m) | positives per query |",
-              "|---|---|---|---|---|---|"]
-    for name, by_interval in sampling.items():
-        for interval, rows in by_interval.items():
-            cells = [mean_cells([r.recall[m] for r in rows]) for m in CROSS_MODAL]
-            low, high = min(r.positive_range_m[0] for r in rows), max(r.positive_range_m[1] for r in rows)
-            per_query = np.mean([r.positives_per_query for r in rows])
-            lines.append(f"| {name} | {interval:g} | {' | '.join(cells)} | {low:.1f} - {high:.1f} | {per_query:.1f} |")
+              (f"{', '.join(f'`{relative(t)}`' for t in args.dataset)}, every run thinned to one sample per interval"
+               f" travelled, database runs starting {args.database_offset:g} m later; every kept query-run sample a"
+               " query; R@1 / R@1%, mean over ordered run pairs, then over the towns and the method's runs. Positives"
+               " (the same for every method): their nearest and farthest distance over all queries of all towns, and"
+               " their mean number per query. R@1% is R@1 where the thinned database holds fewer than 150"
+               " samples."), "",
+              *table(["method", "interval (m)", *CROSS_MODAL, "positives' range (m)", "positives per query"],
+                     [[name, f"{interval:g}", *(mean_cells([r.recall[m] for r in rows]) for m in CROSS_MODAL),
+                       f"{min(r.positive_range_m[0] for r in rows):.1f} -"
+                       f" {max(r.positive_range_m[1] for r in rows):.1f}",
+                       f"{np.mean([r.positives_per_query for r in rows]):.1f}"]
+                      for name, by_interval in sampling.items() for interval, rows in by_interval.items()])]
     curves = {name: {x: {m: [r.recall[m] for r in rows] for m in CROSS_MODAL} for x, rows in by_interval.items()}
               for name, by_interval in sampling.items()}
     picture = plot_curves(curves, "sampling interval (m)", pictures / "sampling.png")
@@ -225,13 +224,12 @@ def run(args: argparse.Namespace) -> int:
         lines += ["", "## (b) Camera-LiDAR offset of the rig", "",
                   "Each town generated with `vxp synth --scan-offset M` (a sample's scan up to M m along the route from"
                   " its image), evaluated whole (every sample a query against every other run); R@1 / R@1%, mean"
-                  " over the method's runs.", "", "| method | scan offset (m) | 2D-3D | 3D-2D |", "|---|---|---|---|"]
-        for name, by_offset in offsets.items():
-            for offset, recall in sorted(by_offset.items()):
-                lines.append(f"| {name} | {offset:g} | {' | '.join(mean_cells(recall[m]) for m in CROSS_MODAL)} |")
+                  " over the method's runs.", "",
+                  *table(["method", "scan offset (m)", *CROSS_MODAL],
+                         [[name, f"{offset:g}", *(mean_cells(recall[m]) for m in CROSS_MODAL)]
+                          for name, by_offset in offsets.items() for offset, recall in sorted(by_offset.items())])]
         picture = plot_curves(offsets, "scan offset (m)", pictures / "offset.png")
         lines += ["", f"![offset]({picture.relative_to(args.out.parent).as_posix()})"]
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text("\n".join(lines) + "\n", encoding="utf-8")
+    write_report(args.out, lines)
     print(f"wrote {args.out}")
     return 0

@@ -30,6 +30,7 @@ import faiss
 import numpy as np
 from tqdm import tqdm
 
+from common.report import command, relative, table, write_report
 from model.errors import VxpError
 from service.index import HNSW_EF_SEARCH, INDEX_KINDS, IVF_NPROBE, build_index, set_search_parameters
 from vxp.bench import machine
@@ -227,31 +228,32 @@ def _throughput(url: str, files: list[bytes], clients: int) -> float:
 
 
 def report(faiss_table: list[dict[str, object]], http_table: list[dict[str, object]], args: argparse.Namespace) -> str:
-    command = (f"vxp bench service --sizes {args.sizes} --dim {args.dim} --queries {args.queries}"
-               f" --threads {args.threads}{' --artifacts ' + str(args.artifacts) if args.artifacts else ''}")
+    line = command("vxp bench service --sizes", args.sizes, "--dim", args.dim, "--queries", args.queries, "--threads",
+                   args.threads, *(["--artifacts", args.artifacts] if args.artifacts else []))
     lines = ["# Retrieval service benchmark", "",
-             f"Written by `{command}` on {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}, CPU only.", "",
+             f"Written by `{line}` on {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}, CPU only.", "",
              "## FAISS search per query (one query at a time, synthetic clustered descriptors)", "",
              "Target: a 1M-place map answers in <= 5 ms per query (search alone) with recall@1 >= 0.99 vs exact.", "",
              "Each index is built once; the search breadth is then varied on it (\"(service)\": the service's setting).", "",
-             "| places | kind | FAISS index | search breadth | build s | p50 ms | p95 ms | recall@1 vs exact |",
-             "|---:|---|---|---|---:|---:|---:|---:|"]
-    for row in faiss_table:
-        lines.append(f"| {row['places']:,} | {row['kind']} | {row['index']} | {row['setting']} | {row['build_s']:.1f} |"
-                     f" {row['p50_ms']:.3f} | {row['p95_ms']:.3f} | {row['recall']:.3f} |")
+             *table(["places", "kind", "FAISS index", "search breadth", "build s", "p50 ms", "p95 ms",
+                     "recall@1 vs exact"],
+                    [[f"{row['places']:,}", row["kind"], row["index"], row["setting"], f"{row['build_s']:.1f}",
+                      f"{row['p50_ms']:.3f}", f"{row['p95_ms']:.3f}", f"{row['recall']:.3f}"] for row in faiss_table],
+                    align="rlllrrrr")]
     lines += ["", "## End-to-end HTTP query over loopback (encode + search + JSON), 200-place cloud map", ""]
     if args.artifacts:
         source = json.loads((args.artifacts / "manifest.json").read_text()).get("source", {})
-        lines += [(f"Artifacts: run `{source.get('run', '?')}` ({args.artifacts}); one server process, VXP_THREADS"
-                   " default; latency is sequential, throughput from concurrent clients each on its own connection."),
+        lines += [(f"Artifacts: run `{source.get('run', '?')}` ({relative(args.artifacts)}); one server process,"
+                   " VXP_THREADS default; latency is sequential, throughput from concurrent clients each on its own"
+                   " connection."),
                   ""]
     if http_table:
-        lines += [f"| query | p50 ms | p95 ms | throughput with {args.clients} clients, queries/s |", "|---|---:|---:|---:|"]
-        for row in http_table:
-            lines.append(f"| {row['query']} | {row['p50_ms']:.1f} | {row['p95_ms']:.1f} | {row['qps']:.1f} |")
+        lines += table(["query", "p50 ms", "p95 ms", f"throughput with {args.clients} clients, queries/s"],
+                       [[row["query"], f"{row['p50_ms']:.1f}", f"{row['p95_ms']:.1f}", f"{row['qps']:.1f}"]
+                        for row in http_table], align="lrrr")
     else:
         lines.append("Not measured: run with `--artifacts DIR` (an artifact folder written by `vxp export`).")
-    return "\n".join(lines) + "\n"
+    return "\n".join(lines)
 
 
 def run_http(args: argparse.Namespace) -> int:
@@ -285,8 +287,9 @@ def run_http(args: argparse.Namespace) -> int:
             bare[path] = bare_ms(args.artifacts, files, settings)
         source = json.loads((args.artifacts / "manifest.json").read_text()).get("source", {}).get("run", "?")
         counts = ", ".join(f"{path} {n}" for path, n in threads.items())
-        server = (f"a server process per path on loopback, artifacts {args.artifacts} (run `{source}`), intra-op"
-                  f" threads {counts}, a cloud map of {args.places} places (the KITTI scans turned and thinned)")
+        server = (f"a server process per path on loopback, artifacts {relative(args.artifacts)} (run `{source}`),"
+                  f" intra-op threads {counts}, a cloud map of {args.places} places (the KITTI scans turned and"
+                  " thinned)")
     paths = ", ".join(f"{p} ({' '.join(f'{k}={v}' for k, v in env.items()) or 'defaults'})"
                       for p, env in (args.paths if args.url is None else []))
     header = [f"Command: `vxp bench service --http {' '.join(_load_options(args))}`",
@@ -295,21 +298,19 @@ def run_http(args: argparse.Namespace) -> int:
               " same machine.", f"Paths: {paths or 'the running service'}.",
               f"Queries: image, the 3 KITTI frames and their mirror images as {args.image_size[0]} x {args.image_size[1]}"
               " JPEG (quality 90); cloud, the 3 KITTI scans (.bin, xyzi); descriptor, random vectors; k = 5."]
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(load_report(results, bare, header, args.clients, args.seconds))
-    print(out.read_text())
+    print(write_report(out, load_report(results, bare, header, args.clients, args.seconds)))
     return 0
 
 
 def _load_options(args: argparse.Namespace) -> list[str]:
-    options = [f"--url {args.url} --map {args.map}" if args.url else f"--artifacts {args.artifacts}"]
+    options = [f"--url {args.url} --map {args.map}" if args.url else command("--artifacts", args.artifacts)]
     options += [f"--clients {args.clients}", f"--seconds {args.seconds:g}", f"--lone {args.lone}",
                 f"--image-size {args.image_size[0]}x{args.image_size[1]}", f"--kinds {' '.join(args.kinds)}"]
     if not args.url:
         options += ["--paths " + " ".join(p if p in PATHS and env == PATHS[p] else
                                           f"{p}:{','.join(f'{k}={v}' for k, v in env.items())}" for p, env in args.paths),
                     f"--places {args.places}"]
-    return options + ([f"--out {args.out}"] if args.out else [])
+    return options + ([command("--out", args.out)] if args.out else [])
 
 
 def run(args: argparse.Namespace) -> int:
@@ -320,7 +321,5 @@ def run(args: argparse.Namespace) -> int:
     sizes = [int(s) for s in args.sizes.split(",") if s.strip()]
     faiss_table = faiss_rows(sizes, args.dim, args.queries)
     http_table = http_rows(args.artifacts, args.http_queries, args.clients) if args.artifacts else []
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(report(faiss_table, http_table, args))
-    print(args.out.read_text())
+    print(write_report(args.out, report(faiss_table, http_table, args)))
     return 0

@@ -19,6 +19,8 @@ from pathlib import Path
 
 import numpy as np
 
+from common.report import command, table, write_report
+
 KITTI_SCANS = Path(__file__).resolve().parents[2] / "tests" / "data" / "kitti_object" / "velodyne"
 
 
@@ -171,22 +173,21 @@ def _ratio(ours: float, theirs: float) -> str:
 
 
 def report(tables: dict[str, tuple[list[Row], str]], args: argparse.Namespace, machine: str) -> str:
+    line = command("vxp bench sparse --presets", *args.presets, "--scans", args.scans, "--repeats", args.repeats,
+                   "--threads", args.threads)
     lines = ["# Sparse convolutions: this project's layers against spconv (CPU)", "",
-             f"Command: `vxp bench sparse --presets {' '.join(args.presets)} --scans {args.scans} --repeats"
-             f" {args.repeats} --threads {args.threads}`",
+             f"Command: `{line}`",
              f"Date: {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}; machine: {machine}.",
              f"Input: {args.scans} real KITTI scan(s) (tests/data/kitti_object) voxelised by the preset; each layer on"
              " the input it has in the network, the same weights on both backends; ms, median of the rounds; ratio ="
              " ours / spconv (below 1: ours faster). Sites: the layer's input sites.", ""]
     for preset, (rows, voxels) in tables.items():
         lines += [f"## Preset `{preset}` ({voxels})", "",
-                  "| layer | sites | ours fwd | spconv fwd | ratio | ours fwd+bwd | spconv fwd+bwd | ratio |",
-                  "|---|---:|---:|---:|---:|---:|---:|---:|"]
-        for r in rows:
-            lines.append(f"| {r.name} | {r.sites} | {_cell(r.ours[0])} | {_cell(r.spconv[0])} |"
-                         f" {_ratio(r.ours[0], r.spconv[0])} | {_cell(r.ours[1])} | {_cell(r.spconv[1])} |"
-                         f" {_ratio(r.ours[1], r.spconv[1])} |")
-        lines.append("")
+                  *table(["layer", "sites", "ours fwd", "spconv fwd", "ratio", "ours fwd+bwd", "spconv fwd+bwd",
+                          "ratio"],
+                         [[r.name, r.sites, _cell(r.ours[0]), _cell(r.spconv[0]), _ratio(r.ours[0], r.spconv[0]),
+                           _cell(r.ours[1]), _cell(r.spconv[1]), _ratio(r.ours[1], r.spconv[1])] for r in rows],
+                         align="lrrrrrrr"), ""]
     return "\n".join(lines)
 
 
@@ -202,7 +203,5 @@ def run(args: argparse.Namespace) -> int:
     import_spconv()  # a missing spconv is one line, before any work
     torch.set_num_threads(args.threads)
     tables = {preset: preset_rows(preset, args.scans, args.repeats) for preset in args.presets}
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(report(tables, args, machine()))
-    print(args.out.read_text())
+    print(write_report(args.out, report(tables, args, machine())))
     return 0

@@ -36,6 +36,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from common import report
 from model.config import preset_names, read_preset
 from model.data.format import HEADER_NAME, PlaceDataset, read_dataset
 from model.data.geometry import train_test_split
@@ -322,15 +323,14 @@ def held_out_lines(title: str, note: str, towns: dict[int, dict[str, dict[str, E
     done = {v: [(seed, town, results[name]) for name, seed in runs_ for town, results in towns.items() if name in results]
             for v, runs_ in seeds.items()}
     done = {v: rows for v, rows in done.items() if rows}
-    lines = ["", f"## {title}", "", note, "", "| variant | towns x seeds | " + " | ".join(MODES) + " |",
-             "|---|---|" + "---|" * len(MODES)]
-    for variant, rows in done.items():
-        count = f"{len({t for _, t, _ in rows})} x {len({s for s, _, _ in rows})}"
-        lines.append(f"| {variant} | {count} | " + " | ".join(_cells(*[e for _, _, e in rows])) + " |")
-    lines += ["", "Each town and seed:", "", "| variant | seed | town seed | " + " | ".join(MODES) + " |",
-              "|---|---|---|" + "---|" * len(MODES)]
-    for variant, rows in done.items():
-        lines += [f"| {variant} | {seed} | {town} | " + " | ".join(_cells(e)) + " |" for seed, town, e in rows]
+    lines = ["", f"## {title}", "", note, "",
+             *report.table(["variant", "towns x seeds", *MODES],
+                           [[variant, f"{len({t for _, t, _ in rows})} x {len({s for s, _, _ in rows})}",
+                             *_cells(*[e for _, _, e in rows])] for variant, rows in done.items()]),
+             "", "Each town and seed:", "",
+             *report.table(["variant", "seed", "town seed", *MODES],
+                           [[variant, seed, town, *_cells(e)]
+                            for variant, rows in done.items() for seed, town, e in rows])]
     if "vxp" in done:
         vxp = [e for _, _, e in done["vxp"]]
         caption = f"VXP per condition pair, mean over {len(vxp)} town-and-seed evaluation(s) (query -> database; R@1 / R@1%):"
@@ -343,7 +343,7 @@ def condition_rows(evaluations: list[dict[str, Evaluation]]) -> list[str]:
     evaluations (one run's, or one per town) that have that pair with queries evaluated. Pairs without (on merged
     towns, the runs of two towns, which share no place) have no row."""
     modes = [m for m in MODES if any(m in e for e in evaluations)]
-    lines = ["| query -> database | " + " | ".join(modes) + " |", "|---|" + "---|" * len(modes)]
+    rows = []
     for key in sorted({k for e in evaluations for m in modes if m in e for k in e[m].by_condition}):
         cells = []
         for m in modes:
@@ -356,8 +356,8 @@ def condition_rows(evaluations: list[dict[str, Evaluation]]) -> list[str]:
             r1p = float(np.mean([r.recall_at_1_percent for r in found]))
             cells.append(f"{_pct(r1)} / {_pct(r1p)}")
         if any(cell != "-" for cell in cells):
-            lines.append(f"| {key[0]} -> {key[1]} | " + " | ".join(cells) + " |")
-    return lines
+            rows.append([f"{key[0]} -> {key[1]}", *cells])
+    return report.table(["query -> database", *modes], rows)
 
 
 def write_report(
@@ -386,19 +386,16 @@ def write_report(
         "",
         "Each variant's mean over its finished cloud-stage seeds (the seeds' own rows follow).",
         "",
-        "| variant | seeds | " + " | ".join(MODES) + " |",
-        "|---|---|" + "---|" * len(MODES),
     ]
     finished = {v: [(n, s) for n, s in runs_ if n in results] for v, runs_ in seeds.items()}
-    for variant, runs_ in finished.items():
-        if runs_:
-            lines.append(f"| {variant} | {len(runs_)} | " + " | ".join(_cells(*[results[n] for n, _ in runs_])) + " |")
+    lines += report.table(["variant", "seeds", *MODES], [[variant, len(runs_), *_cells(*[results[n] for n, _ in runs_])]
+                                                         for variant, runs_ in finished.items() if runs_])
     repeated = {v: r for v, r in finished.items() if len(r) > 1}
     if repeated:
         lines += ["", "In-town, each cloud-stage seed (same image network; R@1 / R@1%):", "",
-                  "| variant | seed | " + " | ".join(MODES) + " |", "|---|---|" + "---|" * len(MODES)]
-        for variant, runs_ in repeated.items():
-            lines += [f"| {variant} | {seed} | " + " | ".join(_cells(results[name])) + " |" for name, seed in runs_]
+                  *report.table(["variant", "seed", *MODES], [[variant, seed, *_cells(results[name])]
+                                                               for variant, runs_ in repeated.items()
+                                                               for name, seed in runs_])]
     if "vxp" in results:
         lines += ["", "In-town, VXP per condition pair (query condition -> database condition; R@1 / R@1%):", "",
                   *condition_rows([results["vxp"]])]
@@ -407,24 +404,26 @@ def write_report(
         lines += ["", "## How well the cloud descriptor copies the image descriptor", "",
                   ("R^2 of each sample's cloud descriptor against its image descriptor (1: a copy, 0: no better than the"
                   " image descriptors' mean) and the spread ratio (cloud over image per-dimension standard deviation)."),
-                  "", "| variant | R^2 training samples | R^2 test regions | spread training | spread test |", "|---|---|---|---|---|"]
-        for name, fit in fits.items():
-            (r2_train, spread_train), (r2_test, spread_test) = fit["training samples"], fit["test regions"]
-            lines.append(f"| {name} | {r2_train:.3f} | {r2_test:.3f} | {spread_train:.2f} | {spread_test:.2f} |")
+                  "", *report.table(["variant", "R^2 training samples", "R^2 test regions", "spread training",
+                                     "spread test"],
+                                    [[name, f"{fit['training samples'][0]:.3f}", f"{fit['test regions'][0]:.3f}",
+                                      f"{fit['training samples'][1]:.2f}", f"{fit['test regions'][1]:.2f}"]
+                                     for name, fit in fits.items()])]
     lines += ["", "## Training time per stage (wall clock, seconds)", "",
               ("Each stage's time as it ran: runs trained side by side (`--variants` in several processes) shared the"
               " cores, and a stage reused from another run (global-only's and Ortho-VXP's image stage is VXP's) shows"
               " that run's time. LIP-Loc trains both its encoders in its one stage."), "",
-              "| run | " + " | ".join(TIMED_STAGES) + " |", "|---|" + "---|" * len(TIMED_STAGES)]
-    for name in [n for runs_ in seeds.values() for n, _ in runs_]:
-        times = [_stage_time(runs / name, s) for s in TIMED_STAGES]
-        lines.append(f"| {name} | " + " | ".join("-" if t is None else f"{t:.0f}" for t in times) + " |")
+              *report.table(["run", *TIMED_STAGES],
+                            [[name, *("-" if t is None else f"{t:.0f}"
+                                      for t in (_stage_time(runs / name, stage) for stage in TIMED_STAGES))]
+                             for name in [n for runs_ in seeds.values() for n, _ in runs_]])]
     if encode_ms:
         lines += ["", "## Encode time (milliseconds per sample)", "",
                   ("The trained networks in eager PyTorch on the CPU, one sample at a time, at this process's threads:"
                    f" the median over {ENCODE_SAMPLES} samples of the training data (the exported encoders:"
-                   " `vxp bench encoders`)."), "", "| run | image | cloud |", "|---|---|---|"]
-        lines += [f"| {name} | {image:.1f} | {cloud:.1f} |" for name, (image, cloud) in encode_ms.items()]
+                   " `vxp bench encoders`)."), "",
+                  *report.table(["run", "image", "cloud"],
+                                [[name, f"{image:.1f}", f"{cloud:.1f}"] for name, (image, cloud) in encode_ms.items()])]
     if synth_s is not None:
         lines += ["", f"Generating the town took {synth_s:.0f} s."]
     if missing:
@@ -435,8 +434,7 @@ def write_report(
         lines += ["", "## Pictures", "", "Copies of the VXP run's pictures and the variants' Recall@K, written by this command:", ""]
         for r in relative:  # one paragraph each: consecutive images would render side by side
             lines += [f"![{Path(r).stem}]({r})" if r.endswith(".png") else f"[{Path(r).name}]({r})", ""]
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text("\n".join(lines).rstrip("\n") + "\n", encoding="utf-8")
+    report.write_report(path, lines)
 
 
 def evaluate_towns(args: argparse.Namespace, seeds: list[int], variants: dict[str, list[tuple[str, int]]],
@@ -506,7 +504,7 @@ def run(args: argparse.Namespace) -> int:
                          ("test-towns", args.test_towns), ("cloud-seeds", args.cloud_seeds)):
         if values:
             options.append((flag, " ".join(map(str, values))))
-    command = "vxp bench synthetic " + " ".join(f"--{k} {v}" for k, v in options)
+    command = report.command("vxp bench synthetic", *(part for k, v in options for part in (f"--{k}", v)))
     missing = [n for runs_ in seeds.values() for n, _ in runs_ if n not in results]
     pictures = write_pictures(args.out.with_suffix(""), results, seeds, args.runs, test_towns)
     encode_ms = {variant: encode_times(args.runs / variant, dataset) for variant, spec in VARIANTS.items()

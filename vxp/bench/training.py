@@ -25,6 +25,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from common.report import command, table, write_report
 from model.data.format import HEADER_NAME, read_dataset
 from model.data.loading import ImageCache, cloud_tensor
 from model.nets.cloud_network import CloudNetwork
@@ -107,11 +108,10 @@ def image_steps(cfg, dataset, batch: int, rounds: int) -> tuple[dict[tuple[str, 
 def speed_table(label: str, variants: list[tuple[str, int]], times: dict[tuple[str, int], list[float]]) -> list[str]:
     """Markdown table: each (variant, threads)'s median step and its speed-up over the first variant's."""
     base = statistics.median(times[variants[0]])
-    lines = [f"| {label} | threads | step median (ms) | speed-up vs {variants[0][0]}, {variants[0][1]} thread |", "|---|---|---|---|"]
-    for variant, threads in variants:
-        median = statistics.median(times[(variant, threads)])
-        lines.append(f"| {variant} | {threads} | {1000 * median:.0f} | {base / median:.2f}x |")
-    return lines
+    medians = [statistics.median(times[(variant, threads)]) for variant, threads in variants]
+    return table([label, "threads", "step median (ms)", f"speed-up vs {variants[0][0]}, {variants[0][1]} thread"],
+                 [[variant, threads, f"{1000 * median:.0f}", f"{base / median:.2f}x"]
+                  for (variant, threads), median in zip(variants, medians)])
 
 
 def output_and_gradients(
@@ -175,7 +175,7 @@ def run(args: argparse.Namespace) -> int:
         "",
         f"Machine: {header}; native bf16 (AVX512-BF16/AMX): {torch.cpu._is_avx512_bf16_supported()}.",
         "",
-        f"Reproduce: `vxp bench training --data {args.data} --preset {args.preset} --out {args.out}`",
+        f"Reproduce: `{command('vxp bench training --data', args.data, '--preset', args.preset, '--out', args.out)}`",
         "",
         "## Stage 1: image network, forward + backward",
         "",
@@ -189,16 +189,15 @@ def run(args: argparse.Namespace) -> int:
         "",
         "## Stages 2 and 3: cloud network, fp32 vs bf16 autocast",
         "",
-        f"Preset `{args.preset}`, {args.batch} scans per step from `{args.data}` ({sites} output voxels in the first batch); "
+        f"Preset `{args.preset}`, {args.batch} scans per step from `{command(args.data)}` ({sites} output voxels in the"
+        " first batch); "
         f"{args.rounds - 1} timed rounds x {len(batches)} batches per variant, alternating.",
         "",
         *speed_table("precision", VARIANTS, times),
         "",
         f"bf16 vs fp32 on one batch: projected features relative L2 error {error:.4f}; lowest cosine between a "
         f"parameter's bf16 and fp32 gradients {cosine:.4f}.",
-        "",
     ]
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text("\n".join(lines))
+    write_report(args.out, lines)
     print(f"wrote {args.out}")
     return 0

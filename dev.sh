@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # One entry point for a fresh machine: installs everything into .venv, then runs the demo or the tests.
 #   ./dev.sh demo    install, then start the demo service
-#   ./dev.sh test    install, then run the whole test suite
+#   ./dev.sh test    install, then lint (ruff check) and run the whole test suite
 set -euo pipefail
 cd "$(dirname "$0")"
 
@@ -41,6 +41,8 @@ case "${1:-}" in
   test)
     install
     shift
+    # Lint first (the rules: pyproject.toml's [tool.ruff.lint]); a finding fails the run before the tests start.
+    .venv/bin/ruff check . || { echo "ruff check found problems (above); fix them first" >&2; exit 1; }
     exec .venv/bin/python -m pytest -n 2 -q "$@"
     ;;
   *)

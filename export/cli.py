@@ -5,12 +5,12 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from common.host import CORES
 from export.artifacts import MIN_COSINE
 from export.folder import export_run
 from export.variants import CANDIDATES, MAX_RECALL_CHANGE, MIN_SPEEDUP, SAMPLES_PER_RUN
 from model.device import DEVICE_HELP, resolve_device
 from model.errors import VxpError
-from common.host import CORES
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

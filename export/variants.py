@@ -26,6 +26,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
+from common.host import cpu_model
 from export.artifacts import IMAGE_FILE, IMAGE_INPUT, IMAGE_OUTPUT, cosine, onnx_session, sha256_of
 from model.data.format import PlaceDataset
 from model.data.geometry import train_test_split
@@ -33,7 +34,6 @@ from model.data.loading import ImageCache
 from model.data.subsample import evenly
 from model.errors import VxpError
 from model.eval.recall import RunSamples, evaluate_run_pairs
-from common.host import cpu_model
 
 CANDIDATES = ("int8-dynamic", "int8-static")
 MIN_SPEEDUP = 1.3  # x fp32's median latency

@@ -169,7 +169,7 @@ def _magic(data: bytes) -> str | None:
     if data.startswith(b"\x93NUMPY"):
         return "npy"
     head = data[:256].lstrip()
-    if head.startswith(b"# .PCD") or head.startswith(b"VERSION") and b"FIELDS" in data[:1024]:
+    if head.startswith(b"# .PCD") or (head.startswith(b"VERSION") and b"FIELDS" in data[:1024]):
         return "pcd"
     return None
 

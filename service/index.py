@@ -19,11 +19,11 @@ from pathlib import Path
 import faiss
 import numpy as np
 
+from common.fsio import write_atomic
 from service import metrics
 from service.batching import MicroBatcher
 from service.errors import NotReady
 from service.store import MapRecord, Store
-from common.fsio import write_atomic
 
 INDEX_KINDS = ("exact", "hnsw", "ivf")
 HNSW_M = 32  # neighbours per node

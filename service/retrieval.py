@@ -19,6 +19,7 @@ from typing import Any
 import faiss
 import numpy as np
 
+from common.fsio import remove_temporaries
 from service import metrics
 from service.encoders import Encoders, Manifest
 from service.errors import BadInput, Conflict, NotFound, NotReady
@@ -29,7 +30,6 @@ from service.profiles import check_profile, decode_size, fit_image, merge, to_en
 from service.settings import Settings
 from service.store import MapRecord, PlaceRecord, Pose, Store, check_map_name, check_pose
 from service.timing import stage
-from common.fsio import remove_temporaries
 
 log = logging.getLogger("vxp.service")
 MODALITIES = ("image", "cloud")

@@ -6,8 +6,8 @@ import os
 from dataclasses import MISSING, dataclass, fields
 from pathlib import Path
 
-from service.errors import ConfigError
 from common.host import CORES
+from service.errors import ConfigError
 
 ENV_PREFIX = "VXP_"
 ADMIN_TOKEN_ENV = "VXP_ADMIN_TOKEN"
@@ -79,6 +79,6 @@ def _parse(name: str, raw: str, default: object) -> object:
         value = type(default)(raw)
     except ValueError:
         raise ConfigError(f"{name}={raw!r} is not a {type(default).__name__}") from None
-    if value < 0 or value == 0 and name not in MAY_BE_ZERO:
+    if value < 0 or (value == 0 and name not in MAY_BE_ZERO):
         raise ConfigError(f"{name}={raw!r} must be {'non-negative' if name in MAY_BE_ZERO else 'positive'}")
     return value

@@ -23,8 +23,8 @@ from typing import Any
 
 import numpy as np
 
-from service.errors import BadInput, ConfigError, Conflict, NotFound
 from common.fsio import FolderInUse, FolderLock
+from service.errors import BadInput, ConfigError, Conflict, NotFound
 
 log = logging.getLogger("vxp.service")
 

@@ -21,11 +21,11 @@ import tarfile
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+from common.fsio import add_tar_member
 from model.errors import VxpError
 from service import cli as service_cli
 from service.errors import ConfigError
 from service.settings import Settings
-from common.fsio import add_tar_member
 
 if TYPE_CHECKING:  # model.data needs the training dependencies, which plain `vxp serve` must not import
     from model.data.format import Sample

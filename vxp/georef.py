@@ -24,6 +24,7 @@ from pathlib import Path
 
 from tqdm import tqdm
 
+from common.fsio import add_tar_member, atomic_file
 from model.errors import VxpError
 from service.encoders import Manifest
 from service.errors import ConfigError, ServiceError
@@ -39,7 +40,6 @@ from service.georef import (
     scan_bytes,
 )
 from service.profiles import check_profile
-from common.fsio import add_tar_member, atomic_file
 
 TAR_MODES = {".tar": "w", ".tar.gz": "w:gz", ".tgz": "w:gz", ".tar.bz2": "w:bz2", ".tar.xz": "w:xz"}
 

@@ -7,7 +7,7 @@ because PNG decoding would otherwise dominate CPU training time. Clouds are read
 
 from __future__ import annotations
 
-from typing import Sequence
+from collections.abc import Sequence
 
 import numpy as np
 import torch

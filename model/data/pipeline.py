@@ -10,7 +10,8 @@ tensors are pinned, so the stage's `.to(device, non_blocking=True)` copies run a
 
 from __future__ import annotations
 
-from typing import Any, Callable, Iterable, Sequence
+from collections.abc import Callable, Iterable, Sequence
+from typing import Any
 
 import torch
 from torch.utils.data import DataLoader, Dataset

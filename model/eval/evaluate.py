@@ -21,6 +21,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from common.fsio import atomic_file
 from model.data.format import PlaceDataset, read_dataset
 from model.data.loading import ImageCache, cloud_tensor
 from model.device import DEVICE_HELP, resolve_device
@@ -44,7 +45,6 @@ from model.nets.loaders import (
     load_image_network,
     run_dataset,
 )
-from common.fsio import atomic_file
 
 # mode -> (query modality, database modality)
 MODES: dict[str, tuple[str, str]] = {

@@ -10,7 +10,6 @@ exported `cloud_encoder.pt` maps raw points to a descriptor.
 """
 
 from dataclasses import dataclass, field
-from typing import List, Tuple, Union
 
 import torch
 from torch import Tensor, nn
@@ -51,7 +50,7 @@ class ASPP(nn.Module):
     """Atrous spatial pyramid pooling (DeepLabv3): a 1x1 branch, one 3x3 branch per dilation rate and an image
     pooling branch, concatenated and fused by a 1x1 conv."""
 
-    def __init__(self, in_channels: int, out_channels: int, rates: Tuple[int, ...]):
+    def __init__(self, in_channels: int, out_channels: int, rates: tuple[int, ...]):
         super().__init__()
         dilated = [_conv_bn_relu(in_channels, out_channels, 3, r) for r in rates]
         self.branches = nn.ModuleList([_conv_bn_relu(in_channels, out_channels), *dilated])
@@ -83,7 +82,7 @@ class CattaneoNetwork(nn.Module):
         self.netvlad = NetVLAD(config.aspp_channels, config.clusters)
         self.head = nn.Linear(self.netvlad.out_dim, config.descriptor_dim)
 
-    def voxelize(self, clouds: List[Tensor]) -> Tuple[Tensor, Tensor, Tensor]:
+    def voxelize(self, clouds: list[Tensor]) -> tuple[Tensor, Tensor, Tensor]:
         """The voxeliser alone, as VXP's CloudNetwork.voxelize (the training pipeline runs it ahead of the step)."""
         return self.voxelizer.batch(as_cloud_list(clouds))
 
@@ -97,7 +96,7 @@ class CattaneoNetwork(nn.Module):
         """The encoder's output (of batch_size clouds) -> batch_size x descriptor_dim."""
         return self.head(self.netvlad(self.aspp(self.front(front_view(densify(encoded))))))
 
-    def forward(self, clouds: Union[Tensor, List[Tensor]]) -> Tensor:
+    def forward(self, clouds: Tensor | list[Tensor]) -> Tensor:
         """B x descriptor_dim global descriptors (B = 1 for a single cloud)."""
         batch = as_cloud_list(clouds)
         voxels, num_points, coords = self.voxelizer.batch(batch)

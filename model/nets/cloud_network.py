@@ -11,7 +11,6 @@ A cloud with no voxel inside the image pools to zeros and gets the head's bias a
 """
 
 from dataclasses import dataclass, field
-from typing import List, Optional, Tuple, Union
 
 import torch
 from torch import Tensor, nn
@@ -64,13 +63,13 @@ class CloudNetwork(nn.Module):
         self.gem = GeM(p=config.gem_p)
         self.head = nn.Linear(config.network.out_channels, config.descriptor_dim)
 
-    def encode(self, clouds: Union[Tensor, List[Tensor]]) -> SparseTensor:
+    def encode(self, clouds: Tensor | list[Tensor]) -> SparseTensor:
         """V_out (paper eq. 2) for one cloud or a list of clouds (N_i x 3 | N_i x 4, LiDAR frame, metres), fp32
         features. The training stages may run this part alone in bf16 autocast (model/train/runner.py)."""
         return self._encode(as_cloud_list(clouds))
 
     @torch.jit.export
-    def project(self, encoded: SparseTensor, lidar_to_camera: Optional[Tensor] = None, intrinsics: Optional[Tensor] = None) -> PixelFeatures:
+    def project(self, encoded: SparseTensor, lidar_to_camera: Tensor | None = None, intrinsics: Tensor | None = None) -> PixelFeatures:
         """V_out -> M_V, the projected voxel features on the feature_map grid (see local_features)."""
         return self.projection(encoded, self.map_height, self.map_width, lidar_to_camera, intrinsics)
 
@@ -88,9 +87,9 @@ class CloudNetwork(nn.Module):
     @torch.jit.export
     def local_features(
         self,
-        clouds: Union[Tensor, List[Tensor]],
-        lidar_to_camera: Optional[Tensor] = None,
-        intrinsics: Optional[Tensor] = None,
+        clouds: Tensor | list[Tensor],
+        lidar_to_camera: Tensor | None = None,
+        intrinsics: Tensor | None = None,
     ) -> PixelFeatures:
         """Stage 2: the projected voxel feature map M_V on the feature_map grid (optional per-sample cameras:
         lidar_to_camera B x 4 x 4, intrinsics B x 4 normalised fx, fy, cx, cy)."""
@@ -98,15 +97,15 @@ class CloudNetwork(nn.Module):
 
     def forward(
         self,
-        clouds: Union[Tensor, List[Tensor]],
-        lidar_to_camera: Optional[Tensor] = None,
-        intrinsics: Optional[Tensor] = None,
+        clouds: Tensor | list[Tensor],
+        lidar_to_camera: Tensor | None = None,
+        intrinsics: Tensor | None = None,
     ) -> Tensor:
         """Stage 3: B x descriptor_dim global descriptors (B = 1 for a single cloud)."""
         batch = as_cloud_list(clouds)
         return self.describe(self.project(self._encode(batch), lidar_to_camera, intrinsics), len(batch))
 
-    def voxelize(self, clouds: List[Tensor]) -> Tuple[Tensor, Tensor, Tensor]:
+    def voxelize(self, clouds: list[Tensor]) -> tuple[Tensor, Tensor, Tensor]:
         """The voxeliser alone (voxels, num_points, coords with the batch column), on the clouds' device: the
         training input pipeline runs it on the CPU ahead of the step (model/data/pipeline.py)."""
         return self.voxelizer.batch(as_cloud_list(clouds))
@@ -118,7 +117,7 @@ class CloudNetwork(nn.Module):
         # fp32 (a no-op in fp32).
         return with_features(x, x.features.float())
 
-    def _encode(self, batch: List[Tensor]) -> SparseTensor:
+    def _encode(self, batch: list[Tensor]) -> SparseTensor:
         voxels, num_points, coords = self.voxelizer.batch(batch)
         return self.encode_voxels(voxels, num_points, coords, len(batch))
 

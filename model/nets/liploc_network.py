@@ -10,7 +10,6 @@ VXP's does.
 """
 
 from dataclasses import dataclass, field
-from typing import List, Union
 
 import torch
 import torch.nn.functional as F
@@ -39,7 +38,7 @@ class RangeImageNetwork(nn.Module):
         self.input_width = int(input_width)
 
     @torch.jit.export
-    def images(self, clouds: List[Tensor]) -> Tensor:
+    def images(self, clouds: list[Tensor]) -> Tensor:
         """Clouds -> B x 3 x input_height x input_width range images in [0, 1] (the training pipeline runs this part
         ahead of the step)."""
         batch = self.range_image.batch(as_cloud_list(clouds))
@@ -50,7 +49,7 @@ class RangeImageNetwork(nn.Module):
         """Range images -> B x D raw embeddings (what the CLIP loss compares)."""
         return self.encoder.embed(images)[1]
 
-    def forward(self, clouds: Union[Tensor, List[Tensor]]) -> Tensor:
+    def forward(self, clouds: Tensor | list[Tensor]) -> Tensor:
         """B x D descriptors, L2-normalised when the encoder's are (B = 1 for a single cloud)."""
         return self.encoder(self.images(as_cloud_list(clouds)))[1]
 

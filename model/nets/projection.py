@@ -17,7 +17,7 @@ Only pixels whose column holds an active voxel are kept; their depth is the x (m
 The max is taken with a scatter over the active voxels, which equals densify-then-max without the dense grid.
 """
 
-from typing import List, NamedTuple, Optional
+from typing import NamedTuple
 
 import torch
 from torch import Tensor, nn
@@ -50,7 +50,7 @@ class PixelFeatures(NamedTuple):
     depth: Tensor  # K metres (camera z, or x for Ortho-VXP)
 
 
-def output_voxel_size(voxel: VoxelConfig, output_shape: List[int]) -> List[float]:
+def output_voxel_size(voxel: VoxelConfig, output_shape: list[int]) -> list[float]:
     """v_out per axis (x, y, z): the input voxel size times input grid / output grid (0.4 * 110 / 28 for x)."""
     grid = voxel.grid_size
     out_xyz = [output_shape[2], output_shape[1], output_shape[0]]
@@ -58,13 +58,13 @@ def output_voxel_size(voxel: VoxelConfig, output_shape: List[int]) -> List[float
 
 
 class _VoxelGridMetrics(nn.Module):
-    def __init__(self, voxel: VoxelConfig, output_shape: List[int]):
+    def __init__(self, voxel: VoxelConfig, output_shape: list[int]):
         super().__init__()
         if len(output_shape) != 3 or min(output_shape) < 1:
             raise VxpError(f"projection: output grid must be [D, H, W], got {output_shape}")
-        self.output_shape: List[int] = [int(s) for s in output_shape]
-        self.out_voxel_size: List[float] = output_voxel_size(voxel, output_shape)
-        self.range_min: List[float] = [float(v) for v in voxel.range_min]
+        self.output_shape: list[int] = [int(s) for s in output_shape]
+        self.out_voxel_size: list[float] = output_voxel_size(voxel, output_shape)
+        self.range_min: list[float] = [float(v) for v in voxel.range_min]
         self.min_depth = MIN_DEPTH
 
     def voxel_centres(self, indices: Tensor) -> Tensor:
@@ -77,7 +77,7 @@ class _VoxelGridMetrics(nn.Module):
 class VoxelPixelProjection(_VoxelGridMetrics):
     """Perspective projection of V_out onto an h x w feature map through a pinhole camera."""
 
-    def __init__(self, calibration: Calibration, voxel: VoxelConfig, output_shape: List[int]):
+    def __init__(self, calibration: Calibration, voxel: VoxelConfig, output_shape: list[int]):
         super().__init__(voxel, output_shape)
         self.register_buffer("lidar_to_camera", torch.tensor(calibration.lidar_to_camera, dtype=torch.float32))
         intrinsics = [calibration.fx, calibration.fy, calibration.cx, calibration.cy]
@@ -88,8 +88,8 @@ class VoxelPixelProjection(_VoxelGridMetrics):
         indices: Tensor,
         height: int,
         width: int,
-        lidar_to_camera: Optional[Tensor] = None,
-        intrinsics: Optional[Tensor] = None,
+        lidar_to_camera: Tensor | None = None,
+        intrinsics: Tensor | None = None,
     ) -> VoxelPixels:
         """indices K x 4 -> the voxels that land inside the map. Optional per-sample cameras: lidar_to_camera
         B x 4 x 4 and intrinsics B x 4 (normalised fx, fy, cx, cy), indexed by each voxel's batch column."""
@@ -124,8 +124,8 @@ class VoxelPixelProjection(_VoxelGridMetrics):
         x: SparseTensor,
         height: int,
         width: int,
-        lidar_to_camera: Optional[Tensor] = None,
-        intrinsics: Optional[Tensor] = None,
+        lidar_to_camera: Tensor | None = None,
+        intrinsics: Tensor | None = None,
     ) -> PixelFeatures:
         p = self.project(x.indices, height, width, lidar_to_camera, intrinsics)
         return PixelFeatures(x.features.index_select(0, p.voxel), p.batch, p.v, p.u, p.depth)
@@ -139,8 +139,8 @@ class OrthoProjection(_VoxelGridMetrics):
         x: SparseTensor,
         height: int,
         width: int,
-        lidar_to_camera: Optional[Tensor] = None,
-        intrinsics: Optional[Tensor] = None,
+        lidar_to_camera: Tensor | None = None,
+        intrinsics: Tensor | None = None,
     ) -> PixelFeatures:
         """The camera arguments are accepted for a common interface and unused: the projection is orthographic."""
         if height < 1 or width < 1:

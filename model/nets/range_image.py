@@ -12,7 +12,6 @@ The module compiles with torch.jit.script (the exported cloud encoder starts fro
 """
 
 from dataclasses import dataclass
-from typing import List
 
 import torch
 from torch import Tensor, nn
@@ -82,6 +81,6 @@ class RangeImage(nn.Module):
         return image.unsqueeze(0).expand(3, -1, -1).contiguous()
 
     @torch.jit.export
-    def batch(self, clouds: List[Tensor]) -> Tensor:
+    def batch(self, clouds: list[Tensor]) -> Tensor:
         """B clouds -> B x 3 x crop_rows x crop_columns."""
         return torch.stack([self.forward(cloud) for cloud in clouds])

@@ -20,7 +20,7 @@ spconv 2.x stores (C_out, k, k, k, C_in), i.e. ours is spconv's weight.permute(0
 
 
 import math
-from typing import List, NamedTuple, Optional, Tuple
+from typing import NamedTuple
 
 import torch
 from torch import Tensor, nn
@@ -31,17 +31,17 @@ from model.errors import VxpError
 class SparseTensor(NamedTuple):
     features: Tensor  # K x C
     indices: Tensor  # K x 4 int64: batch, z, y, x
-    spatial_shape: List[int]  # [D, H, W] of the grid (z, y, x)
+    spatial_shape: list[int]  # [D, H, W] of the grid (z, y, x)
     batch_size: int
 
 
 class Rulebook(NamedTuple):
-    inputs: List[Tensor]  # per kernel offset (z-major over (dz, dy, dx)): the input rows it connects (int64)
-    outputs: List[Tensor]  # and the output row each of them feeds, the same length; an output appears at most once
+    inputs: list[Tensor]  # per kernel offset (z-major over (dz, dy, dx)): the input rows it connects (int64)
+    outputs: list[Tensor]  # and the output row each of them feeds, the same length; an output appears at most once
     identity: int  # the offset that connects every site to itself (a submanifold kernel's centre; its lists are
     #                empty, as a GEMM without gather or scatter does it), -1 for none
     out_indices: Tensor  # K_out x 4 output sites
-    out_shape: List[int]
+    out_shape: list[int]
 
 
 def with_features(x: SparseTensor, features: Tensor) -> SparseTensor:
@@ -49,12 +49,12 @@ def with_features(x: SparseTensor, features: Tensor) -> SparseTensor:
     return SparseTensor(features, x.indices, x.spatial_shape, x.batch_size)
 
 
-def site_keys(indices: Tensor, spatial_shape: List[int]) -> Tensor:
+def site_keys(indices: Tensor, spatial_shape: list[int]) -> Tensor:
     """Linear int64 key of each (batch, z, y, x) site."""
     return _keys(indices[:, 0], indices[:, 1:], spatial_shape)
 
 
-def sites_from_keys(keys: Tensor, spatial_shape: List[int]) -> Tensor:
+def sites_from_keys(keys: Tensor, spatial_shape: list[int]) -> Tensor:
     d, h, w = spatial_shape[0], spatial_shape[1], spatial_shape[2]
     return torch.stack([keys // (d * h * w), (keys // (h * w)) % d, (keys // w) % h, keys % w], dim=1)
 
@@ -65,7 +65,7 @@ def kernel_offsets(kernel_size: int, device: torch.device) -> Tensor:
     return torch.stack(torch.meshgrid([r, r, r], indexing="ij"), dim=-1).reshape(-1, 3)
 
 
-def submanifold_rulebook(indices: Tensor, spatial_shape: List[int], kernel_size: int, lookup_cells: int = 1 << 24) -> Rulebook:
+def submanifold_rulebook(indices: Tensor, spatial_shape: list[int], kernel_size: int, lookup_cells: int = 1 << 24) -> Rulebook:
     """Pairs of a submanifold convolution (output sites = input sites), all offsets at once.
 
     Rows are looked up in a dense grid of the batch (site -> row, -1 where inactive): one random read per
@@ -108,24 +108,24 @@ def submanifold_rulebook(indices: Tensor, spatial_shape: List[int], kernel_size:
                   centre)
 
 
-def _pairs(inputs: Tensor, outputs: Tensor, counts: Tensor, out_indices: Tensor, out_shape: List[int], identity: int
+def _pairs(inputs: Tensor, outputs: Tensor, counts: Tensor, out_indices: Tensor, out_shape: list[int], identity: int
            ) -> Rulebook:
     """A Rulebook from the connected (input row, output row) pairs, by offset, and each offset's count."""
-    sizes: List[int] = counts.tolist()
+    sizes: list[int] = counts.tolist()
     return Rulebook(list(torch.split(inputs, sizes)), list(torch.split(outputs, sizes)), identity, out_indices,
                     out_shape)
 
 
-def _keys(batch: Tensor, zyx: Tensor, spatial_shape: List[int]) -> Tensor:
+def _keys(batch: Tensor, zyx: Tensor, spatial_shape: list[int]) -> Tensor:
     """site_keys of a batch vector (N) and sites (N x 3)."""
     return ((batch * spatial_shape[0] + zyx[:, 0]) * spatial_shape[1] + zyx[:, 1]) * spatial_shape[2] + zyx[:, 2]
 
 
-def sparse_conv_output_shape(spatial_shape: List[int], kernel_size: int, stride: int, padding: int) -> List[int]:
+def sparse_conv_output_shape(spatial_shape: list[int], kernel_size: int, stride: int, padding: int) -> list[int]:
     return [(s + 2 * padding - kernel_size) // stride + 1 for s in spatial_shape]
 
 
-def sparse_conv_rulebook(indices: Tensor, spatial_shape: List[int], kernel_size: int, stride: int, padding: int,
+def sparse_conv_rulebook(indices: Tensor, spatial_shape: list[int], kernel_size: int, stride: int, padding: int,
                          lookup_cells: int = 1 << 24) -> Rulebook:
     """Pairs of a regular sparse convolution; output sites sorted by (batch, z, y, x).
 
@@ -139,8 +139,8 @@ def sparse_conv_rulebook(indices: Tensor, spatial_shape: List[int], kernel_size:
         raise VxpError(f"sparse conv: grid {spatial_shape} is too small for kernel {kernel_size}, padding {padding}")
     n, k = indices.size(0), kernel_size
     r = torch.arange(k, device=indices.device)
-    outs: List[Tensor] = []
-    valids: List[Tensor] = []
+    outs: list[Tensor] = []
+    valids: list[Tensor] = []
     for axis in range(3):
         numerator = indices[:, axis + 1].unsqueeze(0) + padding - r.unsqueeze(1)  # k x N
         out = torch.div(numerator, stride, rounding_mode="floor")
@@ -156,7 +156,7 @@ def sparse_conv_rulebook(indices: Tensor, spatial_shape: List[int], kernel_size:
     return _pairs(flat % max(n, 1), outputs, connected.sum(1), sites_from_keys(out_keys, out_shape), out_shape, -1)
 
 
-def _unique_keys(keys: Tensor, batches: int, out_shape: List[int], lookup_cells: int) -> Tuple[Tensor, Tensor]:
+def _unique_keys(keys: Tensor, batches: int, out_shape: list[int], lookup_cells: int) -> tuple[Tensor, Tensor]:
     """(sorted distinct keys, index of each key among them), as torch.unique(keys, sorted, return_inverse)."""
     cells = batches * out_shape[0] * out_shape[1] * out_shape[2]
     if cells > lookup_cells:
@@ -170,7 +170,7 @@ def _unique_keys(keys: Tensor, batches: int, out_shape: List[int], lookup_cells:
     return unique, row.index_select(0, keys)
 
 
-def offset_matmul(source: Tensor, weight: Tensor, reads: List[Tensor], writes: List[Tensor], identity: int,
+def offset_matmul(source: Tensor, weight: Tensor, reads: list[Tensor], writes: list[Tensor], identity: int,
                   rows: int) -> Tensor:
     """out[writes[k]] += source[reads[k]] @ weight[k] for every offset k (weight: k^3 x C_in x C_out), plus
     source @ weight[identity] when an offset maps every row onto itself; out has `rows` rows."""
@@ -237,7 +237,7 @@ def _offset_matmul_with_backward(features: Tensor, weight: Tensor, rulebook: Rul
     return OffsetMatmul.apply(features, weight, rulebook)
 
 
-def apply_rulebook(features: Tensor, weight: Tensor, bias: Optional[Tensor], rulebook: Rulebook) -> Tensor:
+def apply_rulebook(features: Tensor, weight: Tensor, bias: Tensor | None, rulebook: Rulebook) -> Tensor:
     """Per kernel offset: gather the paired inputs -> GEMM with the offset's weight -> add into the paired outputs.
     weight: C_out x C_in x k x k x k."""
     per_offset = weight.permute(2, 3, 4, 1, 0).reshape(-1, weight.size(1), weight.size(0))  # k^3 x C_in x C_out
@@ -289,7 +289,7 @@ class SubMConv3d(_SparseConvBase):
     def rulebook(self, x: SparseTensor) -> Rulebook:
         return submanifold_rulebook(x.indices, x.spatial_shape, self.kernel_size)
 
-    def forward(self, x: SparseTensor, rulebook: Optional[Rulebook] = None) -> SparseTensor:
+    def forward(self, x: SparseTensor, rulebook: Rulebook | None = None) -> SparseTensor:
         """rulebook: one computed earlier for the same sites (layers on one grid share it), else built here."""
         self._check(x)
         return self._convolve(x, self.rulebook(x) if rulebook is None else rulebook)

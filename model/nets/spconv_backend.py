@@ -12,7 +12,6 @@ as ours share a Rulebook. spconv is imported on first use; the torch backend nee
 """
 
 import contextlib
-from typing import Optional
 
 import torch
 from torch import nn
@@ -113,7 +112,7 @@ class SubMConv3d(sparse_conv.SubMConv3d):
     def rulebook(self, x: SparseTensor) -> SpconvRulebook:
         return SpconvRulebook(x)
 
-    def forward(self, x: SparseTensor, rulebook: Optional[SpconvRulebook] = None) -> SparseTensor:
+    def forward(self, x: SparseTensor, rulebook: SpconvRulebook | None = None) -> SparseTensor:
         """rulebook: the stage's SpconvRulebook for these sites (filled by the first layer), else one of its own."""
         self._check(x)
         if x.features.size(0) == 0:  # spconv takes no empty tensor: ours, with its own rulebook

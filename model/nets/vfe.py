@@ -11,8 +11,6 @@ num_points), so padding changes neither the BatchNorm statistics nor the per-vox
 
 from __future__ import annotations
 
-from typing import List
-
 import torch
 from torch import Tensor, nn
 
@@ -48,9 +46,9 @@ class VFE(nn.Module):
         super().__init__()
         if len(channels) < 1 or any(c < 1 for c in channels):
             raise VxpError(f"VFE: channels must be positive widths, got {channels!r}")
-        self.voxel_size: List[float] = [float(v) for v in config.voxel_size]
-        self.range_min: List[float] = [float(v) for v in config.range_min]
-        layers: List[nn.Module] = []
+        self.voxel_size: list[float] = [float(v) for v in config.voxel_size]
+        self.range_min: list[float] = [float(v) for v in config.range_min]
+        layers: list[nn.Module] = []
         width = 6  # xyz + offset to the voxel centre
         for i, out in enumerate(channels):
             last = i == len(channels) - 1

@@ -15,7 +15,7 @@ spconv (`sparse_backend`, model/nets/spconv_backend.py), with the same parameter
 """
 
 from dataclasses import dataclass
-from typing import List, NamedTuple
+from typing import NamedTuple
 
 import torch
 from torch import Tensor, nn
@@ -140,7 +140,7 @@ class VoxelNetwork(nn.Module):
         super().__init__()
         layers = sparse_layers(sparse_backend)
         self.sparse_backend = sparse_backend
-        self.input_shape: List[int] = voxel.spatial_shape
+        self.input_shape: list[int] = voxel.spatial_shape
         self.vfe = VFE(voxel, config.vfe_channels)
         self.conv_input = SubMStage(config.vfe_channels[-1], (config.conv_input,), layers)
         self.encoder1 = SubMStage(config.conv_input, config.encoder1, layers)
@@ -150,10 +150,10 @@ class VoxelNetwork(nn.Module):
         self.encoder3 = SubMStage(config.encoder3[0], config.encoder3[1:], layers)
         self.conv_out = SparseConvBlock(config.encoder3[-1], config.out_channels, stride=2, layers=layers)
         self.out_channels = config.out_channels
-        self.output_shape: List[int] = self._output_shape(self.input_shape)
+        self.output_shape: list[int] = self._output_shape(self.input_shape)
 
     @staticmethod
-    def _output_shape(shape: List[int]) -> List[int]:
+    def _output_shape(shape: list[int]) -> list[int]:
         for stride in (2, 1, 2):  # encoder2, encoder3, conv_out
             shape = sparse_conv_output_shape(shape, KERNEL, stride, 1)
         return shape

@@ -15,7 +15,6 @@ Everything is tensor ops (no Python loop over points), so the module compiles wi
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import List, Tuple, Union
 
 import torch
 from torch import Tensor, nn
@@ -63,13 +62,13 @@ class Voxelizer(nn.Module):
 
     def __init__(self, config: VoxelConfig = VoxelConfig()):
         super().__init__()
-        self.range_min: List[float] = [float(v) for v in config.range_min]
-        self.voxel_size: List[float] = [float(v) for v in config.voxel_size]
-        self.grid_size: List[int] = [int(v) for v in config.grid_size]
+        self.range_min: list[float] = [float(v) for v in config.range_min]
+        self.voxel_size: list[float] = [float(v) for v in config.voxel_size]
+        self.grid_size: list[int] = [int(v) for v in config.grid_size]
         self.max_points = int(config.max_points)
         self.max_voxels = int(config.max_voxels)
 
-    def forward(self, points: Tensor) -> Tuple[Tensor, Tensor, Tensor]:
+    def forward(self, points: Tensor) -> tuple[Tensor, Tensor, Tensor]:
         """One cloud N x C (C >= 3) -> (voxels T x M x C, num_points T int64, coords T x 3 int64 (z, y, x))."""
         if points.dim() != 2 or points.size(1) < 3:
             raise VxpError("voxelize: points must be N x C with C >= 3 (x, y, z first), got shape " + str(points.shape))
@@ -101,13 +100,13 @@ class Voxelizer(nn.Module):
         return voxels, num_points, coords
 
     @torch.jit.export
-    def batch(self, clouds: List[Tensor]) -> Tuple[Tensor, Tensor, Tensor]:
+    def batch(self, clouds: list[Tensor]) -> tuple[Tensor, Tensor, Tensor]:
         """A list of clouds -> voxels concatenated in list order, num_points, coords T x 4 (batch, z, y, x)."""
         if len(clouds) == 0:
             raise VxpError("voxelize: the batch holds no point cloud")
-        all_voxels: List[Tensor] = []
-        all_counts: List[Tensor] = []
-        all_coords: List[Tensor] = []
+        all_voxels: list[Tensor] = []
+        all_counts: list[Tensor] = []
+        all_coords: list[Tensor] = []
         for b, cloud in enumerate(clouds):
             voxels, num_points, coords = self.forward(cloud)
             column = torch.full((coords.size(0), 1), b, dtype=torch.long, device=coords.device)
@@ -141,12 +140,12 @@ def _rank_within_group(group: Tensor) -> Tensor:
     return slot
 
 
-def as_cloud_list(clouds: Union[Tensor, List[Tensor]]) -> List[Tensor]:
+def as_cloud_list(clouds: Tensor | list[Tensor]) -> list[Tensor]:
     """The networks' input: one cloud or a list -> a list of N x 3 float32 (x, y, z; the VFE uses coordinates only)."""
     batch = [clouds] if isinstance(clouds, Tensor) else clouds
     if len(batch) == 0:
         raise VxpError("cloud network: expected at least one point cloud")
-    out: List[Tensor] = []
+    out: list[Tensor] = []
     for cloud in batch:
         if cloud.dim() != 2 or (cloud.size(1) != 3 and cloud.size(1) != 4):
             raise VxpError("cloud network: a point cloud must be N x 3 or N x 4, got shape " + str(cloud.shape))

@@ -16,18 +16,19 @@ import csv
 import json
 import random
 import time
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable, Iterable
+from typing import Any
 
 import numpy as np
 import torch
 from tqdm import tqdm
 
+from common.fsio import FolderInUse, FolderLock, atomic_file, remove_temporaries
 from model.errors import VxpError
 from model.nets.loaders import CHECKPOINT_NAME
 from model.train.loss_curve import plot_loss_curve
-from common.fsio import FolderInUse, FolderLock, atomic_file, remove_temporaries
 
 PRECISIONS = ("fp32", "bf16", "fp16")
 LOW_PRECISION = {"bf16": torch.bfloat16, "fp16": torch.float16}

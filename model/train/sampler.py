@@ -9,8 +9,8 @@ negatives. The paper words the rule as "more than 30% zero triplets"; that is a 
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass
-from typing import Iterable, Iterator, Sequence
 
 import numpy as np
 import torch

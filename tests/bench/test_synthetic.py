@@ -161,7 +161,7 @@ def test_condition_pairs_without_evaluated_queries_have_no_row() -> None:
     by_condition = {("day", "day"): MeanRecall(nan, float("nan"), 0, 0, 300),  # two towns' day runs: no shared place
                     ("night", "day"): MeanRecall(np.array([10.0, 20.0]), 30.0, 1, 300, 0)}
     evaluation = Evaluation(MeanRecall(np.array([10.0, 20.0]), 30.0, 1, 300, 0), by_condition)
-    text = "\n".join(condition_rows([{m: evaluation for m in MODES}]))
+    text = "\n".join(condition_rows([dict.fromkeys(MODES, evaluation)]))
     assert "| night -> day | 10.0 / 30.0 |" in text
     assert "day -> day" not in text and "n/a" not in text
 

@@ -12,7 +12,6 @@ from model.nets.cattaneo_network import CattaneoNetwork, CattaneoNetworkConfig, 
 from model.nets.image_network import ImageNetworkConfig, ProjectionHead
 from model.nets.liploc_network import RangeImageNetworkConfig, build_range_image_network
 from model.nets.netvlad import NetVLAD
-from model.nets.range_image import RangeImageConfig
 from model.nets.voxel_network import VoxelNetworkConfig
 from model.nets.voxelize import VoxelConfig
 from tests.paths import KITTI_OBJECT

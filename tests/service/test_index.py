@@ -9,8 +9,8 @@ import faiss
 import numpy as np
 import pytest
 
-from service.errors import ConfigError
 from common.fsio import remove_temporaries, write_atomic
+from service.errors import ConfigError
 from service.index import HNSW_EF_SEARCH, IVF_MIN_PLACES, MapIndex, build_index, index_ids
 from service.store import Pose, Store
 

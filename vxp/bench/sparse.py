@@ -20,6 +20,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from common.report import command, table, write_report
 from model.config import load_config
 from model.errors import VxpError
 from model.nets.sparse_conv import SparseTensor
@@ -28,8 +29,6 @@ from model.nets.voxel_network import SubMStage, VoxelNetwork
 from model.nets.voxelize import Voxelizer
 from model.train import RunConfig
 from vxp.bench import machine
-
-from common.report import command, table, write_report
 
 KITTI_SCANS = Path(__file__).resolve().parents[2] / "tests" / "data" / "kitti_object" / "velodyne"
 

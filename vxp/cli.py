@@ -18,14 +18,28 @@ from model.errors import VxpError
 SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "synth": ("model.synth.cli", "generate a synthetic town place dataset (camera + LiDAR, several runs)"),
     "show": ("model.data.cli", "validate a place dataset and print its summary"),
-    "split": ("model.data.validation", "write a validation dataset: the test places removed, validation regions in the training area"),
-    "merge": ("model.data.merge", "merge place datasets (towns, cities) into one for training, each kept apart in space"),
+    "split": (
+        "model.data.validation",
+        "write a validation dataset: the test places removed, validation regions in the training area",
+    ),
+    "merge": (
+        "model.data.merge", "merge place datasets (towns, cities) into one for training, each kept apart in space"
+    ),
     "train": ("model.train.cli", "train a run on a place dataset: one stage (image, local, global, liploc) or all"),
     "eval": ("model.eval.evaluate", "evaluate a trained run: 2D-3D, 3D-2D, 2D-2D, 3D-3D Recall@N and Recall@1%"),
     "serve": ("vxp.demo", "run the retrieval service over an artifact folder and a map store (--demo: a ready demo)"),
-    "bench": ("vxp.bench", "run a benchmark (synthetic, training, encoders, service, jpeg, georef, sensitivity, sparse, gpu) and write its report under benchmarks/"),
+    "bench": (
+        "vxp.bench",
+        (
+            "run a benchmark (synthetic, training, encoders, service, jpeg, georef, sensitivity, sparse, gpu)"
+            " and write its report under benchmarks/"
+        ),
+    ),
     "export": ("export.cli", "turn a trained run into the artifact folder the service loads, checking parity"),
-    "convert": ("model.convert.cli", "convert a downloaded dataset (kitti, oxford, vivid, nuscenes, kitti360) into a place dataset"),
+    "convert": (
+        "model.convert.cli",
+        "convert a downloaded dataset (kitti, oxford, vivid, nuscenes, kitti360) into a place dataset",
+    ),
     "georef": ("vxp.georef", "cut per-pose LiDAR scans out of georeferenced LAS/LAZ/PLY tiles into a bulk archive"),
 }
 
@@ -37,7 +51,7 @@ TRAIN_IMPORTS = frozenset({"scipy", "yaml", "tqdm", "matplotlib", "open3d", "onn
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="vxp", description="VXP camera-LiDAR place recognition.")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
-    for name, (module, help_text) in SUBCOMMANDS.items():
+    for name, (_, help_text) in SUBCOMMANDS.items():
         # argparse %-formats an argument's help (not a description): a literal % is %% there
         sub.add_parser(name, help=help_text.replace("%", "%%"), description=help_text)
     return parser

@@ -40,7 +40,8 @@ DEMO_TOWN_SEED = 7  # not a training town of demo/artifacts (demo/README.md list
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     service_cli.add_arguments(parser)
     parser.add_argument("--demo", action="store_true",
-                        help="serve demo/artifacts with a map of a synthetic run (generated on first start into .demo/)")
+                        help="serve demo/artifacts with a map of a synthetic run"
+                             " (generated on first start into .demo/)")
 
 
 def _seed_archive(town: Path, archive: Path) -> None:
@@ -57,7 +58,8 @@ def _seed_archive(town: Path, archive: Path) -> None:
             s = ds.samples[i]
             name = f"clouds/{s.cloud.name}"
             tar.add(s.cloud, arcname=name)
-            writer.writerow([name, s.northing, s.easting, s.height, s.yaw, s.timestamp_us * 1e-6, json.dumps({"run": s.run, "condition": s.condition})])
+            tags = json.dumps({"run": s.run, "condition": s.condition})
+            writer.writerow([name, s.northing, s.easting, s.height, s.yaw, s.timestamp_us * 1e-6, tags])
         add_tar_member(tar, "places.csv", rows.getvalue().encode())
     tmp.replace(archive)
 

@@ -46,7 +46,8 @@ TAR_MODES = {".tar": "w", ".tar.gz": "w:gz", ".tgz": "w:gz", ".tar.bz2": "w:bz2"
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("tiles", nargs="+", type=Path, metavar="TILE_OR_DIR",
-                        help="georeferenced tiles (LAS/LAZ/PLY, x = easting, y = northing, z = height), or folders of them")
+                        help="georeferenced tiles (LAS/LAZ/PLY, x = easting, y = northing, z = height),"
+                             " or folders of them")
     parser.add_argument("--trajectory", type=Path, required=True, metavar="CSV",
                         help="northing,easting,height,yaw[,timestamp][,tags]: the LiDAR's pose per place (yaw:"
                              " heading of its x axis, counter-clockwise from grid east, radians)")
@@ -57,7 +58,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                      help="artifact folder whose manifest's cloud_encoder.point_cloud_range is the cut's box")
     box.add_argument("--range", type=float, nargs=6, metavar=("X0", "Y0", "Z0", "X1", "Y1", "Z1"),
                      help="the cut's box in the LiDAR frame, metres (x_min y_min z_min x_max y_max z_max)")
-    parser.add_argument("--virtual-lidar", type=float, nargs=4, metavar=("BEAMS", "TOP_DEG", "BOTTOM_DEG", "AZIMUTH_STEPS"),
+    parser.add_argument("--virtual-lidar", type=float, nargs=4,
+                        metavar=("BEAMS", "TOP_DEG", "BOTTOM_DEG", "AZIMUTH_STEPS"),
                         help="keep what the LiDAR the model was trained with would see from each pose (the nearest"
                              " point per beam and azimuth step), as a map's virtual_lidar profile does;"
                              " e.g. 32 10.67 -30.67 1024 for the synthetic town's (default: every point)")

@@ -123,43 +123,62 @@ def image_variants(encoder: ImageEncoder, onnx_path: Path, work: Path, threads: 
         (f"ORT fp32, basic graph opts, {threads} thread(s)", ort(onnx_path, threads, "basic")),
         (f"ORT fp32, all graph opts, {threads} thread(s)", ort(onnx_path, threads)),
         (f"ORT fp32, all graph opts, {other} thread(s)", ort(onnx_path, other)),
-        ("ORT int8 dynamic MatMul/Gemm (uint8 weights)", ort(quantize_dynamic(onnx_path, work / "u8.onnx", "uint8"), threads)),
-        ("ORT int8 dynamic MatMul/Gemm (int8 weights)", ort(quantize_dynamic(onnx_path, work / "s8.onnx", "int8"), threads)),
+        (
+            "ORT int8 dynamic MatMul/Gemm (uint8 weights)",
+            ort(quantize_dynamic(onnx_path, work / "u8.onnx", "uint8"), threads),
+        ),
+        (
+            "ORT int8 dynamic MatMul/Gemm (int8 weights)",
+            ort(quantize_dynamic(onnx_path, work / "s8.onnx", "int8"), threads),
+        ),
     ]
     if calibration is not None:
         static = quantize_static(onnx_path, work / "qdq.onnx", calibration)
-        variants.append((f"ORT int8 static QDQ, Conv included ({len(calibration)} training images)", ort(static, threads)))
+        name = f"ORT int8 static QDQ, Conv included ({len(calibration)} training images)"
+        variants.append((name, ort(static, threads)))
     return variants
 
 
-def time_images(variants: list[ImageVariant], images: np.ndarray, warmup: int, repeats: int, progress: bool) -> list[Timing]:
+def time_images(
+    variants: list[ImageVariant], images: np.ndarray, warmup: int, repeats: int, progress: bool
+) -> list[Timing]:
     reference = variants[0][1](images)
     rows = []
     for name, encode in tqdm(variants, desc="image variants", unit="variant", disable=not progress, leave=False):
         agreement = float(cosine(encode(images), reference).min())
-        median_ms, p95_ms = latency(lambda: encode(images[:1]), warmup, repeats)
+        median_ms, p95_ms = latency(lambda encode=encode: encode(images[:1]), warmup, repeats)
         rows.append(Timing(name, median_ms, p95_ms, agreement))
     return rows
 
 
-def time_clouds(eager: CloudNetwork, scripted: torch.jit.ScriptModule, scan: torch.Tensor, warmup: int, repeats: int) -> list[Timing]:
+def time_clouds(
+    eager: CloudNetwork, scripted: torch.jit.ScriptModule, scan: torch.Tensor, warmup: int, repeats: int
+) -> list[Timing]:
     with torch.inference_mode():
         agreement = float(cosine(scripted(scan).numpy()[None], eager(scan).numpy()).min())
         rows = []
-        for name, call, agree in (("eager PyTorch", lambda: eager(scan), 1.0), ("TorchScript", lambda: scripted(scan), agreement)):
+        calls = (("eager PyTorch", lambda: eager(scan), 1.0), ("TorchScript", lambda: scripted(scan), agreement))
+        for name, call, agree in calls:
             median_ms, p95_ms = latency(call, warmup, repeats)
             rows.append(Timing(name, median_ms, p95_ms, agree))
     return rows
 
 
-def recall_changes(run_dir: Path, dataset: PlaceDataset, variants: list[ImageVariant], width: int, height: int, progress: bool) -> dict[str, tuple[float, float]]:
+def recall_changes(
+    run_dir: Path, dataset: PlaceDataset, variants: list[ImageVariant], width: int, height: int, progress: bool
+) -> dict[str, tuple[float, float]]:
     """Per variant, (2D-3D R@1, 3D-2D R@1) with its image descriptors against the run's stage-3 cloud descriptors."""
     clouds = run_descriptors(run_dir, dataset, "cloud", progress)  # cached in RUN/eval like `vxp eval`'s
     runs = {run: RunSamples.from_dataset(dataset, run) for run in dataset.runs}
-    images = {run: ImageCache(dataset, dataset.run_indices(run), width, height, progress=False).images for run in dataset.runs}
+    images = {
+        run: ImageCache(dataset, dataset.run_indices(run), width, height, progress=False).images
+        for run in dataset.runs
+    }
     out = {}
     for name, encode in tqdm(variants, desc="recall per variant", unit="variant", disable=not progress, leave=False):
-        described = {run: np.concatenate([encode(x[i : i + 32]) for i in range(0, len(x), 32)]) for run, x in images.items()}
+        described = {
+            run: np.concatenate([encode(x[i : i + 32]) for i in range(0, len(x), 32)]) for run, x in images.items()
+        }
         r_2d3d = evaluate_run_pairs(described, clouds, runs, dataset.header.eval, progress=False).mean.recall_at[0]
         r_3d2d = evaluate_run_pairs(clouds, described, runs, dataset.header.eval, progress=False).mean.recall_at[0]
         out[name] = (float(r_2d3d), float(r_3d2d))
@@ -172,7 +191,9 @@ def kitti_scan_and_camera(kitti: Path) -> tuple[torch.Tensor, Calibration]:
     scan_path = kitti / "velodyne" / "000000.bin"
     for path in (calib_path, scan_path):
         if not path.is_file():
-            raise VxpError(f"bench encoders: {path} is missing; pass --kitti DIR, a KITTI object folder with calib/ and velodyne/")
+            raise VxpError(
+                f"bench encoders: {path} is missing; pass --kitti DIR, a KITTI object folder with calib/ and velodyne/"
+            )
     raw = parse_calib(calib_path)
     calibration = camera2_calibration(raw, object_lidar_to_camera2(raw, calib_path), 1242, 375, calib_path)
     return torch.from_numpy(load_cloud(scan_path)), calibration
@@ -224,7 +245,10 @@ def run(args: argparse.Namespace) -> int:
         work = Path(tmp)
         kitti, kitti_camera = kitti_scan_and_camera(args.kitti)
         synthetic = synthetic_scan(work)
-        scans = {f"synthetic 32-beam scan ({len(synthetic)} pts)": synthetic, f"KITTI 64-beam scan ({len(kitti)} pts)": kitti}
+        scans = {
+            f"synthetic 32-beam scan ({len(synthetic)} pts)": synthetic,
+            f"KITTI 64-beam scan ({len(kitti)} pts)": kitti,
+        }
         sections, recall, images = _cpu_preset_sections(args, run_dir, dataset, scans, work, with_bf16, progress)
         sections.update(_paper_sections(args, images, scans, kitti_camera, work, with_bf16, progress))
     line = report.command("vxp bench encoders", args.artifacts, "--threads", args.threads, "--repeats", args.repeats,
@@ -241,11 +265,16 @@ def _cpu_preset_sections(
     """The artifact's own networks: eager from the run, exported from the folder. Also returns the real images."""
     image_net, image_cfg = load_image_network(run_dir)
     calibration = calibration_images(dataset, image_cfg.image_width, image_cfg.image_height)
-    variants = image_variants(ImageEncoder(image_net).eval(), args.artifacts / IMAGE_FILE, work, args.threads, with_bf16,
-                              calibration)
+    variants = image_variants(
+        ImageEncoder(image_net).eval(), args.artifacts / IMAGE_FILE, work, args.threads, with_bf16, calibration
+    )
     images = sample_images(dataset, args.agreement_images, image_cfg.image_width, image_cfg.image_height)
     sections = {"image, CPU preset": time_images(variants, images, args.warmup, args.repeats, progress)}
-    recall = recall_changes(run_dir, dataset, variants, image_cfg.image_width, image_cfg.image_height, progress) if args.recall else {}
+    recall = (
+        recall_changes(run_dir, dataset, variants, image_cfg.image_width, image_cfg.image_height, progress)
+        if args.recall
+        else {}
+    )
     cloud_net = load_cloud_network(checkpoint_path(run_dir, GLOBAL_STAGE))
     scripted = torch.jit.load(str(args.artifacts / CLOUD_FILE)).eval()
     for name, scan in scans.items():
@@ -281,17 +310,26 @@ def write_report(
         "",
         f"Command: `{command}` ({seconds:.0f} s).",
         f"Machine: {machine()}; 1-minute load average {load:.1f} when the run started (the cores are shared).",
-        f"Artifact: run `{manifest['source']['run']}`, model_hash `{manifest['model_hash'][:16]}`,"
-        f" image {manifest['image_encoder']['width']} x {manifest['image_encoder']['height']}.",
-        "Latency of one-sample calls (batch 1) after warm-up; agreement = minimum cosine vs eager fp32 on real images"
-        " of the run's dataset (resized for the paper-size network); paper-size networks have random weights.",
+        (
+            f"Artifact: run `{manifest['source']['run']}`, model_hash `{manifest['model_hash'][:16]}`,"
+            f" image {manifest['image_encoder']['width']} x {manifest['image_encoder']['height']}."
+        ),
+        (
+            "Latency of one-sample calls (batch 1) after warm-up; agreement = minimum cosine vs eager fp32 on real"
+            " images of the run's dataset (resized for the paper-size network);"
+            " paper-size networks have random weights."
+        ),
         "",
         "## Floor: measured matmul throughput (1024 x 1024 x 1024, torch.matmul)",
         "",
         f"fp32: {fp32:.1f} GFLOP/s; bf16: {bf16:.1f} GFLOP/s. ViT-S/8 at 224 is ~{VIT_S8_GFLOP:.0f} GFLOP per image,"
         f" so fp32 needs at least {VIT_S8_GFLOP / fp32 * 1e3:.0f} ms"
         f" and bf16 {VIT_S8_GFLOP / bf16 * 1e3:.0f} ms per image at these rates."
-        + ("" if bf16 > fp32 else " bf16 is slower than fp32 here (no bf16 matrix units), so the bf16 variants are not timed."),
+        + (
+            ""
+            if bf16 > fp32
+            else " bf16 is slower than fp32 here (no bf16 matrix units), so the bf16 variants are not timed."
+        ),
     ]
     for title, rows in sections.items():
         base = rows[0].median_ms
@@ -318,7 +356,8 @@ def _verdict(rows: list[Timing], fp32: float) -> str:
     speedup = rows[0].median_ms / best.median_ms
     met = best.median_ms <= TARGET_P50_MS and speedup >= TARGET_SPEEDUP
     return (
-        f"Fastest: {best.name}, p50 {best.median_ms:.0f} ms, {speedup:.2f}x eager fp32 (agreement {best.agreement:.6f})."
+        f"Fastest: {best.name}, p50 {best.median_ms:.0f} ms, {speedup:.2f}x eager fp32"
+        f" (agreement {best.agreement:.6f})."
         f" Target p50 <= {TARGET_P50_MS:.0f} ms and >= {TARGET_SPEEDUP:.0f}x: {'met' if met else 'not met'}."
         f" At the measured fp32 matmul rate, {VIT_S8_GFLOP:.0f} GFLOP take {VIT_S8_GFLOP / fp32 * 1e3:.0f} ms;"
         f" the target needs {VIT_S8_GFLOP / TARGET_P50_MS * 1e3:.0f} GFLOP/s."

@@ -261,7 +261,8 @@ def stage_parity(
             return None, error_text(err)
 
     chosen, reference, failure, tried = None, None, None, 0
-    for tried, batch in enumerate(batches, 1):
+    for batch in batches:
+        tried += 1  # counted here: `batches` may be a generator, so the note cannot take its len
         reference, failure = attempt(
             lambda b=batch: output_and_gradients(net, lambda p: forward_backward(b, p), "fp32"))
         if failure is not None or any(g is not None and bool(g.any()) for g in reference[1]):
@@ -303,7 +304,9 @@ def image_stage_steps(
     scalers = grad_scalers(device)
 
     def load(position: int, batch: list[int]) -> tuple[torch.Tensor, ...]:
-        return prepare_image_batch(dataset, images, cfg.train_image.augment, batch_generator(cfg.seed, 0, position), batch)
+        return prepare_image_batch(
+            dataset, images, cfg.train_image.augment, batch_generator(cfg.seed, 0, position), batch
+        )
 
     def forward(batch: tuple[torch.Tensor, ...], precision: str) -> tuple[torch.Tensor, torch.Tensor]:
         descriptors, loss, _ = image_forward(net, batch, cfg.train_image.margin, precision, device)
@@ -332,7 +335,9 @@ def cloud_stage_steps(
     local_scalers = grad_scalers(device)
 
     def local_load(position: int, batch: np.ndarray) -> tuple:
-        return prepare_local_batch(dataset, images, net, cfg.train_local.augment, batch_generator(cfg.seed, 0, position), batch)
+        return prepare_local_batch(
+            dataset, images, net, cfg.train_local.augment, batch_generator(cfg.seed, 0, position), batch
+        )
 
     def local_output(batch: tuple, precision: str) -> tuple[torch.Tensor, torch.Tensor]:
         projected, loss = local_forward(net, teacher, batch, precision, device)

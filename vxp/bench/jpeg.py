@@ -95,9 +95,9 @@ def run(args: argparse.Namespace) -> int:
     lines = ["# JPEG draft decode: retrieval through the service's decode, whole against draft", "",
              f"Command: `{line}`",
              f"Date: {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}; machine: {machine()}.",
-             f"Dataset: {dataset.header.name} ({len(dataset)} samples, {len(dataset.runs)} runs); 2D-3D: image queries"
-             f" (JPEG quality 90 at each size, through the service's decode, fit and ONNX encoder) against the"
-             f" artifacts' cloud descriptors; R@1% = R@{one_percent_k(database)}. Mean over the dataset's run pairs.",
+             (f"Dataset: {dataset.header.name} ({len(dataset)} samples, {len(dataset.runs)} runs); 2D-3D: image queries"
+              f" (JPEG quality 90 at each size, through the service's decode, fit and ONNX encoder) against the"
+              f" artifacts' cloud descriptors; R@1% = R@{one_percent_k(database)}. Mean over the dataset's run pairs."),
              "", *table(["JPEG size", "decode scale (draft)", "whole R@1", "draft R@1", "change", "whole R@1%",
                          "draft R@1%", "lowest cosine, draft vs whole"], table_rows, align="llrrrrrr")]
     print(write_report(args.out, lines))

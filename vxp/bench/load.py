@@ -318,9 +318,9 @@ def report(results: dict[str, dict[str, tuple[Outcome, Outcome]]], bare: dict[st
                     "p50 / bare encode", "p50 / (decode + encode)", "server ms", "server CPU ms"], lone,
                    align="llrrrrrrrlr")
     lines += ["", f"## {clients} concurrent clients for {seconds:g} s", "",
-              "Each client its own connection, requests back to back; throughput counts the successful ones. CPU: ms of"
-              " CPU time per request (user + system) of the server process and of the load generator (this process),"
-              " whose sum over 2 cores bounds the throughput.", ""]
+              ("Each client its own connection, requests back to back; throughput counts the successful ones. CPU: ms"
+               " of CPU time per request (user + system) of the server process and of the load generator (this"
+               " process), whose sum over 2 cores bounds the throughput."), ""]
     load = []
     for path, kinds in results.items():
         for kind, (_, loaded) in kinds.items():

@@ -212,8 +212,8 @@ def run(args: argparse.Namespace) -> int:
                " samples."), "",
               *table(["method", "interval (m)", *CROSS_MODAL, "positives' range (m)", "positives per query"],
                      [[name, f"{interval:g}", *(mean_cells([r.recall[m] for r in rows]) for m in CROSS_MODAL),
-                       f"{min(r.positive_range_m[0] for r in rows):.1f} -"
-                       f" {max(r.positive_range_m[1] for r in rows):.1f}",
+                       (f"{min(r.positive_range_m[0] for r in rows):.1f} -"
+                        f" {max(r.positive_range_m[1] for r in rows):.1f}"),
                        f"{np.mean([r.positives_per_query for r in rows]):.1f}"]
                       for name, by_interval in sampling.items() for interval, rows in by_interval.items()])]
     curves = {name: {x: {m: [r.recall[m] for r in rows] for m in CROSS_MODAL} for x, rows in by_interval.items()}
@@ -222,9 +222,9 @@ def run(args: argparse.Namespace) -> int:
     lines += ["", f"![sampling]({picture.relative_to(args.out.parent).as_posix()})"]
     if offsets:
         lines += ["", "## (b) Camera-LiDAR offset of the rig", "",
-                  "Each town generated with `vxp synth --scan-offset M` (a sample's scan up to M m along the route from"
-                  " its image), evaluated whole (every sample a query against every other run); R@1 / R@1%, mean"
-                  " over the method's runs.", "",
+                  ("Each town generated with `vxp synth --scan-offset M` (a sample's scan up to M m along the route"
+                   " from its image), evaluated whole (every sample a query against every other run); R@1 / R@1%,"
+                   " mean over the method's runs."), "",
                   *table(["method", "scan offset (m)", *CROSS_MODAL],
                          [[name, f"{offset:g}", *(mean_cells(recall[m]) for m in CROSS_MODAL)]
                           for name, by_offset in offsets.items() for offset, recall in sorted(by_offset.items())])]

@@ -128,7 +128,8 @@ def faiss_rows(sizes: list[int], dim: int, queries: int) -> list[dict[str, objec
                 rows.append({"places": n, "kind": kind, "setting": label, "build_s": build, "index": name,
                              "p50_ms": 1e3 * np.percentile(times, 50), "p95_ms": 1e3 * np.percentile(times, 95),
                              "recall": recall})
-                tqdm.write(f"{kind} {label} n={n}: build {build:.1f} s, p50 {rows[-1]['p50_ms']:.3f} ms, recall@1 {recall:.3f}")
+                tqdm.write(f"{kind} {label} n={n}: build {build:.1f} s, p50 {rows[-1]['p50_ms']:.3f} ms,"
+                           f" recall@1 {recall:.3f}")
             del index
     return rows
 
@@ -178,7 +179,9 @@ def http_rows(artifacts: Path, http_queries: int, clients: int) -> list[dict[str
                                 data={"northing": float(rng.uniform(0, 1000)), "easting": 0.0},
                                 headers=headers).raise_for_status()
                 rows = []
-                for modality, make in (("image (JPEG)", image), ("cloud (.bin, 20k points uniform in the range box: the worst case, ~every point its own voxel)", cloud)):
+                worst_cloud = ("cloud (.bin, 20k points uniform in the range box: the worst case,"
+                               " ~every point its own voxel)")
+                for modality, make in (("image (JPEG)", image), (worst_cloud, cloud)):
                     files = [make(10_000 + i) for i in range(http_queries)]
                     times = [_timed_query(client, data) for data in tqdm(files, desc=modality, leave=False)]
                     rows.append({"query": modality, "p50_ms": 1e3 * np.percentile(times, 50),
@@ -234,7 +237,8 @@ def report(faiss_table: list[dict[str, object]], http_table: list[dict[str, obje
              f"Written by `{line}` on {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}, CPU only.", "",
              "## FAISS search per query (one query at a time, synthetic clustered descriptors)", "",
              "Target: a 1M-place map answers in <= 5 ms per query (search alone) with recall@1 >= 0.99 vs exact.", "",
-             "Each index is built once; the search breadth is then varied on it (\"(service)\": the service's setting).", "",
+             ("Each index is built once; the search breadth is then varied on it"
+              " (\"(service)\": the service's setting)."), "",
              *table(["places", "kind", "FAISS index", "search breadth", "build s", "p50 ms", "p95 ms",
                      "recall@1 vs exact"],
                     [[f"{row['places']:,}", row["kind"], row["index"], row["setting"], f"{row['build_s']:.1f}",
@@ -291,10 +295,12 @@ def run_http(args: argparse.Namespace) -> int:
                       for p, env in (args.paths if args.url is None else []))
     header = [f"Command: `vxp bench service --http {' '.join(_load_options(args))}`",
               f"Date: {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}; machine: {machine()}.",
-              f"Server: {server}. Load generator: this benchmark's process (asyncio, one connection per client), on the"
-              " same machine.", f"Paths: {paths or 'the running service'}.",
-              f"Queries: image, the 3 KITTI frames and their mirror images as {args.image_size[0]} x {args.image_size[1]}"
-              " JPEG (quality 90); cloud, the 3 KITTI scans (.bin, xyzi); descriptor, random vectors; k = 5."]
+              (f"Server: {server}. Load generator: this benchmark's process (asyncio, one connection per client),"
+               " on the same machine."),
+              f"Paths: {paths or 'the running service'}.",
+              (f"Queries: image, the 3 KITTI frames and their mirror images as {args.image_size[0]} x"
+               f" {args.image_size[1]} JPEG (quality 90); cloud, the 3 KITTI scans (.bin, xyzi); descriptor, random"
+               " vectors; k = 5.")]
     print(write_report(out, load_report(results, bare, header, args.clients, args.seconds)))
     return 0
 
@@ -305,7 +311,8 @@ def _load_options(args: argparse.Namespace) -> list[str]:
                 f"--image-size {args.image_size[0]}x{args.image_size[1]}", f"--kinds {' '.join(args.kinds)}"]
     if not args.url:
         options += ["--paths " + " ".join(p if p in PATHS and env == PATHS[p] else
-                                          f"{p}:{','.join(f'{k}={v}' for k, v in env.items())}" for p, env in args.paths),
+                                          f"{p}:{','.join(f'{k}={v}' for k, v in env.items())}"
+                                          for p, env in args.paths),
                     f"--places {args.places}"]
     return options + ([command("--out", args.out)] if args.out else [])
 

@@ -168,9 +168,9 @@ def report(tables: dict[str, tuple[list[Row], str]], args: argparse.Namespace, m
     lines = ["# Sparse convolutions: this project's layers against spconv (CPU)", "",
              f"Command: `{line}`",
              f"Date: {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}; machine: {machine}.",
-             f"Input: {args.scans} real KITTI scan(s) (tests/data/kitti_object) voxelised by the preset; each layer on"
-             " the input it has in the network, the same weights on both backends; ms, median of the rounds; ratio ="
-             " ours / spconv (below 1: ours faster). Sites: the layer's input sites.", ""]
+             (f"Input: {args.scans} real KITTI scan(s) (tests/data/kitti_object) voxelised by the preset; each layer"
+              " on the input it has in the network, the same weights on both backends; ms, median of the rounds;"
+              " ratio = ours / spconv (below 1: ours faster). Sites: the layer's input sites."), ""]
     for preset, (rows, voxels) in tables.items():
         lines += [f"## Preset `{preset}` ({voxels})", "",
                   *table(["layer", "sites", "ours fwd", "spconv fwd", "ratio", "ours fwd+bwd", "spconv fwd+bwd",

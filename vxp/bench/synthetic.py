@@ -12,9 +12,9 @@ and the paper's baselines, each with its method's preset for the study's (model/
 - liploc: LIP-Loc (2024), both encoders trained together with the CLIP loss,
 and evaluate every variant in all four modes on the test regions. `--cloud-seeds` repeats the cross-modal
 variants with other training seeds (on the same image network, except LIP-Loc's, which trains its own), since a
-single run of them moves by several points with float rounding alone. Finished stages are reused, so an interrupted study resumes.
-Nothing is tuned on the test regions: every value comes from the preset (`cpu`, or `--preset`, e.g. `cpu-wide`,
-with `--set` overrides).
+single run of them moves by several points with float rounding alone. Finished stages are reused, so an interrupted
+study resumes. Nothing is tuned on the test regions: every value comes from the preset (`cpu`, or `--preset`, e.g.
+`cpu-wide`, with `--set` overrides).
 
 Generalisation (the protocol that matters to a user, who queries streets training never saw): `--train-towns`
 trains on several towns (generated from those seeds, merged by model/data/merge.py: the in-town protocol then
@@ -104,7 +104,8 @@ def variant_preset(variant: Variant, preset: str) -> str:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--data", type=Path, default=Path("data/town-small"), help="synthetic town folder (made if missing)")
+    parser.add_argument("--data", type=Path, default=Path("data/town-small"),
+                        help="synthetic town folder (made if missing)")
     parser.add_argument("--runs", type=Path, default=Path("runs/bench-synthetic"), help="folder for the run folders")
     parser.add_argument("--out", type=Path, default=Path("benchmarks/synthetic.md"), help="report to write")
     parser.add_argument("--seed", type=int, default=0, help="town and training seed")
@@ -124,7 +125,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--variants", nargs="+", choices=list(VARIANTS), default=list(VARIANTS),
                         help="variants to train now (several processes can share the work); the report covers every "
                         "variant whose training has finished")
-    parser.add_argument("--report-only", action="store_true", help="train nothing: evaluate the finished runs and write the report")
+    parser.add_argument("--report-only", action="store_true",
+                        help="train nothing: evaluate the finished runs and write the report")
     parser.add_argument("--device", default="auto", help=f"where to train and evaluate: {DEVICE_HELP}")
     parser.add_argument("--quiet", action="store_true", help="no progress bars")
 
@@ -326,7 +328,8 @@ def held_out_lines(title: str, note: str, towns: dict[int, dict[str, dict[str, E
     run name -> evaluation."""
     if not towns:
         return []
-    done = {v: [(seed, town, results[name]) for name, seed in runs_ for town, results in towns.items() if name in results]
+    done = {v: [(seed, town, results[name])
+                for name, seed in runs_ for town, results in towns.items() if name in results]
             for v, runs_ in seeds.items()}
     done = {v: rows for v, rows in done.items() if rows}
     lines = ["", f"## {title}", "", note, "",
@@ -339,7 +342,8 @@ def held_out_lines(title: str, note: str, towns: dict[int, dict[str, dict[str, E
                             for variant, rows in done.items() for seed, town, e in rows])]
     if "vxp" in done:
         vxp = [e for _, _, e in done["vxp"]]
-        caption = f"VXP per condition pair, mean over {len(vxp)} town-and-seed evaluation(s) (query -> database; R@1 / R@1%):"
+        caption = (f"VXP per condition pair, mean over {len(vxp)} town-and-seed evaluation(s)"
+                   " (query -> database; R@1 / R@1%):")
         lines += ["", caption, "", *condition_rows(vxp)]
     return lines
 
@@ -385,8 +389,9 @@ def write_report(
         "",
         f"Command: `{command}`",
         f"Machine: {machine()}.",
-        ("Protocol: queries are the query run's samples inside the training towns' test regions, the database is the whole other run;"
-        " every ordered pair of different runs, averaged (model/eval/recall.py). Positives within 20 m and 0.5 rad."),
+        ("Protocol: queries are the query run's samples inside the training towns' test regions, the database is"
+         " the whole other run; every ordered pair of different runs, averaged (model/eval/recall.py). Positives"
+         " within 20 m and 0.5 rad."),
         "",
         "## In-town: the training towns' test regions (mean over run pairs; R@1 / R@1%, percent)",
         "",
@@ -408,8 +413,9 @@ def write_report(
     lines += list(held_out)
     if fits:
         lines += ["", "## How well the cloud descriptor copies the image descriptor", "",
-                  ("R^2 of each sample's cloud descriptor against its image descriptor (1: a copy, 0: no better than the"
-                  " image descriptors' mean) and the spread ratio (cloud over image per-dimension standard deviation)."),
+                  ("R^2 of each sample's cloud descriptor against its image descriptor (1: a copy, 0: no better than"
+                   " the image descriptors' mean) and the spread ratio (cloud over image per-dimension standard"
+                   " deviation)."),
                   "", *report.table(["variant", "R^2 training samples", "R^2 test regions", "spread training",
                                      "spread test"],
                                     [[name, f"{fit['training samples'][0]:.3f}", f"{fit['test regions'][0]:.3f}",
@@ -434,10 +440,12 @@ def write_report(
         lines += ["", f"Generating the town took {synth_s:.0f} s."]
     if missing:
         lines += ["", f"Not trained yet (the study resumes where it stopped): {', '.join(missing)}."]
-    lines += ["", "Per-run details: `RUN/eval/results.md`, recall curves `RUN/eval/recall_at_k.png`, loss curves `RUN/<stage>/loss_curve.png`."]
+    lines += ["", ("Per-run details: `RUN/eval/results.md`, recall curves `RUN/eval/recall_at_k.png`,"
+                   " loss curves `RUN/<stage>/loss_curve.png`.")]
     relative = [p.relative_to(path.parent).as_posix() for p in pictures]
     if relative:
-        lines += ["", "## Pictures", "", "Copies of the VXP run's pictures and the variants' Recall@K, written by this command:", ""]
+        lines += ["", "## Pictures", "",
+                  "Copies of the VXP run's pictures and the variants' Recall@K, written by this command:", ""]
         for r in relative:  # one paragraph each: consecutive images would render side by side
             lines += [f"![{Path(r).stem}]({r})" if r.endswith(".png") else f"[{Path(r).name}]({r})", ""]
     report.write_report(path, lines)

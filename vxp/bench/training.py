@@ -42,10 +42,12 @@ NEGLIGIBLE = 1e-5  # parity: a parameter gradient this small against the largest
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--data", type=Path, default=Path("data/town-small"), help="place dataset (e.g. the synthetic town)")
+    parser.add_argument("--data", type=Path, default=Path("data/town-small"),
+                        help="place dataset (e.g. the synthetic town)")
     parser.add_argument("--preset", default="cpu", help="preset whose cloud network is measured (default: cpu)")
     parser.add_argument("--batch", type=int, default=8, help="scans per step (the presets' stage-2/3 batch)")
-    parser.add_argument("--image-batch", type=int, default=64, help="images per stage-1 step (the cpu preset's largest batch)")
+    parser.add_argument("--image-batch", type=int, default=64,
+                        help="images per stage-1 step (the cpu preset's largest batch)")
     parser.add_argument("--rounds", type=int, default=6, help="rounds of every variant (the first is warm-up)")
     parser.add_argument("--out", type=Path, default=Path("benchmarks/training.md"), help="report to write")
 
@@ -102,7 +104,8 @@ def image_steps(cfg, dataset, batch: int, rounds: int) -> tuple[dict[tuple[str, 
     times = alternate(IMAGE_VARIANTS, step, [images], rounds, "image rounds")
     net.eval()  # no running-statistics update between the two formats' forwards
     with torch.no_grad():
-        a, b = (net.to(memory_format=MEMORY_FORMATS[f])(images.contiguous(memory_format=MEMORY_FORMATS[f]))[1] for f in MEMORY_FORMATS)
+        a, b = (net.to(memory_format=MEMORY_FORMATS[f])(images.contiguous(memory_format=MEMORY_FORMATS[f]))[1]
+                for f in MEMORY_FORMATS)
     return times, float((a - b).abs().max() / a.abs().max())
 
 
@@ -180,24 +183,32 @@ def run(args: argparse.Namespace) -> int:
         "",
         "## Stage 1: image network, forward + backward",
         "",
-        f"Preset `{args.preset}` ({cfg.image.backbone}, {cfg.image.image_width} x {cfg.image.image_height}), "
-        f"{args.image_batch} images per step; {args.rounds - 1} timed rounds per variant, alternating.",
+        (
+            f"Preset `{args.preset}` ({cfg.image.backbone}, {cfg.image.image_width} x {cfg.image.image_height}), "
+            f"{args.image_batch} images per step; {args.rounds - 1} timed rounds per variant, alternating."
+        ),
         "",
         *speed_table("memory format", IMAGE_VARIANTS, image_times),
         "",
-        f"Channels-last vs contiguous descriptors of one batch: largest difference {format_difference:.1e} of the largest"
-        " value (the same arithmetic in another order).",
+        (
+            f"Channels-last vs contiguous descriptors of one batch: largest difference {format_difference:.1e} of the"
+            " largest value (the same arithmetic in another order)."
+        ),
         "",
         "## Stages 2 and 3: cloud network, fp32 vs bf16 autocast",
         "",
-        f"Preset `{args.preset}`, {args.batch} scans per step from `{command(args.data)}` ({sites} output voxels in the"
-        " first batch); "
-        f"{args.rounds - 1} timed rounds x {len(batches)} batches per variant, alternating.",
+        (
+            f"Preset `{args.preset}`, {args.batch} scans per step from `{command(args.data)}` ({sites} output voxels"
+            " in the first batch); "
+            f"{args.rounds - 1} timed rounds x {len(batches)} batches per variant, alternating."
+        ),
         "",
         *speed_table("precision", VARIANTS, times),
         "",
-        f"bf16 vs fp32 on one batch: projected features relative L2 error {error:.4f}; lowest cosine between a "
-        f"parameter's bf16 and fp32 gradients {cosine:.4f}.",
+        (
+            f"bf16 vs fp32 on one batch: projected features relative L2 error {error:.4f}; lowest cosine between a "
+            f"parameter's bf16 and fp32 gradients {cosine:.4f}."
+        ),
     ]
     write_report(args.out, lines)
     print(f"wrote {args.out}")

@@ -81,7 +81,7 @@ class MicroBatcher(Generic[Item, Result]):
             items, futures = [item for item, _ in batch], [future for _, future in batch]
             try:
                 results = self._batch(items)
-            except BaseException as err:  # every caller of the batch gets the error; the worker goes on
+            except BaseException as err:  # noqa: BLE001 - every caller of the batch gets the error; the worker goes on
                 for future in futures:
                     future.set_exception(err)
             else:

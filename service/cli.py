@@ -7,6 +7,7 @@ Command-line options override the VXP_* environment variables (service/settings.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import socket
@@ -99,10 +100,8 @@ def serve(settings: Settings, args: argparse.Namespace, listener: socket.socket 
         config = uvicorn.Config(create_app(settings), host=args.host, port=args.port, log_level=args.log_level,
                                 http=args.http, loop=args.loop)
         server = uvicorn.Server(config)
-        try:
+        with contextlib.suppress(KeyboardInterrupt):  # as uvicorn.run: Ctrl+C before its signal handlers are in place
             server.run(sockets=[listener])
-        except KeyboardInterrupt:  # as uvicorn.run: Ctrl+C before its signal handlers are in place
-            pass
     return 0 if server.started else STARTUP_FAILURE
 
 

@@ -496,7 +496,7 @@ def _pcd(data: bytes, max_points: int) -> _Parsed:
     body = data[offset:]
     if mode == "ascii":
         table = _ascii_table(body, count, sum(counts), "points")
-        starts = np.cumsum([0] + counts[:-1])
+        starts = np.cumsum([0, *counts[:-1]])
         points, text_step = _ascii_columns(table, [int(starts[names.index(c)]) for c in columns])
         return points, coord_dtypes, text_step
     if mode != "binary":

@@ -201,6 +201,6 @@ class JobRunner:
             job = self.store.get_job(job_id)
         except NotFound:
             return
-        errors = job.errors + [{"line": 0, "file": "", "error": message}]
+        errors = [*job.errors, {"line": 0, "file": "", "error": message}]
         self.store.update_job(job_id, status=status, errors=errors, finished_at=time.time())
         Path(job.archive).unlink(missing_ok=True)  # a finished job is not run again

@@ -89,7 +89,7 @@ def write_contact_sheet(dataset: PlaceDataset, path: Path, samples_per_condition
     FigureCanvasAgg(fig)
     grid = fig.add_gridspec(rows, cols + 2)
     _draw_map(fig.add_subplot(grid[:, :2]), dataset)
-    for r, (condition, indices) in enumerate(picks.items()):
+    for r, indices in enumerate(picks.values()):
         for c, index in enumerate(indices):
             _draw_sample(fig.add_subplot(grid[r, c + 2]), dataset, index)
     fig.tight_layout()

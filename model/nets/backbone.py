@@ -48,7 +48,7 @@ def read_checkpoint(path: str | Path, what: str) -> Any:
         raise VxpError(f"{path}: {what} weights not found (they cannot be downloaded here; pass a local file)")
     try:
         return torch.load(path, map_location="cpu", weights_only=False)  # the weights files are old-style pickles
-    except Exception as err:  # torch.load raises many types (pickle, zip, EOF) for a corrupt file
+    except Exception as err:  # noqa: BLE001 - unpickling a corrupt file can raise any type (pickle, zip, EOF, ...)
         raise VxpError(f"{path}: cannot read checkpoint: {err}") from None
 
 

@@ -174,10 +174,8 @@ def offset_matmul(source: Tensor, weight: Tensor, reads: list[Tensor], writes: l
                   rows: int) -> Tensor:
     """out[writes[k]] += source[reads[k]] @ weight[k] for every offset k (weight: k^3 x C_in x C_out), plus
     source @ weight[identity] when an offset maps every row onto itself; out has `rows` rows."""
-    if identity >= 0:
-        out = (source @ weight[identity]).to(source.dtype)  # under autocast the sums stay in the input's precision
-    else:
-        out = source.new_zeros((rows, weight.size(2)))
+    # .to: under autocast the sums stay in the input's precision
+    out = (source @ weight[identity]).to(source.dtype) if identity >= 0 else source.new_zeros((rows, weight.size(2)))
     for k in range(len(reads)):
         if reads[k].numel() > 0:
             out.index_add_(0, writes[k], (source.index_select(0, reads[k]) @ weight[k]).to(out.dtype))

@@ -15,7 +15,7 @@ import torch
 from torch import Tensor, nn
 
 from model.errors import VxpError
-from model.nets.voxelize import VoxelConfig
+from model.nets.voxelize import PAPER_VOXEL_CONFIG, VoxelConfig
 
 BN_EPS = 1e-3  # the BatchNorm settings of VFE and the sparse convolutions (docs/reference.md#voxel-branch)
 BN_MOMENTUM = 0.01
@@ -42,7 +42,7 @@ class VFELayer(nn.Module):
 class VFE(nn.Module):
     """Voxels T x M x C (x, y, z first), num_points T, coords T x 3|4 ((batch,) z, y, x) -> T x channels[-1]."""
 
-    def __init__(self, config: VoxelConfig = VoxelConfig(), channels: tuple[int, ...] = (16, 64, 128)):
+    def __init__(self, config: VoxelConfig = PAPER_VOXEL_CONFIG, channels: tuple[int, ...] = (16, 64, 128)):
         super().__init__()
         if len(channels) < 1 or any(c < 1 for c in channels):
             raise VxpError(f"VFE: channels must be positive widths, got {channels!r}")

@@ -14,6 +14,7 @@ The sparse convolutions run on this project's plain-PyTorch layers (the default;
 spconv (`sparse_backend`, model/nets/spconv_backend.py), with the same parameters.
 """
 
+import itertools
 from dataclasses import dataclass
 from typing import NamedTuple
 
@@ -32,7 +33,7 @@ from model.nets.sparse_conv import (
     with_features,
 )
 from model.nets.vfe import BN_EPS, BN_MOMENTUM, VFE
-from model.nets.voxelize import VoxelConfig
+from model.nets.voxelize import PAPER_VOXEL_CONFIG, VoxelConfig
 
 KERNEL = 3
 
@@ -122,7 +123,7 @@ class SubMStage(nn.Module):
         super().__init__()
         widths = (in_channels, *channels)
         self.rulebook = layers.rulebook(KERNEL)
-        self.blocks = nn.ModuleList([SubMBlock(a, b, layers) for a, b in zip(widths[:-1], widths[1:])])
+        self.blocks = nn.ModuleList([SubMBlock(a, b, layers) for a, b in itertools.pairwise(widths)])
 
     def forward(self, x: SparseTensor) -> SparseTensor:
         rulebook = self.rulebook(x)
@@ -134,7 +135,7 @@ class SubMStage(nn.Module):
 class VoxelNetwork(nn.Module):
     """Voxels (from the Voxelizer, coords T x 4 with a batch column) -> V_out: sparse 28^3 grid, D channels."""
 
-    def __init__(self, voxel: VoxelConfig = VoxelConfig(), config: VoxelNetworkConfig = VoxelNetworkConfig(),
+    def __init__(self, voxel: VoxelConfig = PAPER_VOXEL_CONFIG, config: VoxelNetworkConfig = VoxelNetworkConfig(),
                  sparse_backend: str = "torch"):
         """sparse_backend: who runs the sparse convolutions (SPARSE_BACKENDS); the parameters are the same."""
         super().__init__()

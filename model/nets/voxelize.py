@@ -47,7 +47,7 @@ class VoxelConfig:
     def grid_size(self) -> tuple[int, int, int]:
         """Voxels along x, y, z (110, 110, 110 for the paper's values)."""
         return tuple(  # type: ignore[return-value]
-            int(round((hi - lo) / s)) for lo, hi, s in zip(self.range_min, self.range_max, self.voxel_size)
+            round((hi - lo) / s) for lo, hi, s in zip(self.range_min, self.range_max, self.voxel_size)
         )
 
     @property
@@ -57,10 +57,13 @@ class VoxelConfig:
         return [nz, ny, nx]
 
 
+PAPER_VOXEL_CONFIG = VoxelConfig()  # the default of the voxel branch's modules (a frozen, shared value)
+
+
 class Voxelizer(nn.Module):
     """Point cloud(s) -> voxels T x M x C, num_points T, coords T x 3 (z, y, x) or T x 4 (batch, z, y, x)."""
 
-    def __init__(self, config: VoxelConfig = VoxelConfig()):
+    def __init__(self, config: VoxelConfig = PAPER_VOXEL_CONFIG):
         super().__init__()
         self.range_min: list[float] = [float(v) for v in config.range_min]
         self.voxel_size: list[float] = [float(v) for v in config.voxel_size]

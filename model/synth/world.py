@@ -234,7 +234,7 @@ def add_tree(b: MeshBuilder, x: float, y: float, z: float, rng: np.random.Genera
 def add_lamp(b: MeshBuilder, base: np.ndarray, towards_road: np.ndarray, key: int) -> np.ndarray:
     """Pole, arm and head; returns the light position."""
     z = base[2]
-    b.box(base + [-0.08, -0.08, 0], base + [0.08, 0.08, 6.2], record(METAL, [0.3, 0.32, 0.33], key))
+    b.box(base + np.array([-0.08, -0.08, 0]), base + np.array([0.08, 0.08, 6.2]), record(METAL, [0.3, 0.32, 0.33], key))
     tip = base[:2] + towards_road * 1.6
     lo, hi = np.minimum(base[:2], tip), np.maximum(base[:2], tip)
     b.box(
@@ -251,7 +251,7 @@ def add_lamp(b: MeshBuilder, base: np.ndarray, towards_road: np.ndarray, key: in
 
 
 def add_sign(b: MeshBuilder, base: np.ndarray, facing_axis: int, rng: np.random.Generator, key: int) -> None:
-    b.box(base + [-0.04, -0.04, 0], base + [0.04, 0.04, 2.6], record(METAL, [0.5, 0.5, 0.5], key))
+    b.box(base + np.array([-0.04, -0.04, 0]), base + np.array([0.04, 0.04, 2.6]), record(METAL, [0.5, 0.5, 0.5], key))
     half = np.array([0.35, 0.35])
     half[facing_axis] = 0.03
     colour = [[0.8, 0.1, 0.1], [0.1, 0.25, 0.75], [0.9, 0.9, 0.9], [0.95, 0.75, 0.1]][rng.integers(4)]
@@ -365,14 +365,14 @@ def _frontage(
                 lo, hi = corners(t, t + w, 0.0, 0.3)
                 b.box(
                     lo,
-                    hi + [0, 0, rng.uniform(1.0, 2.0)],
+                    hi + np.array([0, 0, rng.uniform(1.0, 2.0)]),
                     record(WALL, [[0.55, 0.3, 0.22], [0.6, 0.58, 0.55]][rng.integers(2)], key),
                 )
             elif kind == 1:
                 lo, hi = corners(t, t + w, 0.0, 0.06)
                 b.box(
                     lo,
-                    hi + [0, 0, 1.5],
+                    hi + np.array([0, 0, 1.5]),
                     record(FENCE, [[0.2, 0.35, 0.2], [0.6, 0.6, 0.6], [0.45, 0.3, 0.2]][rng.integers(3)], key),
                 )
             for _ in range(int(rng.integers(1, 3))):
@@ -458,7 +458,11 @@ def _kerbside(
             add_sign(b, base, int(abs(along[1]) > 0.5), rng, key)
         for t in np.arange(rng.uniform(5, 40), length - 5, rng.uniform(30, 60)):
             base = np.array([*(start + along * t + inward * 0.5), KERB_M])
-            b.box(base + [-0.1, -0.1, 0], base + [0.1, 0.1, 8.5], record(METAL, [0.35, 0.28, 0.2], key))  # utility pole
+            b.box(  # utility pole
+                base + np.array([-0.1, -0.1, 0]),
+                base + np.array([0.1, 0.1, 8.5]),
+                record(METAL, [0.35, 0.28, 0.2], key),
+            )
 
 
 def parking_slots(layout: StreetLayout) -> np.ndarray:

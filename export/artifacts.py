@@ -66,7 +66,8 @@ class CloudEncoder(nn.Module):
 
     def forward(self, points: Tensor) -> Tensor:
         if points.dim() != 2 or (points.size(1) != 3 and points.size(1) != 4):
-            raise ValueError("cloud encoder: points must be N x 3 or N x 4 (x, y, z[, intensity]), got shape " + str(points.shape))
+            raise ValueError("cloud encoder: points must be N x 3 or N x 4 (x, y, z[, intensity]), got shape "
+                             + str(points.shape))
         if not points.is_floating_point():
             raise ValueError("cloud encoder: points must be float32, got " + str(points.dtype))
         return self.network(points.to(torch.float32))[0]
@@ -110,7 +111,8 @@ def export_cloud_encoder(network: nn.Module, path: Path) -> None:
     with tempfile.TemporaryDirectory() as tmp:
         pickled = Path(tmp) / "network.pt"
         torch.save(network, pickled)
-        env = {**os.environ, "PYTHONHASHSEED": SCRIPT_HASH_SEED, "PYTHONPATH": os.pathsep.join(p for p in sys.path if p)}
+        env = {**os.environ, "PYTHONHASHSEED": SCRIPT_HASH_SEED,
+               "PYTHONPATH": os.pathsep.join(p for p in sys.path if p)}
         child = subprocess.run([sys.executable, "-c", _SCRIPT_CHILD, str(pickled), str(path)], env=env,
                                capture_output=True, text=True, check=False)
     if child.returncode != 0:

@@ -18,7 +18,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", type=Path, required=True, help="artifact folder to write")
     parser.add_argument("--samples", type=int, default=16, help="dataset samples checked for parity (default 16)")
     parser.add_argument("--force", action="store_true", help="replace an existing artifact folder")
-    parser.add_argument("--device", default="auto", help=f"where the eager side of the parity check runs: {DEVICE_HELP};"
+    parser.add_argument("--device", default="auto",
+                        help=f"where the eager side of the parity check runs: {DEVICE_HELP};"
                         " the artifacts are exported from the CPU and load on one")
     parser.add_argument("--variants", nargs="+", default=list(CANDIDATES), choices=[*CANDIDATES, "none"],
                         help="faster image encoders to try; each is shipped only where it passes the bar below"
@@ -32,7 +33,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="R@1 of the variants is scored on at most N samples of each run, spread along it"
                         f" (default {SAMPLES_PER_RUN}; each candidate describes each of them once)")
     parser.add_argument("--threads", type=int, default=CORES,
-                        help=f"intra-op threads the variants are timed with, as the service runs them (default {CORES})")
+                        help="intra-op threads the variants are timed with, as the service runs them"
+                        f" (default {CORES})")
     parser.add_argument("--quiet", action="store_true", help="no progress bars")
 
 
@@ -45,9 +47,10 @@ def run(args: argparse.Namespace) -> int:
         raise VxpError(f"--variant-samples must be at least 2, got {args.variant_samples}")
     device = resolve_device(args.device)
     variants = () if args.variants == ["none"] else tuple(dict.fromkeys(args.variants))
-    manifest = export_run(args.run, args.out, args.samples, overwrite=args.force, progress=not args.quiet, device=device,
-                          variants=variants, min_speedup=args.min_speedup, max_recall_change=args.max_recall_change,
-                          threads=args.threads, samples_per_run=args.variant_samples)
+    manifest = export_run(args.run, args.out, args.samples, overwrite=args.force, progress=not args.quiet,
+                          device=device, variants=variants, min_speedup=args.min_speedup,
+                          max_recall_change=args.max_recall_change, threads=args.threads,
+                          samples_per_run=args.variant_samples)
     parity = manifest["parity"]
     print(
         f"wrote {args.out}: parity on {parity['samples']} samples, image min cosine {parity['image_min_cosine']:.6f},"
@@ -57,7 +60,9 @@ def run(args: argparse.Namespace) -> int:
     checks = manifest.get("variant_checks")
     for name, figures in (checks["candidates"].items() if checks else ()):
         verdict = "shipped" if figures["shipped"] else f"not shipped: {figures['refused']}"
-        print(f"image encoder {name}: {figures['speedup']:.2f}x fp32 ({figures['ms']:.1f} against {figures['fp32_ms']:.1f} ms,"
+        print(f"image encoder {name}: {figures['speedup']:.2f}x fp32"
+              f" ({figures['ms']:.1f} against {figures['fp32_ms']:.1f} ms,"
               f" {checks['threads']} threads), R@1 change {figures['recall_change']:.2f} points"
-              f" ({min(checks['queries'].values())} queries or more), min cosine {figures['min_cosine']:.4f}: {verdict}")
+              f" ({min(checks['queries'].values())} queries or more), min cosine {figures['min_cosine']:.4f}:"
+              f" {verdict}")
     return 0

@@ -56,7 +56,8 @@ def quantize_dynamic(source: Path, out: Path, weight_type: str = "int8") -> Path
 
     weights = quantization.QuantType.QUInt8 if weight_type == "uint8" else quantization.QuantType.QInt8
     with _preprocessed(source, out) as prepared:
-        quantization.quantize_dynamic(str(prepared), str(out), weight_type=weights, op_types_to_quantize=["MatMul", "Gemm"])
+        quantization.quantize_dynamic(str(prepared), str(out), weight_type=weights,
+                                      op_types_to_quantize=["MatMul", "Gemm"])
     return out
 
 
@@ -231,7 +232,8 @@ def check_variants(
 
 
 def variants_entry(folder: Path, checks: list[VariantCheck], queries: dict[str, int], min_speedup: float,
-                   max_recall_change: float, threads: int, samples_per_run: int) -> tuple[dict[str, object], dict[str, object]]:
+                   max_recall_change: float, threads: int,
+                   samples_per_run: int) -> tuple[dict[str, object], dict[str, object]]:
     """The manifest's image_encoder.variants (the shipped ones: file, sha256 and their figures) and variant_checks
     (the bar, the machine, what R@1 was scored on, every candidate's figures and verdict). Files of refused
     variants are deleted."""

@@ -21,7 +21,8 @@ def resolve_device(spec: str = "auto") -> torch.device:
         raise VxpError(f"--device {spec!r}: expected {DEVICE_HELP}")
     if device.type == "cuda":
         if not torch.cuda.is_available():
-            raise VxpError(f"--device {spec}: this torch sees no CUDA device (a CPU-only build, or no GPU); use --device cpu")
+            raise VxpError(f"--device {spec}: this torch sees no CUDA device (a CPU-only build, or no GPU);"
+                           " use --device cpu")
         if device.index is not None and device.index >= torch.cuda.device_count():
             raise VxpError(f"--device {spec}: only {torch.cuda.device_count()} CUDA device(s) visible")
     return device

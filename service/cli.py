@@ -43,7 +43,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--loop", default="auto", choices=["auto", "asyncio", "uvloop"],
                         help="event loop (default auto: uvloop, else asyncio's)")
     parser.add_argument("--openapi", type=Path, metavar="FILE",
-                        help="write the OpenAPI spec (JSON) to FILE and exit, for client generators; needs no artifacts")
+                        help="write the OpenAPI spec (JSON) to FILE and exit, for client generators;"
+                        " needs no artifacts")
 
 
 # The settings that have a command-line option; the others come from VXP_* environment variables only.

@@ -107,7 +107,8 @@ def check_artifacts(folder: Path) -> Manifest:
 class Encoders:
     """Loaded encoders; `encode` is safe to call from many threads (onnxruntime and TorchScript inference are).
     Concurrent image encodes run together, up to `image_batch` images in one ONNX call (service/batching.py).
-    `image_encoder` picks fp32 or a shipped variant (choose_image_encoder); `self.image_encoder` names the one loaded."""
+    `image_encoder` picks fp32 or a shipped variant (choose_image_encoder); `self.image_encoder` names the one
+    loaded."""
 
     def __init__(self, folder: Path, threads: int, image_batch: int = 1, batch_window_s: float = 0.0,
                  spinning: bool = False, image_encoder: str = AUTO) -> None:
@@ -122,7 +123,8 @@ class Encoders:
         # Idle intra-op threads sleep unless `spinning`: under load, spinning takes the cores that the other
         # requests' decoding needs (benchmarks/service-load.md).
         options.add_session_config_entry("session.intra_op.allow_spinning", "1" if spinning else "0")
-        self._image = onnxruntime.InferenceSession(str(folder / image_file), options, providers=["CPUExecutionProvider"])
+        self._image = onnxruntime.InferenceSession(str(folder / image_file), options,
+                                                   providers=["CPUExecutionProvider"])
         torch.set_num_threads(threads)
         self._torch = torch
         self._cloud = torch.jit.load(str(folder / self.manifest.cloud_file), map_location="cpu").eval()

@@ -246,7 +246,8 @@ def _choose_layout(data: bytes, max_points: int, name: str) -> str:
         return singled[0]
     if len(candidates) == 1 and verdicts[candidates[0]][0] == "possible":
         return candidates[0]
-    reasons = "; ".join(f"{layout} ({4 * _COLUMNS[layout]} bytes a point): {why}" for layout, (_, why) in verdicts.items())
+    reasons = "; ".join(f"{layout} ({4 * _COLUMNS[layout]} bytes a point): {why}"
+                        for layout, (_, why) in verdicts.items())
     if all(verdict == "not point data" for verdict, _ in verdicts.values()):
         raise UnsupportedFormat(
             f"{name}: unrecognised file format ({len(data)} bytes, headerless but no float32 point layout reads"

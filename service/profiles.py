@@ -81,7 +81,8 @@ def _check_transform(value: Any, where: str) -> list[list[float]]:
     rotation = matrix[:3, :3]
     error = float(np.abs(rotation.T @ rotation - np.eye(3)).max())
     if error > ORTHONORMAL_TOLERANCE:
-        raise BadInput(f"{where}: the rotation (upper-left 3 x 3) is not orthonormal (R^T R differs from I by {error:.3g})")
+        raise BadInput(f"{where}: the rotation (upper-left 3 x 3) is not orthonormal"
+                       f" (R^T R differs from I by {error:.3g})")
     if np.linalg.det(rotation) < 0:
         raise BadInput(f"{where}: the rotation is a reflection (determinant -1); frames must be right-handed")
     return matrix.tolist()

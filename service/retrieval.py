@@ -170,8 +170,8 @@ class Retrieval:
             raise BadInput(f"modality {modality!r} is not one of {list(MODALITIES)}")
         if index_kind not in INDEX_KINDS:
             raise BadInput(f"index kind {index_kind!r} is not one of {list(INDEX_KINDS)}")
-        record = self.store.create_map(name, modality, index_kind, self.model_hash, self.dim, check_layout(point_layout),
-                                       check_profile(profile or {}))
+        record = self.store.create_map(name, modality, index_kind, self.model_hash, self.dim,
+                                       check_layout(point_layout), check_profile(profile or {}))
         index = self._new_index(record)
         index.load()
         with self._indexes_lock:

@@ -24,7 +24,8 @@ SHA256 = "3f2a9c1e5b7d4f608a1b2c3d4e5f60718293a4b5c6d7e8f90a1b2c3d4e5f6071"
 
 class ErrorBody(BaseModel):
     error: str = Field(description="What was wrong, in one sentence.", examples=["map 'town' does not exist"])
-    detail: list[dict[str, object]] | None = Field(None, description="Per-field problems of a request that failed validation.")
+    detail: list[dict[str, object]] | None = Field(
+        None, description="Per-field problems of a request that failed validation.")
 
 
 class Health(BaseModel):
@@ -133,7 +134,8 @@ class PlaceOut(BaseModel):
     easting: float = Field(description="Metres.", examples=[620412.9])
     height: float | None = Field(None, examples=[64.2])
     yaw: float | None = Field(None, description="Heading in radians.", examples=[1.57])
-    timestamp: float | None = Field(None, description="Seconds (Unix time or the run's clock).", examples=[1547206396.5])
+    timestamp: float | None = Field(None, description="Seconds (Unix time or the run's clock).",
+                                    examples=[1547206396.5])
     tags: dict[str, str] = Field(default_factory=dict, examples=[{"run": "2019-01-11", "weather": "sun"}])
     content_hash: str = Field(description="sha256 of the file and pose; the same file at the same pose is one place.")
     created_at: float

@@ -65,7 +65,8 @@ class Calibration:
     def extrinsic(self) -> np.ndarray:
         return np.array(self.lidar_to_camera, dtype=np.float64)
 
-    def project(self, points: np.ndarray, width: int | None = None, height: int | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def project(self, points: np.ndarray, width: int | None = None,
+                height: int | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """LiDAR-frame points (N x >=3) to pixel coordinates of a width x height image (default: the
         calibrated size). Returns (uv N x 2 float, depth N, inside N bool: positive depth and inside the image)."""
         width = self.image_width if width is None else width
@@ -335,7 +336,8 @@ def _parse_header(path: Path) -> Header:
         raise doc.fail(["test_regions"], "expected a list of boxes")
     regions = []
     for i, _ in enumerate(regions_raw):
-        bounds = [doc.number(["test_regions", i, k]) for k in ("northing_min", "northing_max", "easting_min", "easting_max")]
+        bounds = [doc.number(["test_regions", i, k])
+                  for k in ("northing_min", "northing_max", "easting_min", "easting_max")]
         if bounds[0] >= bounds[1] or bounds[2] >= bounds[3]:
             raise doc.fail(["test_regions", i], "each _min must be below its _max")
         regions.append(Region(str(doc.get(["test_regions", i, "name"], required=False) or f"region_{i}"), *bounds))
@@ -352,7 +354,8 @@ def _parse_header(path: Path) -> Header:
         raise doc.fail(["eval_pairs"], "expected a list of [query_run, database_run] pairs")
     for i, pair in enumerate(pairs):
         if not (isinstance(pair, list) and len(pair) == 2 and all(p in runs for p in pair) and pair[0] != pair[1]):
-            raise doc.fail(["eval_pairs", i], f"expected [query_run, database_run] of two different listed runs, got {pair!r}")
+            raise doc.fail(["eval_pairs", i],
+                           f"expected [query_run, database_run] of two different listed runs, got {pair!r}")
 
     return Header(
         name=doc.text(["name"]),

@@ -75,7 +75,8 @@ def in_test_regions(xy: np.ndarray, regions: tuple[Region, ...] | list[Region]) 
     return mask
 
 
-def train_test_split(dataset: PlaceDataset, runs: tuple[str, ...] | list[str] | None = None) -> tuple[np.ndarray, np.ndarray]:
+def train_test_split(dataset: PlaceDataset,
+                     runs: tuple[str, ...] | list[str] | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Indices of training samples (outside every test region) and test samples (inside one), over `runs`."""
     runs = dataset.runs if runs is None else runs
     idx = np.concatenate([dataset.run_indices(r) for r in runs]) if runs else np.zeros(0, np.int64)

@@ -98,7 +98,8 @@ def _cloud_encoder(
         out = []
         with torch.no_grad():
             for start in range(0, len(indices), batch_size):
-                clouds = [cloud_tensor(dataset, i).to(device, non_blocking=True) for i in indices[start : start + batch_size]]
+                clouds = [cloud_tensor(dataset, i).to(device, non_blocking=True)
+                          for i in indices[start : start + batch_size]]
                 out.append(net(clouds).cpu().numpy())
         return np.concatenate(out)
 
@@ -122,7 +123,8 @@ def run_descriptors(
         path = cache_dir / f"{run}.{modality}.{key}.npy"
         if not path.is_file():
             if encoder is None:
-                encoder = (_image_encoder if modality == "image" else _cloud_encoder)(run_dir, dataset, torch.device(device))
+                make_encoder = _image_encoder if modality == "image" else _cloud_encoder
+                encoder = make_encoder(run_dir, dataset, torch.device(device))
             descriptors = encoder(dataset.run_indices(run)).astype(np.float32)
             with atomic_file(path) as fh:  # an interrupted eval leaves no truncated .npy to be read later
                 np.save(fh, descriptors)
@@ -155,16 +157,18 @@ def evaluate_run(
     for mode in modes:
         query, database = MODES[mode]
         results[mode] = evaluate_run_pairs(
-            descriptors[query], descriptors[database], runs, dataset.header.eval, progress=progress, pairs=dataset.header.eval_pairs
+            descriptors[query], descriptors[database], runs, dataset.header.eval, progress=progress,
+            pairs=dataset.header.eval_pairs,
         )
         first = next((p for p in results[mode].pairs if p.recall.num_evaluated), None)
         if first is not None:
             plot_pair_on_trajectory(first, runs, out_dir / f"retrievals_{mode}.png")
-    meta = {"run": str(Path(run_dir).resolve()), "dataset": dataset.header.name, "eval_thresholds": str(dataset.header.eval),
-            "queries": queries}
+    meta = {"run": str(Path(run_dir).resolve()), "dataset": dataset.header.name,
+            "eval_thresholds": str(dataset.header.eval), "queries": queries}
     write_results_json(results, out_dir / "results.json", meta)
     write_results_markdown(results, out_dir / "results.md")
-    plot_recall_curves({m: r.mean.recall_at for m, r in results.items()}, out_dir / "recall_at_k.png", title=f"Recall@K: {Path(run_dir).name}")
+    plot_recall_curves({m: r.mean.recall_at for m, r in results.items()}, out_dir / "recall_at_k.png",
+                       title=f"Recall@K: {Path(run_dir).name}")
     return results
 
 

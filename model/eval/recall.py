@@ -223,7 +223,8 @@ def evaluate_run_pairs(
             if len(desc) != len(runs[run].positions):
                 raise VxpError(f"run {run!r}: {len(desc)} {side} descriptors for {len(runs[run].positions)} samples")
     wanted = {tuple(p) for p in pairs}
-    pairs = [(q, d) for q in query_descriptors for d in database_descriptors if q != d and (not wanted or (q, d) in wanted)]
+    pairs = [(q, d) for q in query_descriptors for d in database_descriptors
+             if q != d and (not wanted or (q, d) in wanted)]
     if not pairs:
         raise VxpError("evaluation needs at least two runs (one query run and a different database run)")
     results = []

@@ -37,7 +37,8 @@ class CloudNetworkConfig:
 
     def __post_init__(self) -> None:
         if self.projection not in PROJECTIONS:
-            raise VxpError(f"CloudNetworkConfig.projection must be one of {', '.join(PROJECTIONS)}, got {self.projection!r}")
+            raise VxpError(f"CloudNetworkConfig.projection must be one of {', '.join(PROJECTIONS)},"
+                           f" got {self.projection!r}")
         if len(self.feature_map) != 2 or min(self.feature_map) < 1:
             raise VxpError(f"CloudNetworkConfig.feature_map must be (height, width) >= 1, got {self.feature_map!r}")
         if self.descriptor_dim < 1:
@@ -69,7 +70,8 @@ class CloudNetwork(nn.Module):
         return self._encode(as_cloud_list(clouds))
 
     @torch.jit.export
-    def project(self, encoded: SparseTensor, lidar_to_camera: Tensor | None = None, intrinsics: Tensor | None = None) -> PixelFeatures:
+    def project(self, encoded: SparseTensor, lidar_to_camera: Tensor | None = None,
+                intrinsics: Tensor | None = None) -> PixelFeatures:
         """V_out -> M_V, the projected voxel features on the feature_map grid (see local_features)."""
         return self.projection(encoded, self.map_height, self.map_width, lidar_to_camera, intrinsics)
 

@@ -98,15 +98,18 @@ class VoxelPixelProjection(_VoxelGridMetrics):
         if lidar_to_camera is not None and (
             lidar_to_camera.dim() != 3 or lidar_to_camera.size(1) != 4 or lidar_to_camera.size(2) != 4
         ):
-            raise VxpError("projection: per-sample lidar_to_camera must be B x 4 x 4, got " + str(lidar_to_camera.shape))
+            raise VxpError("projection: per-sample lidar_to_camera must be B x 4 x 4, got "
+                           + str(lidar_to_camera.shape))
         if intrinsics is not None and (intrinsics.dim() != 2 or intrinsics.size(1) != 4):
-            raise VxpError("projection: per-sample intrinsics must be B x 4 (fx, fy, cx, cy), got " + str(intrinsics.shape))
+            raise VxpError("projection: per-sample intrinsics must be B x 4 (fx, fy, cx, cy), got "
+                           + str(intrinsics.shape))
         batch = indices[:, 0]
         points = self.voxel_centres(indices)
         # R p + t as products and sums, not a matmul: a caller's autocast cannot put them in bf16, which would
         # move a voxel 50 m away by ~0.2 m.
         if lidar_to_camera is None:
-            camera = (points.unsqueeze(1) * self.lidar_to_camera[:3, :3].unsqueeze(0)).sum(2) + self.lidar_to_camera[:3, 3]
+            camera = ((points.unsqueeze(1) * self.lidar_to_camera[:3, :3].unsqueeze(0)).sum(2)
+                      + self.lidar_to_camera[:3, 3])
         else:
             extrinsic = lidar_to_camera.to(points.dtype).index_select(0, batch)
             camera = (extrinsic[:, :3, :3] * points.unsqueeze(1)).sum(2) + extrinsic[:, :3, 3]

@@ -65,7 +65,8 @@ def kernel_offsets(kernel_size: int, device: torch.device) -> Tensor:
     return torch.stack(torch.meshgrid([r, r, r], indexing="ij"), dim=-1).reshape(-1, 3)
 
 
-def submanifold_rulebook(indices: Tensor, spatial_shape: list[int], kernel_size: int, lookup_cells: int = 1 << 24) -> Rulebook:
+def submanifold_rulebook(indices: Tensor, spatial_shape: list[int], kernel_size: int,
+                         lookup_cells: int = 1 << 24) -> Rulebook:
     """Pairs of a submanifold convolution (output sites = input sites), all offsets at once.
 
     Rows are looked up in a dense grid of the batch (site -> row, -1 where inactive): one random read per
@@ -147,7 +148,8 @@ def sparse_conv_rulebook(indices: Tensor, spatial_shape: list[int], kernel_size:
         outs.append(out)
         valids.append((numerator % stride == 0) & (out >= 0) & (out < out_shape[axis]))
     # k^3 x N, offset-major (dz, dy, dx), as the weight's offsets
-    connected = (valids[0].view(k, 1, 1, n) & valids[1].view(1, k, 1, n) & valids[2].view(1, 1, k, n)).reshape(k * k * k, n)
+    connected = (valids[0].view(k, 1, 1, n) & valids[1].view(1, k, 1, n)
+                 & valids[2].view(1, 1, k, n)).reshape(k * k * k, n)
     keys = ((((indices[:, 0].view(1, 1, 1, n) * out_shape[0] + outs[0].view(k, 1, 1, n)) * out_shape[1]
               + outs[1].view(1, k, 1, n)) * out_shape[2]) + outs[2].view(1, 1, k, n)).reshape(k * k * k, n)
     batches = int(indices[:, 0].max()) + 1 if n > 0 else 0
@@ -201,7 +203,8 @@ class OffsetMatmul(torch.autograd.Function):
     @staticmethod
     def backward(ctx, grad: Tensor):
         enabled, dtype = ctx.autocast
-        with torch.autocast(ctx.device_type, dtype=dtype, enabled=enabled):  # under autocast, the GEMMs in low precision
+        # under autocast, the GEMMs in low precision
+        with torch.autocast(ctx.device_type, dtype=dtype, enabled=enabled):
             return OffsetMatmul._backward(ctx, grad)
 
     @staticmethod
@@ -253,7 +256,8 @@ class _SparseConvBase(nn.Module):
     def __init__(self, in_channels: int, out_channels: int, kernel_size: int, bias: bool):
         super().__init__()
         if in_channels < 1 or out_channels < 1 or kernel_size < 1:
-            raise VxpError(f"sparse conv: channels and kernel size must be positive, got {in_channels}, {out_channels}, {kernel_size}")
+            raise VxpError("sparse conv: channels and kernel size must be positive,"
+                           f" got {in_channels}, {out_channels}, {kernel_size}")
         self.in_channels = in_channels
         self.out_channels = out_channels
         self.kernel_size = kernel_size
@@ -296,7 +300,8 @@ class SubMConv3d(_SparseConvBase):
 class SparseConv3d(_SparseConvBase):
     """Regular sparse convolution with stride and padding; output grid floor((S + 2p - k) / s) + 1."""
 
-    def __init__(self, in_channels: int, out_channels: int, kernel_size: int = 3, stride: int = 1, padding: int = 1, bias: bool = True):
+    def __init__(self, in_channels: int, out_channels: int, kernel_size: int = 3, stride: int = 1, padding: int = 1,
+                 bias: bool = True):
         if stride < 1 or padding < 0:
             raise VxpError(f"SparseConv3d: stride must be >= 1 and padding >= 0, got {stride}, {padding}")
         super().__init__(in_channels, out_channels, kernel_size, bias)
@@ -305,7 +310,8 @@ class SparseConv3d(_SparseConvBase):
 
     def forward(self, x: SparseTensor) -> SparseTensor:
         self._check(x)
-        return self._convolve(x, sparse_conv_rulebook(x.indices, x.spatial_shape, self.kernel_size, self.stride, self.padding))
+        return self._convolve(x, sparse_conv_rulebook(x.indices, x.spatial_shape, self.kernel_size, self.stride,
+                                                      self.padding))
 
 
 def densify(x: SparseTensor) -> Tensor:

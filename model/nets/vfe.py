@@ -58,7 +58,8 @@ class VFE(nn.Module):
         self.out_channels = int(channels[-1])
 
     def forward(self, voxels: Tensor, num_points: Tensor, coords: Tensor) -> Tensor:
-        if voxels.dim() != 3 or voxels.size(2) < 3 or num_points.size(0) != voxels.size(0) or coords.size(0) != voxels.size(0):
+        if (voxels.dim() != 3 or voxels.size(2) < 3 or num_points.size(0) != voxels.size(0)
+                or coords.size(0) != voxels.size(0)):
             raise VxpError("VFE: expected voxels T x M x C (C >= 3), num_points T and coords T x 3|4")
         num_voxels = voxels.size(0)
         if num_voxels == 0:  # an empty cloud: defined (no voxel features) rather than a BatchNorm error

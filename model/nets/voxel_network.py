@@ -50,7 +50,8 @@ class VoxelNetworkConfig:
     out_channels: int = 384  # D: the channels of the image network's local feature map
 
     def __post_init__(self) -> None:
-        widths = (*self.vfe_channels, self.conv_input, *self.encoder1, *self.encoder2, *self.encoder3, self.out_channels)
+        widths = (*self.vfe_channels, self.conv_input, *self.encoder1, *self.encoder2, *self.encoder3,
+                  self.out_channels)
         if any(not isinstance(w, int) or w < 1 for w in widths):
             raise VxpError(f"VoxelNetworkConfig: every width must be a positive integer, got {self}")
         if not self.vfe_channels or not self.encoder1 or not self.encoder2 or not self.encoder3:

@@ -54,7 +54,8 @@ def prepare_run(
     if not new:
         cfg = read_run_config(run_dir)
         if overrides or (dataset is not None and Path(dataset).resolve() != Path(cfg.dataset)):
-            raise VxpError(f"{run_dir}: this run's config is fixed by its {CONFIG_NAME}; use a new run folder to change it")
+            raise VxpError(f"{run_dir}: this run's config is fixed by its {CONFIG_NAME};"
+                           " use a new run folder to change it")
     elif dataset is None:
         raise VxpError(f"{run_dir}: new run folder: pass --dataset")
     else:

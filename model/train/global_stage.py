@@ -87,7 +87,8 @@ class ImageBank:
 
     def loss(self, descriptors: torch.Tensor, target: torch.Tensor, negatives: torch.Tensor) -> torch.Tensor:
         bank_negatives = negatives.to(descriptors.device)
-        return self.weight * cross_modal_contrast(descriptors, target, self.descriptors, bank_negatives, self.temperature)
+        return self.weight * cross_modal_contrast(descriptors, target, self.descriptors, bank_negatives,
+                                                  self.temperature)
 
 
 def image_bank(
@@ -138,12 +139,14 @@ def train_global(
     net.to(device)
     if cfg.head == "least_squares" and not run.resumable:
         # epoch 0's batches: the batch statistics the first steps will see
-        least_squares_head(net, dataset, teacher, images, shuffled_batches(train_idx, cfg.batch_size, seed, 0), progress)
+        least_squares_head(net, dataset, teacher, images, shuffled_batches(train_idx, cfg.batch_size, seed, 0),
+                           progress)
     optimizer, scheduler = adam_with_step_decay(net.parameters(), cfg)
     bank = image_bank(dataset, teacher, images, train_idx, cfg, device, progress) if cfg.contrast else None
 
     def load(epoch: int, position: int, batch: np.ndarray) -> tuple:
-        prepared = prepare_global_batch(dataset, images, net, cfg.augment, batch_generator(seed, epoch, position), batch)
+        prepared = prepare_global_batch(dataset, images, net, cfg.augment, batch_generator(seed, epoch, position),
+                                        batch)
         return prepared if bank is None else (*prepared, bank.negatives(dataset.positions(batch)))
 
     def step(batch: tuple):
@@ -152,7 +155,8 @@ def train_global(
 
     steps = fit(
         run, net, optimizer, scheduler, cfg.epochs,
-        lambda epoch: prepared(shuffled_batches(train_idx, cfg.batch_size, seed, epoch), partial(load, epoch), workers, device),
+        lambda epoch: prepared(shuffled_batches(train_idx, cfg.batch_size, seed, epoch), partial(load, epoch), workers,
+                               device),
         step, "stage 3 global", progress, precision=cfg.precision,
     )
     summary = {"epochs": cfg.epochs, "steps": steps, "train_samples": len(train_idx), "init": cfg.init}
@@ -222,7 +226,8 @@ def recalibrate_bias(
     device = net.head.bias.device
     residual = torch.zeros(net.head.bias.shape, dtype=torch.float64, device=device)
     with torch.no_grad():
-        for start in tqdm(range(0, len(indices), batch_size), desc="stage 3 bias recalibration", disable=not progress, leave=False):
+        for start in tqdm(range(0, len(indices), batch_size), desc="stage 3 bias recalibration", disable=not progress,
+                          leave=False):
             batch = indices[start : start + batch_size]
             predicted = net([cloud_tensor(dataset, i).to(device) for i in batch])
             residual += (teacher(images.batch(batch).to(device))[1] - predicted).double().sum(0)

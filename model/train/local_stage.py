@@ -66,7 +66,8 @@ def local_forward(
     with torch.no_grad():
         image_map, _ = teacher(image_batch.to(device, non_blocking=True))
     projected = net.project(encode_prepared(net, voxelized, size, precision, device))
-    return projected, local_loss(projected.features, image_map, projected.batch, projected.v, projected.u, projected.depth)
+    return projected, local_loss(projected.features, image_map, projected.batch, projected.v, projected.u,
+                                 projected.depth)
 
 
 def train_local(
@@ -92,9 +93,11 @@ def train_local(
 
     steps = fit(
         run, net, optimizer, scheduler, cfg.epochs,
-        lambda epoch: prepared(shuffled_batches(train_idx, cfg.batch_size, seed, epoch), partial(load, epoch), workers, device),
+        lambda epoch: prepared(shuffled_batches(train_idx, cfg.batch_size, seed, epoch), partial(load, epoch), workers,
+                               device),
         step, "stage 2 local", progress, precision=cfg.precision,
     )
-    run.finish(cloud_checkpoint(net, cloud_cfg, calibration), {"epochs": cfg.epochs, "steps": steps, "train_samples": len(train_idx)})
+    run.finish(cloud_checkpoint(net, cloud_cfg, calibration),
+               {"epochs": cfg.epochs, "steps": steps, "train_samples": len(train_idx)})
     return run.model_path
 

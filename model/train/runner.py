@@ -271,7 +271,8 @@ def fit(
             run.log(row)
             rows.append(row)
             steps += 1
-            bar.set_postfix({k: (f"{v:.3f}" if isinstance(v, float) else v) for k, v in row.items() if k not in ("epoch", "step", "lr")})
+            bar.set_postfix({k: (f"{v:.3f}" if isinstance(v, float) else v) for k, v in row.items()
+                             if k not in ("epoch", "step", "lr")})
         if end_epoch is not None:
             end_epoch(rows)
         scheduler.step()

@@ -74,13 +74,18 @@ async def sensing_form(  # async: no thread hand-off (service/deps.py)
     point_layout: Annotated[PointLayout | Absent, Form(description=LAYOUT_DOC + " Default: the map's.")] = None,
     profile: Annotated[str | Absent, Form(description="A JSON SensorProfile (lidar_to_encoder, camera); its parts"
                                           " replace the map's.")] = None,
-    origin_northing: Annotated[float | Absent, Form(allow_inf_nan=False, description=ORIGIN_DOC.format("northing"))] = None,
-    origin_easting: Annotated[float | Absent, Form(allow_inf_nan=False, description=ORIGIN_DOC.format("easting"))] = None,
-    origin_height: Annotated[float | Absent, Form(allow_inf_nan=False, description=ORIGIN_DOC.format("height"))] = None,
+    origin_northing: Annotated[float | Absent,
+                             Form(allow_inf_nan=False, description=ORIGIN_DOC.format("northing"))] = None,
+    origin_easting: Annotated[float | Absent,
+                             Form(allow_inf_nan=False, description=ORIGIN_DOC.format("easting"))] = None,
+    origin_height: Annotated[float | Absent,
+                             Form(allow_inf_nan=False, description=ORIGIN_DOC.format("height"))] = None,
     origin_yaw: Annotated[float | Absent, Form(
-        allow_inf_nan=False, description=ORIGIN_DOC.format("heading (radians, counter-clockwise from grid east)"))] = None,
+        allow_inf_nan=False,
+        description=ORIGIN_DOC.format("heading (radians, counter-clockwise from grid east)"))] = None,
 ) -> SensingForm:
-    return SensingForm(point_layout, _profile(profile), _origin(origin_northing, origin_easting, origin_height, origin_yaw))
+    return SensingForm(point_layout, _profile(profile),
+                       _origin(origin_northing, origin_easting, origin_height, origin_yaw))
 
 
 SensingFormDep = Annotated[SensingForm, Depends(sensing_form)]

@@ -30,7 +30,8 @@ from service.store import Pose
 router = APIRouter(prefix="/v1/maps/{name}/places", tags=["places"])
 
 PlaceId = Annotated[int, Path(ge=1, le=2**62, description="The place's id.")]
-UPLOAD_DOC = "An image (JPEG, PNG) or point cloud (LAS, LAZ, PLY, PCD, .npy, KITTI .bin); the format is detected from the bytes."
+UPLOAD_DOC = ("An image (JPEG, PNG) or point cloud (LAS, LAZ, PLY, PCD, .npy, KITTI .bin);"
+              " the format is detected from the bytes.")
 
 
 @router.post(

@@ -29,7 +29,7 @@ def build_wheel(source: Path, out: Path) -> Path:
     network)."""
     build = subprocess.run(
         [sys.executable, "-m", "pip", "wheel", "-q", "--no-deps", "--no-build-isolation", "-w", str(out), str(source)],
-        capture_output=True, text=True, timeout=300,
+        check=False, capture_output=True, text=True, timeout=300,
     )
     assert build.returncode == 0, f"pip wheel {source} failed:\n{build.stderr[-3000:]}"
     (wheel,) = Path(out).glob("vxp-*.whl")

@@ -72,7 +72,7 @@ def test_a_missing_module_of_the_project_is_not_taken_for_the_extra(tmp_path: Pa
     (tmp_path / "probe_command.py").write_text("import model.no_such_module\n")  # a bug, not an installation
     monkeypatch.syspath_prepend(tmp_path)
     monkeypatch.setitem(cli.SUBCOMMANDS, "train", ("probe_command", "probe"))
-    with pytest.raises(ModuleNotFoundError, match="model.no_such_module"):
+    with pytest.raises(ModuleNotFoundError, match=r"model\.no_such_module"):
         cli.main(["train"])
 
 

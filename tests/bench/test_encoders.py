@@ -35,7 +35,7 @@ def test_every_image_variant_is_timed_and_the_fp32_ones_agree(artifacts: Path, t
     variants = bench.image_variants(ImageEncoder(net).eval(), artifacts / IMAGE_FILE, tmp_path, threads=1, with_bf16=False,
                                     calibration=images)
     rows = bench.time_images(variants, images, warmup=1, repeats=2, progress=False)
-    assert [r.name for r in rows][0] == "eager PyTorch fp32" and len(rows) == 7
+    assert rows[0].name == "eager PyTorch fp32" and len(rows) == 7
     assert rows[-1].name.startswith("ORT int8 static QDQ") and rows[-1].agreement > 0.8  # int8, calibrated on these images
     assert all(r.agreement >= 0.999 for r in rows if "fp32" in r.name)
     assert all(-1.0 <= r.agreement <= 1.0 + 1e-9 and 0 <= r.median_ms <= r.p95_ms for r in rows)

@@ -203,7 +203,7 @@ def test_each_baseline_trains_with_its_methods_preset_for_the_studys() -> None:
     assert variant_preset(VARIANTS["cattaneo"], "cpu") == "cattaneo-cpu"
     assert variant_preset(VARIANTS["liploc"], "cpu-towns") == "liploc-cpu-towns"
     assert variant_preset(VARIANTS["liploc"], "paper") == "liploc"
-    with pytest.raises(VxpError, match="expected model/presets/cattaneo-cpu-wide.yaml"):
+    with pytest.raises(VxpError, match=r"expected model/presets/cattaneo-cpu-wide\.yaml"):
         variant_preset(VARIANTS["cattaneo"], "cpu-wide")
 
 

@@ -93,7 +93,7 @@ def test_cloud_encoder_loads_without_model_and_handles_bad_input(artifacts: Path
     torch.save(cloud, tmp_path / "cloud.pt")
     probe = subprocess.run(
         [sys.executable, "-c", PROBE, str(artifacts / "cloud_encoder.pt"), str(tmp_path / "cloud.pt")],
-        capture_output=True, text=True, timeout=120, cwd=tmp_path,
+        check=False, capture_output=True, text=True, timeout=120, cwd=tmp_path,
     )
     assert probe.returncode == 0, probe.stderr
     out = json.loads(probe.stdout.splitlines()[-1])

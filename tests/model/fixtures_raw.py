@@ -246,8 +246,7 @@ def _cast(
             (e - origin[1]) / directions[:, 1] for e in walls_east
         ]
     for t in candidates:
-        t = np.where((t > 0.1) & (t < OXFORD_LMS_RANGE_M), t, np.inf)
-        hits = np.minimum(hits, t)
+        hits = np.minimum(hits, np.where((t > 0.1) & (t < OXFORD_LMS_RANGE_M), t, np.inf))
     return hits
 
 

@@ -169,7 +169,7 @@ def test_a_missing_key_a_wrong_shape_or_an_unknown_key_is_an_error(which, vgg, r
     with pytest.raises(VxpError, match=rf"shape.pth: .*wrong shapes: {key} \(checkpoint \(7,\)"):
         loader(fresh, tmp_path / "shape.pth")
     torch.save({**state, "layer5.weight": torch.zeros(1)}, tmp_path / "unknown.pth")
-    with pytest.raises(VxpError, match="unknown.pth: .*unexpected keys: layer5.weight"):
+    with pytest.raises(VxpError, match=r"unknown\.pth: .*unexpected keys: layer5\.weight"):
         loader(fresh, tmp_path / "unknown.pth")
     # A failed load leaves the model as it was.
     assert all(torch.equal(v, before[k]) for k, v in fresh.state_dict().items())
@@ -179,16 +179,16 @@ def test_a_missing_key_a_wrong_shape_or_an_unknown_key_is_an_error(which, vgg, r
                                                  (load_resnet50_weights, ResNet50Features)])
 def test_absent_or_unreadable_files_are_errors(loader, model_class, tmp_path):
     model = model_class()
-    with pytest.raises(VxpError, match="absent.pth: .*not found"):
+    with pytest.raises(VxpError, match=r"absent\.pth: .*not found"):
         loader(model, tmp_path / "absent.pth")
     (tmp_path / "corrupt.pth").write_bytes(b"not a checkpoint")
-    with pytest.raises(VxpError, match="corrupt.pth: cannot read checkpoint"):
+    with pytest.raises(VxpError, match=r"corrupt\.pth: cannot read checkpoint"):
         loader(model, tmp_path / "corrupt.pth")
     torch.save([torch.zeros(1)], tmp_path / "list.pth")
-    with pytest.raises(VxpError, match="list.pth: not a state dict"):
+    with pytest.raises(VxpError, match=r"list\.pth: not a state dict"):
         loader(model, tmp_path / "list.pth")
     torch.save({"conv1.weight": "text"}, tmp_path / "text.pth")
-    with pytest.raises(VxpError, match="text.pth: not a state dict of tensors: conv1.weight"):
+    with pytest.raises(VxpError, match=r"text\.pth: not a state dict of tensors: conv1\.weight"):
         loader(model, tmp_path / "text.pth")
 
 

@@ -17,13 +17,13 @@ from tests.conftest import TINY
 from vxp.cli import main
 
 # The tiny run's image network (so the Cattaneo teacher is the VXP run's, as in the CPU study) and tiny students
-TINY_IMAGE = [o for o in TINY if o.startswith("image.") or o.startswith("train_image.")]
-TINY_CATTANEO = [*TINY_IMAGE, "cattaneo.network={vfe_channels: [8, 16], conv_input: 8, encoder1: [8], encoder2: [8],"
-                 " encoder3: [16], out_channels: 16}", "cattaneo.voxel.voxel_size=[1.5, 1.5, 1.5]",
+TINY_IMAGE = [o for o in TINY if o.startswith(("image.", "train_image."))]
+TINY_CATTANEO = [*TINY_IMAGE, ("cattaneo.network={vfe_channels: [8, 16], conv_input: 8, encoder1: [8], encoder2: [8],"
+                 " encoder3: [16], out_channels: 16}"), "cattaneo.voxel.voxel_size=[1.5, 1.5, 1.5]",
                  "cattaneo.voxel.max_voxels=3000", "cattaneo.front_channels=16", "cattaneo.aspp_channels=16",
                  "cattaneo.clusters=8", "train_global.epochs=1", "train_global.batch_size=8"]
-TINY_LIPLOC = [*TINY_IMAGE, "liploc.range_image={rows: 16, columns: 512, fov_up_deg: 16.0, fov_down_deg: -16.0,"
-               " max_range_m: 50.0, crop_rows: 16, crop_azimuth_deg: 120.0}",
+TINY_LIPLOC = [*TINY_IMAGE, ("liploc.range_image={rows: 16, columns: 512, fov_up_deg: 16.0, fov_down_deg: -16.0,"
+               " max_range_m: 50.0, crop_rows: 16, crop_azimuth_deg: 120.0}"),
                "liploc.encoder.image_height=32", "liploc.encoder.image_width=96", "train_liploc.epochs=1",
                "train_liploc.batch_size=8"]
 

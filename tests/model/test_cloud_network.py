@@ -141,16 +141,16 @@ def test_bf16_autocast_keeps_the_projection_exact_and_hands_on_fp32_features():
 
 
 def test_stage_precision_is_checked():
-    with pytest.raises(VxpError, match="train_local.precision must be one of fp32, bf16, fp16"):
+    with pytest.raises(VxpError, match=r"train_local\.precision must be one of fp32, bf16, fp16"):
         LocalTrainConfig(precision="fp8")
-    with pytest.raises(VxpError, match="train_global.precision"):
+    with pytest.raises(VxpError, match=r"train_global\.precision"):
         GlobalTrainConfig(precision="half")
-    with pytest.raises(VxpError, match="train_global.sparse_backend must be one of torch, spconv"):
+    with pytest.raises(VxpError, match=r"train_global\.sparse_backend must be one of torch, spconv"):
         GlobalTrainConfig(sparse_backend="minkowski")
 
 
 def test_stage_three_contrast_settings_are_checked():
-    with pytest.raises(VxpError, match="train_global.contrast must be >= 0"):
+    with pytest.raises(VxpError, match=r"train_global\.contrast must be >= 0"):
         GlobalTrainConfig(contrast=-0.1)
     with pytest.raises(VxpError, match="contrast_temperature > 0"):
         GlobalTrainConfig(contrast=0.1, contrast_temperature=0.0)

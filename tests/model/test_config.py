@@ -121,7 +121,7 @@ def test_a_relative_pretrained_path_is_the_package_s_in_a_preset_and_the_working
     monkeypatch.chdir(tmp_path)
     cfg = new_run_config(tmp_path, "cpu", ["image.pretrained=mine.pt"])
     assert Path(cfg.image.pretrained) == tmp_path.resolve() / "mine.pt"
-    with pytest.raises(VxpError, match="missing.pt not found"):
+    with pytest.raises(VxpError, match=r"missing\.pt not found"):
         new_run_config(tmp_path, "cpu", ["image.pretrained=missing.pt"])
 
 

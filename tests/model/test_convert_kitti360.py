@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 from datetime import UTC
 from pathlib import Path
 
@@ -47,10 +48,8 @@ def read_keyed(path: Path) -> dict[str, np.ndarray]:
     values = {}
     for line in path.read_text().splitlines():
         key, _, rest = line.partition(":")
-        try:
+        with contextlib.suppress(ValueError):  # calib_time
             values[key] = np.array(rest.split(), dtype=np.float64)
-        except ValueError:
-            pass  # calib_time
     return values
 
 

@@ -26,7 +26,7 @@ STREET = Region("north_street", N0 + 20, N0 + 50, E0 - 10, E0 + 10)
 
 def _street(north: float, east: float, heading: float, length: float, stationary: int = 0):
     xy, yaw = legs_trajectory([(heading, length)], 5.0)  # 10 m/s at 2 Hz
-    xy = np.concatenate([np.zeros((stationary, 2)), xy]) + [north, east]
+    xy = np.concatenate([np.zeros((stationary, 2)), xy]) + np.array([north, east])
     return xy, np.concatenate([np.full(stationary, heading), yaw])
 
 
@@ -314,7 +314,7 @@ def test_nuscenes_version_location_and_regions_errors(tmp_path):
     assert loc == "boston-seaport" and (a.northing_min, a.easting_max) == (-10.0, 15.0)
     assert none is None and (b.northing_max, b.easting_min) == (53.0, -46.0)
     path.write_text("- {location: boston-seaport, northing: x}\n")
-    with pytest.raises(DatasetError, match="regions.yaml: entry 1"):
+    with pytest.raises(DatasetError, match=r"regions\.yaml: entry 1"):
         read_regions(path)
 
 

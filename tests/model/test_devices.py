@@ -43,7 +43,7 @@ class ExplicitDevice(TorchFunctionMode):
 def test_the_mode_refuses_a_factory_without_a_device() -> None:
     with ExplicitDevice():
         torch.zeros(2, device="cpu")
-        with pytest.raises(AssertionError, match="torch.zeros called without device="):
+        with pytest.raises(AssertionError, match=r"torch\.zeros called without device="):
             torch.zeros(2)
 
 

@@ -21,7 +21,8 @@ def preset_image_network(name: str) -> ImageNetworkConfig:
 
 
 def _tiny_cfg(**overrides) -> ImageNetworkConfig:
-    values = dict(image_height=32, image_width=48, vit_patch_size=8, vit_embed_dim=32, vit_depth=2, vit_num_heads=2)
+    values = {"image_height": 32, "image_width": 48, "vit_patch_size": 8, "vit_embed_dim": 32, "vit_depth": 2,
+              "vit_num_heads": 2}
     values.update(overrides)
     return ImageNetworkConfig(**values)
 

@@ -66,7 +66,7 @@ def test_triplet_without_any_triplet_and_diagonal_ignored():
 def test_triplet_gradient_is_finite_for_identical_descriptors():
     x = torch.zeros(4, 3, requires_grad=True)  # every distance is zero
     pos, neg = _masks([(0, 1), (2, 3)], [(0, 2), (0, 3), (1, 2), (1, 3)], 4)
-    loss, stats = batch_hard_triplet_loss(x, pos, neg)
+    loss, _ = batch_hard_triplet_loss(x, pos, neg)
     loss.backward()
     assert loss.item() == pytest.approx(0.3) and torch.isfinite(x.grad).all()
 

@@ -92,8 +92,8 @@ def test_yaw_limit_excludes_opposite_heading():
     db_xy = _line([0, 5])
     db_yaw = np.array([np.pi, 0.1])  # db 0: same spot, facing the other way
     db_desc = np.array([[0.0], [1.0]])
-    q = dict(query_descriptors=np.array([[0.0]]), query_xy=_line([0]), query_yaw=np.zeros(1))
-    db = dict(database_descriptors=db_desc, database_xy=db_xy, database_yaw=db_yaw)
+    q = {"query_descriptors": np.array([[0.0]]), "query_xy": _line([0]), "query_yaw": np.zeros(1)}
+    db = {"database_descriptors": db_desc, "database_xy": db_xy, "database_yaw": db_yaw}
     no_yaw = evaluate_retrieval(**q, **db, thresholds=EVAL)
     with_yaw = evaluate_retrieval(**q, **db, thresholds=Thresholds(20.0, yaw_rad=0.5))
     assert no_yaw.recall_at[0] == 100.0
@@ -105,17 +105,17 @@ def test_min_time_gap_revisit_rule():
     db_xy = _line([0, 0, 0, 0])
     db_t = np.array([95.0, 80.0, 200.0, 90.0])  # 5 s older, 20 s older, in the future, exactly 10 s older
     db_desc = np.array([[0.0], [3.0], [1.0], [2.0]])
-    args = dict(
-        query_descriptors=np.array([[0.0]]),
-        query_xy=_line([0]),
-        query_yaw=np.zeros(1),
-        database_descriptors=db_desc,
-        database_xy=db_xy,
-        database_yaw=np.zeros(4),
-        thresholds=Thresholds(20.0, min_time_gap_s=10.0),
-        query_time_s=np.array([100.0]),
-        database_time_s=db_t,
-    )
+    args = {
+        "query_descriptors": np.array([[0.0]]),
+        "query_xy": _line([0]),
+        "query_yaw": np.zeros(1),
+        "database_descriptors": db_desc,
+        "database_xy": db_xy,
+        "database_yaw": np.zeros(4),
+        "thresholds": Thresholds(20.0, min_time_gap_s=10.0),
+        "query_time_s": np.array([100.0]),
+        "database_time_s": db_t,
+    }
     r = evaluate_retrieval(**args)
     # ranking: db 0 (not: 5 s), db 2 (not: future), db 3 (yes: 10 s), db 1 (yes)
     assert r.recall_at[:3].tolist() == [0.0, 0.0, 100.0]
@@ -129,7 +129,7 @@ def _runs(region_x=(150.0, 350.0)):
     t = np.arange(4.0)
     conditions = {"a": "day", "b": "day", "c": "night"}
     runs = {name: RunSamples(xy, np.zeros(4), t, inside, cond) for name, cond in conditions.items()}
-    far = xy + [10_000.0, 0.0]
+    far = xy + np.array([10_000.0, 0.0])
     runs["d"] = RunSamples(far, np.zeros(4), t, np.zeros(4, bool), "day")
     good = (xy[:, :1] / 100.0).copy()
     desc = {"a": good, "b": good, "c": 3.0 - good, "d": good}  # night descriptors reversed: always wrong

@@ -51,7 +51,7 @@ def test_a_key_missing_from_the_weights_is_an_error(tmp_path):
     state = _file_state()
     del state["features.3.conv.4.running_var"]
     torch.save(state, tmp_path / "broken.pt")
-    with pytest.raises(VxpError, match="missing keys: features.3.conv.4.running_var"):
+    with pytest.raises(VxpError, match=r"missing keys: features\.3\.conv\.4\.running_var"):
         load_imagenet_weights(MobileNetV2Features(8), tmp_path / "broken.pt")
     with pytest.raises(VxpError, match="not found"):
         load_imagenet_weights(MobileNetV2Features(8), tmp_path / "absent.pt")

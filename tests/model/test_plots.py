@@ -62,7 +62,7 @@ def test_loss_curve_bad_input(tmp_path):
     empty.write_text("step,loss\n")
     with pytest.raises(VxpError, match="no loss rows"):
         plot_loss_curve(empty, tmp_path / "x.png")
-    with pytest.raises(VxpError, match="missing column.*loss"):
+    with pytest.raises(VxpError, match=r"missing column.*loss"):
         plot_loss_curve([{"step": 1, "total": 2.0}], tmp_path / "x.png")
     with pytest.raises(VxpError, match="non-numeric"):
         plot_loss_curve([{"step": 1, "loss": "abc"}], tmp_path / "x.png")

@@ -32,7 +32,7 @@ def _all_batches(sampler):
 
 
 def test_batches_are_mutual_positive_pairs_without_repeats():
-    xy, yaw, pos = _route()
+    xy, _, pos = _route()
     sampler = PositivePairBatchSampler(pos, BatchExpansion(start=8, maximum=8), seed=3)
     batches = _all_batches(sampler)
     assert batches

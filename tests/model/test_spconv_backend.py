@@ -18,7 +18,7 @@ from tests.model import test_cloud_network as cloud_tests
 from tests.model.test_sparse_conv import LAYERS, make_layer, random_sparse, sorted_by_site
 from tests.model.test_voxel_network import NARROW, SMALL_GRID, cloud, run
 
-FEATURES = dict(rtol=1e-4, atol=1e-5)  # the tolerances of test_sparse_conv.py
+FEATURES = {"rtol": 1e-4, "atol": 1e-5}  # the tolerances of test_sparse_conv.py
 MIN_COSINE = 0.999
 
 

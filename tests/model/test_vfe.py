@@ -41,9 +41,9 @@ def reference_vfe(vfe: VFE, voxels, num_points, coords, config: VoxelConfig) -> 
 
 def test_paper_layer_widths_and_batchnorm_settings():
     vfe = VFE()
-    assert [tuple(l.linear.weight.shape) for l in vfe.layers] == [(16, 6), (64, 32), (128, 128)]
-    assert all(l.norm.eps == 1e-3 and l.norm.momentum == 0.01 for l in vfe.layers)
-    assert [l.concat_max for l in vfe.layers] == [True, True, False] and vfe.out_channels == 128
+    assert [tuple(layer.linear.weight.shape) for layer in vfe.layers] == [(16, 6), (64, 32), (128, 128)]
+    assert all(layer.norm.eps == 1e-3 and layer.norm.momentum == 0.01 for layer in vfe.layers)
+    assert [layer.concat_max for layer in vfe.layers] == [True, True, False] and vfe.out_channels == 128
 
 
 def test_matches_the_per_voxel_recipe():
@@ -86,7 +86,7 @@ def test_gradients_reach_every_layer():
     voxels, num_points, coords = Voxelizer(SMALL)(cloud(300, 6))
     vfe = VFE(SMALL, (8, 16, 12))
     vfe(voxels, num_points, coords).sum().backward()
-    assert all(l.linear.weight.grad is not None and l.linear.weight.grad.abs().sum() > 0 for l in vfe.layers)
+    assert all(layer.linear.weight.grad is not None and layer.linear.weight.grad.abs().sum() > 0 for layer in vfe.layers)
 
 
 def test_bad_shapes_raise():

@@ -59,7 +59,7 @@ def test_npy_with_three_columns_is_accepted() -> None:
 
 
 def test_npy_keeps_float64_and_reports_its_precision() -> None:
-    utm = POINTS.astype(np.float64) + [635_000.0, 5_000_000.0, 0.0, 0.0]
+    utm = POINTS.astype(np.float64) + np.array([635_000.0, 5_000_000.0, 0.0, 0.0])
     decoded = decode(npy_of(utm), LIMITS)
     np.testing.assert_array_equal(decoded.array, utm)  # not narrowed to float32
     assert decoded.precision == np.spacing(np.abs(utm[:, :3]).max()) < 1e-9

@@ -29,7 +29,7 @@ def generated_client(tmp_path: Path):
     result = subprocess.run(
         [str(generator), "generate", "--path", str(SPEC), "--meta", "none", "--output-path", str(out / "vxp_client"),
          "--config", str(config), "--fail-on-warning"],
-        capture_output=True, text=True, timeout=120,
+        check=False, capture_output=True, text=True, timeout=120,
     )
     assert result.returncode == 0, result.stdout + result.stderr
     sys.path.insert(0, str(out))

@@ -148,7 +148,7 @@ def test_a_float64_ply_tile_next_to_a_las_tile_cuts_without_intensity(two_tiles,
 
 def test_a_pose_outside_every_tile_is_refused_with_the_tiles_extent(two_tiles) -> None:
     _, _, tiles = two_tiles
-    with pytest.raises(BadInput, match="trajectory.csv line 7: the pose .* lies outside every tile") as err:
+    with pytest.raises(BadInput, match=r"trajectory\.csv line 7: the pose .* lies outside every tile") as err:
         tiles.cut(Pose(northing=N0 + 500, easting=E0 + 50, height=100, yaw=0), RANGE, where="trajectory.csv line 7")
     assert "easting 500000.500..500199.500, northing 5000000.500..5000099.500" in err.value.message
 
@@ -182,7 +182,7 @@ def test_a_damaged_or_foreign_tile_is_an_error_naming_it() -> None:
         decode_tile(data[: len(data) // 2], "cut.las")
     with pytest.raises(BadInput, match=r"^tile photo.las is an image \(PNG\), not a point cloud"):
         decode_tile(b"\x89PNG\r\n\x1a\n" + bytes(64), "photo.las")
-    with pytest.raises(BadInput, match="^tile empty.las is empty"):
+    with pytest.raises(BadInput, match=r"^tile empty\.las is empty"):
         decode_tile(b"", "empty.las")
     with pytest.raises(ServiceError, match=r"^tile junk.ply: unrecognised file format"):
         decode_tile(b"not a cloud", "junk.ply")
@@ -259,7 +259,7 @@ def test_a_bad_archive_fails_as_a_whole_naming_the_tile_or_the_problem(tmp_path:
     for name, (members, message) in cases.items():
         with pytest.raises(BadInput, match=message):
             load_georef_archive(tar_file(tmp_path / f"{name}.tar", members), 100, 1 << 30, 1 << 26)
-    with pytest.raises(ServiceError, match="archive member 'ok.las' is larger than 1000 bytes"):
+    with pytest.raises(ServiceError, match=r"archive member 'ok\.las' is larger than 1000 bytes"):
         load_georef_archive(tmp_path / "damaged.tar", 100, 1 << 30, 1000)
 
 
@@ -272,7 +272,7 @@ def test_a_georeferenced_query_is_recognised_and_moved_by_its_origin_pose(artifa
     scan = expected_cut(world, pose, RANGE)
     assert plainly_georeferenced(world, RANGE) and not plainly_georeferenced(scan, RANGE)
     decoded = decode(npy_of(world), limits, "q.npy")
-    with pytest.raises(BadInput, match="q.npy: the cloud's coordinates are georeferenced.*origin_northing"):
+    with pytest.raises(BadInput, match=r"q\.npy: the cloud's coordinates are georeferenced.*origin_northing"):
         encoder_cloud(decoded, manifest, Sensing(), "q.npy")
     assert "origin_easting, origin_height" in georeferenced_message("q.npy")
     expected = to_sensor_frame(world, 50 + N0, 40 + E0, 101, 0.4)[:, :3]
@@ -281,12 +281,12 @@ def test_a_georeferenced_query_is_recognised_and_moved_by_its_origin_pose(artifa
         np.testing.assert_allclose(moved[:, :3], expected, atol=2e-4)
     local = decode(npy_of(scan.astype(np.float32)), limits, "s.npy")
     np.testing.assert_array_equal(encoder_cloud(local, manifest, Sensing()), scan.astype(np.float32))
-    with pytest.raises(BadInput, match="s.npy: moved by the given origin pose.*LiDAR frame already"):
+    with pytest.raises(BadInput, match=r"s\.npy: moved by the given origin pose.*LiDAR frame already"):
         move_to_sensor(local, pose, RANGE, "s.npy")
     with pytest.raises(BadInput, match="needs all of origin_northing"):
         move_to_sensor(decoded, Pose(northing=N0, easting=E0), RANGE, "q.npy")
     f32 = decode(npy_of(world.astype(np.float32)), limits, "f.npy")
-    with pytest.raises(BadInput, match="f.npy: its coordinates are stored with a step of 0.5 m"):
+    with pytest.raises(BadInput, match=r"f\.npy: its coordinates are stored with a step of 0\.5 m"):
         move_to_sensor(f32, pose, RANGE, "f.npy")
 
 

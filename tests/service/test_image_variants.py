@@ -91,10 +91,10 @@ def test_a_modified_variant_is_refused(with_variants: Path, tmp_path: Path) -> N
     shutil.copytree(with_variants, copy)
     with open(copy / "image_encoder.fast.onnx", "ab") as handle:
         handle.write(b"tampered")
-    with pytest.raises(ConfigError, match="image_encoder.fast.onnx: its sha256 is .* modified after export"):
+    with pytest.raises(ConfigError, match=r"image_encoder\.fast\.onnx: its sha256 is .* modified after export"):
         Encoders(copy, threads=1)
     (copy / "image_encoder.fast.onnx").unlink()
-    with pytest.raises(ConfigError, match="image_encoder.fast.onnx does not exist"):
+    with pytest.raises(ConfigError, match=r"image_encoder\.fast\.onnx does not exist"):
         Encoders(copy, threads=1)
     Encoders(copy, threads=1, image_encoder="slow").close()  # the others still load
 

@@ -126,7 +126,7 @@ def test_a_lone_xyzi_candidate_with_intensity_out_of_range_is_refused() -> None:
 
 
 def test_georeferenced_float32_is_not_guessed() -> None:
-    scan = (kitti(0, 7).astype(np.float64) + [*UTM, 0.0]).astype("<f4")
+    scan = (kitti(0, 7).astype(np.float64) + np.array([*UTM, 0.0])).astype("<f4")
     with pytest.raises(AmbiguousLayout, match=r"\|x\|, \|y\|, \|z\| reach 5e\+06, auto reads only below 1e\+05"):
         decode(scan.tobytes(), LIMITS)
     decoded = decode(scan.tobytes(), LIMITS, layout="xyzi")

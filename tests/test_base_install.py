@@ -64,8 +64,8 @@ def test_a_missing_training_dependency_is_one_line_naming_the_extra(missing: str
     monkeypatch.setitem(sys.modules, missing, None)  # as if not installed: its import raises ModuleNotFoundError
     assert cli.main(["train"]) == 2
     top = missing.partition(".")[0]
-    assert capsys.readouterr().err == (f"vxp train: error: this command needs the training dependencies (missing {top});"
-                                       " install them with pip install 'vxp[train]'\n")
+    assert capsys.readouterr().err == (f"vxp train: error: this command needs the training dependencies"
+                                       f" (missing {top}); install them with pip install 'vxp[train]'\n")
 
 
 def test_a_missing_module_of_the_project_is_not_taken_for_the_extra(tmp_path: Path, monkeypatch) -> None:
@@ -174,7 +174,8 @@ def test_the_base_install_serves_and_sends_training_commands_to_the_extra(tmp_pa
         # What docker/Dockerfile copies installs (`pip install .`; the dependencies are already there) and serves
         # without the training package.
         copied = copied_sources((REPOSITORY / "docker" / "Dockerfile").read_text())
-        image = copy_files([f for f in tracked if any(f == s or f.startswith(s + "/") for s in copied)], tmp_path / "image")
+        image = copy_files([f for f in tracked if any(f == s or f.startswith(s + "/") for s in copied)],
+                           tmp_path / "image")
         image_wheel = build_wheel(image, tmp_path / "image-wheel")
         _run([python, "-m", "pip", "install", "-q", "--no-deps", "--force-reinstall", image_wheel], env=_environment())
         missing = _run([python, "-c", "import importlib.util; print(importlib.util.find_spec('model'))"],

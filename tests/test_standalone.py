@@ -38,7 +38,8 @@ def test_no_tracked_file_outside_docs_reads_beside_the_repository() -> None:
                 offenders.append(f"{relative}: absolute path {text[match.start():match.start() + 40].strip()!r}")
         if path.suffix == ".py":
             # Path(__file__).resolve().parents[k] is the repository root for k = len(parts) - 1; more climbs out.
-            depths = [int(k) for k in PARENTS.findall(text)] + [len(c) // len(".parent") - 1 for c in PARENT_CHAIN.findall(text)]
+            depths = [int(k) for k in PARENTS.findall(text)]
+            depths += [len(c) // len(".parent") - 1 for c in PARENT_CHAIN.findall(text)]
             offenders += [f"{relative}: climbs {k + 1} folders up" for k in depths if k > len(relative.parts) - 1]
     assert not offenders, "\n".join(offenders)
 

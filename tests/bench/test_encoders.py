@@ -32,11 +32,12 @@ def test_latency_reports_median_and_p95(monkeypatch: pytest.MonkeyPatch) -> None
 def test_every_image_variant_is_timed_and_the_fp32_ones_agree(artifacts: Path, trained: Path, tmp_path: Path) -> None:
     net, cfg = load_image_network(trained)
     images = bench.sample_images(read_dataset(read_run_config(trained).dataset), 3, cfg.image_width, cfg.image_height)
-    variants = bench.image_variants(ImageEncoder(net).eval(), artifacts / IMAGE_FILE, tmp_path, threads=1, with_bf16=False,
-                                    calibration=images)
+    variants = bench.image_variants(ImageEncoder(net).eval(), artifacts / IMAGE_FILE, tmp_path, threads=1,
+                                    with_bf16=False, calibration=images)
     rows = bench.time_images(variants, images, warmup=1, repeats=2, progress=False)
     assert rows[0].name == "eager PyTorch fp32" and len(rows) == 7
-    assert rows[-1].name.startswith("ORT int8 static QDQ") and rows[-1].agreement > 0.8  # int8, calibrated on these images
+    # int8, calibrated on these images
+    assert rows[-1].name.startswith("ORT int8 static QDQ") and rows[-1].agreement > 0.8
     assert all(r.agreement >= 0.999 for r in rows if "fp32" in r.name)
     assert all(-1.0 <= r.agreement <= 1.0 + 1e-9 and 0 <= r.median_ms <= r.p95_ms for r in rows)
     out = tmp_path / "encoders.md"

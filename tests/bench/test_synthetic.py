@@ -1,5 +1,5 @@
-"""The synthetic study: its descriptor-fit diagnostic on descriptors whose fit is known, the report of several cloud-stage
-seeds, and --report-only."""
+"""The synthetic study: its descriptor-fit diagnostic on descriptors whose fit is known, the report of several
+cloud-stage seeds, and --report-only."""
 
 from __future__ import annotations
 
@@ -141,7 +141,8 @@ def test_held_out_picture_averages_towns_and_seeds(tmp_path, monkeypatch) -> Non
                         lambda panels, path, *a: drawn.update({path.name: panels}) or draw(panels, path, *a))
     seeds = {v: _runs_of(v, 0, [1]) for v in ("vxp", "global-only")}
     results = {"vxp": {m: _evaluation(20.0, 40.0) for m in MODES}}
-    towns = {100: {"vxp": {m: _evaluation(10.0, 20.0) for m in MODES}, "vxp-seed1": {m: _evaluation(20.0, 30.0) for m in MODES},
+    towns = {100: {"vxp": {m: _evaluation(10.0, 20.0) for m in MODES},
+                   "vxp-seed1": {m: _evaluation(20.0, 30.0) for m in MODES},
                    "global-only": {m: _evaluation(5.0, 10.0) for m in MODES}},
              101: {"vxp": {m: _evaluation(30.0, 40.0) for m in MODES}}}
     pictures = write_pictures(tmp_path / "synthetic", results, seeds, tmp_path / "runs", towns)

@@ -11,7 +11,9 @@ def test_writes_a_row_per_variant_and_the_bf16_error_and_a_rerun_keeps_the_notes
     assert main(["bench", "training", "--data", str(town), "--batch", "2", "--rounds", "2", "--out", str(out)]) == 0
     report = out.read_text()
     rows = [line for line in report.splitlines() if line.startswith(("| fp32 |", "| bf16 |"))]
-    assert [row.split("|")[1:3] for row in rows] == [[" fp32 ", " 1 "], [" bf16 ", " 1 "], [" fp32 ", " 2 "], [" bf16 ", " 2 "]]
+    assert [row.split("|")[1:3] for row in rows] == [
+        [" fp32 ", " 1 "], [" bf16 ", " 1 "], [" fp32 ", " 2 "], [" bf16 ", " 2 "]
+    ]
     assert "relative L2 error 0.0" in report and "gradients 0.9" in report
     assert report.endswith(f"\n\n{notes}") and "A stale generated line." not in report
     assert "| fp32 | 1 |" in report.split(NOTES_BEGIN)[0]

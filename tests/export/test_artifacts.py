@@ -1,4 +1,5 @@
-"""`vxp export`: the artifact folder of a trained run, its manifest, parity, and the encoders' behaviour on bad input."""
+"""`vxp export`: the artifact folder of a trained run, its manifest, parity, and the encoders' behaviour on bad
+input."""
 
 from __future__ import annotations
 
@@ -75,7 +76,8 @@ out["out_of_range"] = enc(torch.full((50, 4), -1000.0)).tolist()
 bad = torch.cat([cloud, torch.tensor([[float("nan"), 1.0, 1.0, 0.0], [float("inf"), 0.0, 0.0, 0.0]])])
 out["non_finite"] = enc(bad).tolist()
 errors = {}
-for name, points in {"five_columns": torch.zeros(10, 5), "one_dim": torch.zeros(12), "int": torch.zeros(10, 3, dtype=torch.int64)}.items():
+wrong = {"five_columns": torch.zeros(10, 5), "one_dim": torch.zeros(12), "int": torch.zeros(10, 3, dtype=torch.int64)}
+for name, points in wrong.items():
     try:
         enc(points)
         errors[name] = None
@@ -87,7 +89,9 @@ print(json.dumps(out))
 """
 
 
-def test_cloud_encoder_loads_without_model_and_handles_bad_input(artifacts: Path, trained: Path, tmp_path: Path) -> None:
+def test_cloud_encoder_loads_without_model_and_handles_bad_input(
+    artifacts: Path, trained: Path, tmp_path: Path
+) -> None:
     dataset = read_dataset(read_run_config(trained).dataset)
     cloud = cloud_tensor(dataset, 3)
     torch.save(cloud, tmp_path / "cloud.pt")
@@ -136,7 +140,8 @@ def test_parity_failure_writes_nothing_and_names_the_sample(trained: Path, tmp_p
 
     monkeypatch.setattr(folder, "export_image_encoder", perturbed)
     out = tmp_path / "artifacts"
-    with pytest.raises(VxpError, match=r"parity failed, nothing written.*image encoder cosine -?\d\.\d+ < 0\.999 on sample \S+/\d+"):
+    with pytest.raises(VxpError, match=r"parity failed, nothing written.*"
+                                       r"image encoder cosine -?\d\.\d+ < 0\.999 on sample \S+/\d+"):
         folder.export_run(trained, out, samples=4, progress=False)
     assert list(tmp_path.iterdir()) == []  # neither the folder nor its staging copy
 
@@ -166,6 +171,7 @@ def test_cli_refuses_an_existing_folder_unless_forced(artifacts: Path, trained: 
     assert "image min cosine" in capsys.readouterr().out
     assert sorted(p.name for p in out.iterdir()) == ["cloud_encoder.pt", "image_encoder.onnx", "manifest.json"]
     # Same run, same weights: the exported encoders are byte-identical, so maps stay valid across re-exports.
-    assert json.loads((out / "manifest.json").read_text())["model_hash"] == json.loads((artifacts / "manifest.json").read_text())["model_hash"]
+    assert (json.loads((out / "manifest.json").read_text())["model_hash"]
+            == json.loads((artifacts / "manifest.json").read_text())["model_hash"])
     with pytest.raises(VxpError, match="not a VXP run folder"):
         folder.export_run(tmp_path / "nothing", tmp_path / "x", progress=False)

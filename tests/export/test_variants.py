@@ -128,7 +128,8 @@ def test_a_variant_past_the_bar_is_shipped_and_the_service_loads_it(trained: Pat
     finally:
         encoders.close()
     session = onnxruntime.InferenceSession(str(path), providers=["CPUExecutionProvider"])
-    np.testing.assert_allclose(descriptor, session.run(["descriptor"], {"image": image[None]})[0][0], rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(descriptor, session.run(["descriptor"], {"image": image[None]})[0][0],
+                               rtol=1e-5, atol=1e-6)
     # `vxp eval ARTIFACTS --image-encoder int8-dynamic` scores the variant (on any dataset)
     run = dataset.runs[0]
     images = ImageCache(dataset, dataset.run_indices(run), width, height, progress=False).images
@@ -145,7 +146,8 @@ def test_refusal_names_each_failed_condition() -> None:
     assert fast.speedup == 1.5 and fast.recall_change == pytest.approx(1.0)
     assert fast.refusal(1.3, 0.5) == "R@1 changes by 1.00 points (> 0.5)"
     assert fast.refusal(1.3, 1.0) is None
-    slow = VariantCheck("int8-dynamic", fp32_ms=3.0, ms=3.1, min_cosine=0.99, recall_at_1={"2D-3D": (50.0, float("nan"))})
+    slow = VariantCheck("int8-dynamic", fp32_ms=3.0, ms=3.1, min_cosine=0.99,
+                        recall_at_1={"2D-3D": (50.0, float("nan"))})
     assert slow.refusal(1.3, 0.5) == "0.97x fp32 (< 1.3x); R@1 changes by nan points (> 0.5)"
 
 
@@ -155,7 +157,8 @@ def test_cli_variants_none_exports_fp32_alone(trained: Path, tmp_path: Path, cap
     parser = argparse.ArgumentParser()
     cli.add_arguments(parser)
     out = tmp_path / "fp32"
-    assert cli.run(parser.parse_args([str(trained), "--out", str(out), "--samples", "4", "--variants", "none", "--quiet"])) == 0
+    args = [str(trained), "--out", str(out), "--samples", "4", "--variants", "none", "--quiet"]
+    assert cli.run(parser.parse_args(args)) == 0
     manifest = json.loads((out / "manifest.json").read_text())
     assert manifest["image_encoder"]["variants"] == {} and "variant_checks" not in manifest
     assert "image encoder int8" not in capsys.readouterr().out

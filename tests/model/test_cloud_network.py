@@ -14,8 +14,10 @@ from tests.paths import KITTI_OBJECT
 FORWARD = ((0.0, -1.0, 0.0, 0.0), (0.0, 0.0, -1.0, 0.0), (1.0, 0.0, 0.0, 0.0), (0.0, 0.0, 0.0, 1.0))
 CAMERA = Calibration(image_width=320, image_height=240, fx=0.6, fy=0.8, cx=0.5, cy=0.5, lidar_to_camera=FORWARD)
 SMALL = CloudNetworkConfig(
-    voxel=VoxelConfig(range_min=(0.0, -4.4, -2.2), range_max=(8.8, 4.4, 2.2), voxel_size=(0.4, 0.4, 0.2), max_points=8, max_voxels=2000),
-    network=VoxelNetworkConfig(vfe_channels=(4, 8, 8), conv_input=4, encoder1=(4,), encoder2=(8, 8), encoder3=(8, 8), out_channels=6),
+    voxel=VoxelConfig(range_min=(0.0, -4.4, -2.2), range_max=(8.8, 4.4, 2.2), voxel_size=(0.4, 0.4, 0.2), max_points=8,
+                      max_voxels=2000),
+    network=VoxelNetworkConfig(vfe_channels=(4, 8, 8), conv_input=4, encoder1=(4,), encoder2=(8, 8), encoder3=(8, 8),
+                               out_channels=6),
     feature_map=(5, 7),
     descriptor_dim=16,
 )
@@ -134,7 +136,8 @@ def test_bf16_autocast_keeps_the_projection_exact_and_hands_on_fp32_features():
         descriptor = net.describe(net.project(encoded), 2)  # stage 3: the head after the autocast, in fp32
     assert mixed.features.dtype == encoded.features.dtype == descriptor.dtype == torch.float32
     torch.testing.assert_close(descriptor, net(clouds), rtol=0.05, atol=0.05)
-    for exact, under_autocast in ((full.batch, mixed.batch), (full.v, mixed.v), (full.u, mixed.u), (full.depth, mixed.depth)):
+    pairs = ((full.batch, mixed.batch), (full.v, mixed.v), (full.u, mixed.u), (full.depth, mixed.depth))
+    for exact, under_autocast in pairs:
         assert torch.equal(exact, under_autocast)
     assert not torch.equal(mixed.features, full.features)  # the GEMMs did run in bf16
     torch.testing.assert_close(mixed.features, full.features, rtol=0.05, atol=0.05)

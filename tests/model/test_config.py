@@ -73,13 +73,16 @@ def test_override_values_parse_as_yaml() -> None:
 def test_a_preset_extends_another_and_overrides_what_it_sets(tmp_path: Path) -> None:
     (tmp_path / "base.yaml").write_text("name: base\ninner: {epochs: 5, lr: 0.5}\n")
     (tmp_path / "child.yaml").write_text("extends: base.yaml\ninner: {epochs: 7}\n")
-    assert load_config(Outer, tmp_path / "child.yaml", ["inner.kind=b"]) == Outer(name="base", inner=Inner(epochs=7, lr=0.5, kind="b"))
+    assert load_config(Outer, tmp_path / "child.yaml", ["inner.kind=b"]) == Outer(
+        name="base", inner=Inner(epochs=7, lr=0.5, kind="b")
+    )
 
 
 @pytest.mark.parametrize(
     "files, message",
     [
-        ({"a.yaml": "extends: b.yaml\n", "b.yaml": "extends: a.yaml\n"}, r"extend each other in a loop \(a.yaml -> b.yaml -> a.yaml\)"),
+        ({"a.yaml": "extends: b.yaml\n", "b.yaml": "extends: a.yaml\n"},
+         r"extend each other in a loop \(a.yaml -> b.yaml -> a.yaml\)"),
         ({"a.yaml": "extends: [b, c]\n"}, r"extends must name one preset"),
         ({"a.yaml": "extends: missing.yaml\n"}, r"missing.yaml: config file not found"),
     ],

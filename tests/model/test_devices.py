@@ -56,7 +56,8 @@ def test_stage_1_forward_loss_and_backward_create_tensors_on_the_input_s_device(
     positive = torch.tensor([[0, 1, 0, 0], [1, 0, 0, 0], [0, 0, 0, 1], [0, 0, 1, 0]], dtype=torch.bool)
     with ExplicitDevice():
         _, descriptors = net(x)
-        loss, _ = batch_hard_triplet_loss(descriptors, positive, ~positive & ~torch.eye(4, dtype=torch.bool, device="cpu"), 0.3)
+        negative = ~positive & ~torch.eye(4, dtype=torch.bool, device="cpu")
+        loss, _ = batch_hard_triplet_loss(descriptors, positive, negative, 0.3)
         loss.backward()
     assert all(p.grad is not None for p in net.head.parameters())
 
@@ -177,4 +178,5 @@ def test_fp16_trains_with_a_gradient_scaler(tmp_path: Path) -> None:
 
     fit(run, model, optimizer, scheduler, 1, lambda epoch: [torch.rand(4, 3)], step, "probe", progress=False,
         precision="fp16")
-    assert torch.load(run.last_path, weights_only=False)["scaler"]["scale"] > 1 and not torch.equal(model.weight, before)
+    assert torch.load(run.last_path, weights_only=False)["scaler"]["scale"] > 1
+    assert not torch.equal(model.weight, before)

@@ -83,7 +83,8 @@ def test_round_trip_keeps_every_field(dataset_dir: Path, tmp_path_factory) -> No
             dst.parent.mkdir(parents=True, exist_ok=True)
             dst.write_bytes(src.read_bytes())
     moved = [
-        Sample(**{**s.__dict__, "image": again / s.image.relative_to(dataset_dir), "cloud": again / s.cloud.relative_to(dataset_dir)})
+        Sample(**{**s.__dict__, "image": again / s.image.relative_to(dataset_dir),
+                  "cloud": again / s.cloud.relative_to(dataset_dir)})
         for s in ds.samples
     ]
     write_dataset(again, ds.header, moved)

@@ -39,7 +39,8 @@ def test_revisit_rule_needs_older_samples() -> None:
 def test_non_negatives_and_empty_database() -> None:
     db = np.array([[0.0, 0.0], [24.0, 0.0], [26.0, 0.0]])
     assert non_negatives(np.zeros((1, 2)), db, 25.0)[0].tolist() == [0, 1]
-    assert positives(np.zeros((2, 2)), np.zeros(2), np.zeros((0, 2)), np.zeros(0), Thresholds(positive_m=5))[1].size == 0
+    no_database = positives(np.zeros((2, 2)), np.zeros(2), np.zeros((0, 2)), np.zeros(0), Thresholds(positive_m=5))
+    assert no_database[1].size == 0
 
 
 def test_test_regions_mask() -> None:

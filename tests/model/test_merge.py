@@ -25,7 +25,8 @@ def test_merged_towns_keep_their_runs_regions_and_files_apart(town: Path, tmp_pa
     for k in (0, 1):
         for run in one.runs:
             original, moved = one.run_indices(run), merged.run_indices(f"{k}_{run}")
-            np.testing.assert_allclose(merged.positions(moved), one.positions(original) + np.array([0.0, k * SPACING_M]))
+            np.testing.assert_allclose(merged.positions(moved),
+                                       one.positions(original) + np.array([0.0, k * SPACING_M]))
             assert [merged.samples[i].cloud for i in moved] == [one.samples[i].cloud for i in original]
     assert len(merged.header.test_regions) == 2 * len(one.header.test_regions)
     train, test = train_test_split(merged)

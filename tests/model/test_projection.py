@@ -37,7 +37,8 @@ def test_a_voxel_lands_on_the_hand_computed_pixel():
 
 
 def test_voxels_behind_the_camera_or_outside_the_map_are_dropped():
-    backward = tuple(tuple(-v if i in (0, 2) and j < 3 else v for j, v in enumerate(row)) for i, row in enumerate(FORWARD))
+    backward = tuple(tuple(-v if i in (0, 2) and j < 3 else v for j, v in enumerate(row))
+                     for i, row in enumerate(FORWARD))
     behind = Calibration(400, 300, 0.5, 0.8, 0.5, 0.5, backward)  # looks along -x: the whole crop is behind it
     assert len(VoxelPixelProjection(behind, VoxelConfig(), OUT).project(all_sites(), 28, 28).voxel) == 0
     p = VoxelPixelProjection(CAMERA, VoxelConfig(), OUT).project(all_sites(), 12, 40)
@@ -73,7 +74,8 @@ def test_per_sample_cameras_override_the_baked_one():
     baked = projection.project(sites, 28, 28)
     same = projection.project(sites, 28, 28, torch.tensor([FORWARD, FORWARD]), torch.tensor([[0.5, 0.8, 0.5, 0.5]] * 2))
     assert all(torch.equal(a, b) for a, b in zip(baked, same))
-    wide = projection.project(sites, 28, 28, torch.tensor([FORWARD, FORWARD]), torch.tensor([[0.5, 0.8, 0.5, 0.5], [0.25, 0.4, 0.5, 0.5]]))
+    wide = projection.project(sites, 28, 28, torch.tensor([FORWARD, FORWARD]),
+                              torch.tensor([[0.5, 0.8, 0.5, 0.5], [0.25, 0.4, 0.5, 0.5]]))
     first_b, first_w = baked.batch == 0, wide.batch == 0
     assert torch.equal(baked.u[first_b], wide.u[first_w]) and torch.equal(baked.v[first_b], wide.v[first_w])
     assert (wide.batch == 1).sum() > (baked.batch == 1).sum()  # half the focal length sees more voxels

@@ -131,7 +131,9 @@ def test_stages_two_and_three_train_in_bf16(trained: Path, town: Path, tmp_path:
     assert first != first_fp32 and abs(first - first_fp32) <= 0.05 * first_fp32
 
 
-def test_stage_two_augments_scans_and_stage_three_adds_the_contrast_term(trained: Path, town: Path, tmp_path: Path) -> None:
+def test_stage_two_augments_scans_and_stage_three_adds_the_contrast_term(
+    trained: Path, town: Path, tmp_path: Path
+) -> None:
     from model.train.global_stage import train_global
     from model.train.local_stage import train_local
 
@@ -140,7 +142,8 @@ def test_stage_two_augments_scans_and_stage_three_adds_the_contrast_term(trained
     augmented = _copy_stages(trained, tmp_path / "augmented", ("image",))
     train_local(augmented, ds, cfg.cloud, cfg.train_local, cfg.seed, progress=False)
     # the same weights and batch at the first step, fewer points: another loss
-    assert np.isfinite(_first_loss(augmented / "local")) and _first_loss(augmented / "local") != _first_loss(trained / "local")
+    first_augmented = _first_loss(augmented / "local")
+    assert np.isfinite(first_augmented) and first_augmented != _first_loss(trained / "local")
 
     contrast = _copy_stages(trained, tmp_path / "contrast", ("image", "local"))
     train_global(contrast, ds, cfg.cloud, cfg.train_global, cfg.seed, progress=False)
@@ -198,7 +201,8 @@ def test_stage_three_recalibrates_the_bias_to_zero_mean_residual(trained: Path, 
 
     ds = read_dataset(town)
     assert read_run_config(trained).train_global.recalibrate_bias
-    image, cloud = run_descriptors(trained, ds, "image", progress=False), run_descriptors(trained, ds, "cloud", progress=False)
+    image = run_descriptors(trained, ds, "image", progress=False)
+    cloud = run_descriptors(trained, ds, "cloud", progress=False)
     position = {int(i): (run, k) for run in ds.runs for k, i in enumerate(ds.run_indices(run))}
     rows = [position[int(i)] for i in train_test_split(ds)[0]]
     residual = np.stack([image[r][k] - cloud[r][k] for r, k in rows]).mean(0)
@@ -214,9 +218,11 @@ def test_stage_three_recalibrates_the_bias_to_zero_mean_residual(trained: Path, 
 
 def test_bench_training_reports_both_stages(town: Path, tmp_path: Path) -> None:
     out = tmp_path / "training.md"
-    args = ["bench", "training", "--data", str(town), "--batch", "2", "--image-batch", "4", "--rounds", "2", "--out", str(out)]
+    args = ["bench", "training", "--data", str(town), "--batch", "2", "--image-batch", "4", "--rounds", "2",
+            "--out", str(out)]
     assert main(args) == 0
     text = out.read_text()
-    rows = [line for line in text.splitlines() if line.startswith(("| contiguous", "| channels_last", "| fp32", "| bf16"))]
+    rows = [line for line in text.splitlines()
+            if line.startswith(("| contiguous", "| channels_last", "| fp32", "| bf16"))]
     assert len(rows) == 8 and all(line.rstrip().endswith("x |") for line in rows)
     assert "| contiguous | 1 |" in text and "1.00x |" in text and "largest difference" in text

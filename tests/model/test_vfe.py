@@ -5,7 +5,8 @@ from model.errors import VxpError
 from model.nets.vfe import VFE
 from model.nets.voxelize import VoxelConfig, Voxelizer
 
-SMALL = VoxelConfig(range_min=(0.0, -2.0, -1.0), range_max=(4.0, 2.0, 1.0), voxel_size=(1.0, 1.0, 0.5), max_points=5, max_voxels=100)
+SMALL = VoxelConfig(range_min=(0.0, -2.0, -1.0), range_max=(4.0, 2.0, 1.0), voxel_size=(1.0, 1.0, 0.5), max_points=5,
+                    max_voxels=100)
 
 
 def cloud(n: int, seed: int) -> torch.Tensor:
@@ -33,8 +34,10 @@ def reference_vfe(vfe: VFE, voxels, num_points, coords, config: VoxelConfig) -> 
         f = torch.cat([points, points - centre], dim=1)
         for layer in vfe.layers:
             n = layer.norm
-            x = torch.relu((f @ layer.linear.weight.T - n.running_mean) / torch.sqrt(n.running_var + n.eps) * n.weight + n.bias)
-            f = torch.cat([x, x.max(0, keepdim=True).values.expand_as(x)], dim=1) if layer.concat_max else x.max(0).values
+            x = torch.relu((f @ layer.linear.weight.T - n.running_mean) / torch.sqrt(n.running_var + n.eps) * n.weight
+                           + n.bias)
+            f = (torch.cat([x, x.max(0, keepdim=True).values.expand_as(x)], dim=1) if layer.concat_max
+                 else x.max(0).values)
         out.append(f)
     return torch.stack(out)
 
@@ -50,7 +53,8 @@ def test_matches_the_per_voxel_recipe():
     voxels, num_points, coords = Voxelizer(SMALL)(cloud(300, 0))
     vfe = randomise_norms(VFE(SMALL, (8, 16, 12)), 1)
     with torch.no_grad():
-        torch.testing.assert_close(vfe(voxels, num_points, coords), reference_vfe(vfe, voxels, num_points, coords, SMALL))
+        torch.testing.assert_close(vfe(voxels, num_points, coords),
+                                   reference_vfe(vfe, voxels, num_points, coords, SMALL))
 
 
 def test_padded_points_are_masked_out_in_training_and_eval():
@@ -77,7 +81,8 @@ def test_scripted_equals_eager_accepts_a_batch_column_and_empty_input():
     vfe = randomise_norms(VFE(SMALL, (8, 16, 12)), 5)
     scripted = torch.jit.script(vfe)
     with torch.no_grad():
-        torch.testing.assert_close(scripted(voxels, num_points, coords), vfe(voxels, num_points, coords), rtol=0, atol=0)
+        torch.testing.assert_close(scripted(voxels, num_points, coords), vfe(voxels, num_points, coords),
+                                   rtol=0, atol=0)
     empty = scripted(voxels[:0], num_points[:0], coords[:0])
     assert empty.shape == (0, 12)
 
@@ -86,7 +91,8 @@ def test_gradients_reach_every_layer():
     voxels, num_points, coords = Voxelizer(SMALL)(cloud(300, 6))
     vfe = VFE(SMALL, (8, 16, 12))
     vfe(voxels, num_points, coords).sum().backward()
-    assert all(layer.linear.weight.grad is not None and layer.linear.weight.grad.abs().sum() > 0 for layer in vfe.layers)
+    assert all(layer.linear.weight.grad is not None and layer.linear.weight.grad.abs().sum() > 0
+               for layer in vfe.layers)
 
 
 def test_bad_shapes_raise():

@@ -7,8 +7,10 @@ from model.nets.voxel_network import VoxelNetwork, VoxelNetworkConfig, parameter
 from model.nets.voxelize import VoxelConfig, Voxelizer
 
 # A 22^3 grid (22 -> 11 -> 11 -> 6) and narrow widths keep these tests fast; the paper preset is checked by size.
-SMALL_GRID = VoxelConfig(range_min=(0.0, -4.4, -2.2), range_max=(8.8, 4.4, 2.2), voxel_size=(0.4, 0.4, 0.2), max_points=8, max_voxels=2000)
-NARROW = VoxelNetworkConfig(vfe_channels=(4, 8, 8), conv_input=4, encoder1=(4,), encoder2=(8, 8, 8), encoder3=(8, 12, 12), out_channels=6)
+SMALL_GRID = VoxelConfig(range_min=(0.0, -4.4, -2.2), range_max=(8.8, 4.4, 2.2), voxel_size=(0.4, 0.4, 0.2),
+                         max_points=8, max_voxels=2000)
+NARROW = VoxelNetworkConfig(vfe_channels=(4, 8, 8), conv_input=4, encoder1=(4,), encoder2=(8, 8, 8),
+                            encoder3=(8, 12, 12), out_channels=6)
 
 
 def cloud(n: int, seed: int) -> torch.Tensor:
@@ -55,7 +57,8 @@ def test_output_is_a_non_negative_sparse_grid_of_d_channels():
 
 
 def test_width_config_sets_d_for_a_cpu_preset():
-    wide = VoxelNetworkConfig(vfe_channels=(4, 8, 8), conv_input=4, encoder1=(4,), encoder2=(8, 8), encoder3=(8, 8), out_channels=96)
+    wide = VoxelNetworkConfig(vfe_channels=(4, 8, 8), conv_input=4, encoder1=(4,), encoder2=(8, 8), encoder3=(8, 8),
+                              out_channels=96)
     assert VoxelNetwork(SMALL_GRID, wide).conv_out.conv.out_channels == 96
     with pytest.raises(VxpError, match="positive"):
         VoxelNetworkConfig(out_channels=0)

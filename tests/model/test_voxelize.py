@@ -10,7 +10,8 @@ from model.nets.voxelize import VoxelConfig, Voxelizer
 from tests.paths import KITTI_OBJECT
 
 KITTI_SCAN = KITTI_OBJECT / "velodyne/000000.bin"
-SMALL = VoxelConfig(range_min=(0.0, -2.0, -1.0), range_max=(4.0, 2.0, 1.0), voxel_size=(1.0, 1.0, 0.5), max_points=3, max_voxels=50)
+SMALL = VoxelConfig(range_min=(0.0, -2.0, -1.0), range_max=(4.0, 2.0, 1.0), voxel_size=(1.0, 1.0, 0.5), max_points=3,
+                    max_voxels=50)
 
 
 def reference_voxelize(points: np.ndarray, config: VoxelConfig):
@@ -85,7 +86,8 @@ def test_range_is_half_open_and_limits_drop_the_excess():
 
 def test_non_finite_and_huge_points_are_dropped_and_empty_input_is_defined():
     voxelizer = torch.jit.script(Voxelizer(SMALL))
-    bad = torch.tensor([[float("nan"), 0.0, 0.0], [0.5, float("inf"), 0.0], [0.5, 0.5, -float("inf")], [1e30, 0.0, 0.0]])
+    bad = torch.tensor([[float("nan"), 0.0, 0.0], [0.5, float("inf"), 0.0], [0.5, 0.5, -float("inf")],
+                        [1e30, 0.0, 0.0]])
     for cloud in (bad, torch.zeros(0, 4)):
         voxels, num_points, coords = voxelizer(cloud)
         assert voxels.shape[0] == num_points.shape[0] == coords.shape[0] == 0

@@ -112,8 +112,10 @@ def test_ivf_map_answers_like_exact(client) -> None:
     for i in range(6):
         add(client, "exact", npy_bytes(i), float(i), 0.0)
         add(client, "ivf", npy_bytes(i), float(i), 0.0)
-    answers = [[r["place"]["northing"] for r in client.post(f"/v1/maps/{name}/query", files={"file": ("q", npy_bytes(9))},
-                                                            data={"k": 6}).json()["results"]] for name in ("exact", "ivf")]
+    answers = [[r["place"]["northing"]
+                for r in client.post(f"/v1/maps/{name}/query", files={"file": ("q", npy_bytes(9))},
+                                     data={"k": 6}).json()["results"]]
+               for name in ("exact", "ivf")]
     assert answers[0] == answers[1]
 
 

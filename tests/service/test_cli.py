@@ -20,7 +20,8 @@ from service.store import Store
 
 
 def serve(*args: str) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "service", *args], capture_output=True, text=True, timeout=60, check=False)
+    return subprocess.run([sys.executable, "-m", "service", *args], capture_output=True, text=True, timeout=60,
+                          check=False)
 
 
 @pytest.fixture
@@ -47,7 +48,9 @@ def test_modified_artifacts_are_refused(artifacts: Path, tmp_path: Path) -> None
 
 
 def test_settings_come_from_the_environment() -> None:
-    settings = Settings.from_env({"VXP_ARTIFACTS": "a", "VXP_STORE": "s", "VXP_MAX_POINTS": "10", "VXP_READ_TOKEN": "r"})
+    settings = Settings.from_env(
+        {"VXP_ARTIFACTS": "a", "VXP_STORE": "s", "VXP_MAX_POINTS": "10", "VXP_READ_TOKEN": "r"}
+    )
     assert (settings.artifacts, settings.max_points, settings.read_token, settings.admin_token) == (
         Path("a"), 10, "r", None)
     with pytest.raises(ConfigError, match="VXP_MAX_POINTS"):
@@ -75,7 +78,8 @@ def test_a_store_in_use_is_one_line(artifacts: Path, tmp_path: Path) -> None:
     finally:
         store.close()
     assert result.returncode == 2
-    assert result.stderr.strip().count("\n") == 0 and f"in use by another VXP service (pid {os.getpid()})" in result.stderr
+    assert result.stderr.strip().count("\n") == 0
+    assert f"in use by another VXP service (pid {os.getpid()})" in result.stderr
 
 
 def free_port() -> int:
@@ -130,7 +134,8 @@ def test_threads_default_to_the_cores_this_process_may_use() -> None:
 @pytest.mark.parametrize(("given", "expected"), [(None, "PASSIVE"), ("ACTIVE", "ACTIVE")])
 def test_openmp_threads_sleep_when_idle_unless_told_otherwise(given: str | None, expected: str) -> None:
     """The service sets OpenMP's wait policy before faiss or torch load libgomp (which reads it once, at load)."""
-    env = {k: v for k, v in os.environ.items() if k != "OMP_WAIT_POLICY"} | ({"OMP_WAIT_POLICY": given} if given else {})
+    env = {k: v for k, v in os.environ.items() if k != "OMP_WAIT_POLICY"}
+    env |= {"OMP_WAIT_POLICY": given} if given else {}
     code = ("import sys, service.main, os; assert 'faiss' in sys.modules;"
             " print(os.environ['OMP_WAIT_POLICY'])")
     out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True)

@@ -23,8 +23,8 @@ from tests.service.test_jobs import tar_archive
 
 HEADERS = {"Authorization": f"Bearer {ADMIN}"}
 BULK_ROWS = 400  # enough rows that the kill, once the job has made progress, lands mid-job
-BULK_NORTHING = 100_000.0
-UPLOADS_BEFORE_KILL = 6  # per single-upload cycle, so that the record checked after the kills is not trivially small  # bulk rows are told apart from single uploads by their northing
+BULK_NORTHING = 100_000.0  # bulk rows are told apart from single uploads by their northing
+UPLOADS_BEFORE_KILL = 6  # per single-upload cycle, so that the record checked after the kills is not trivially small
 
 
 def free_port() -> int:
@@ -159,8 +159,8 @@ def test_sigkill_during_uploads_loses_nothing(artifacts: Path, tmp_path: Path) -
                 rows = {f"b/{j}.npy": npy_bytes(90_000 + j, n=64) for j in range(BULK_ROWS)}
                 rows["places.csv"] = ("file,northing,easting\n" + "".join(
                     f"b/{j}.npy,{BULK_NORTHING + j},0\n" for j in range(BULK_ROWS))).encode()
-                response = httpx.post(f"{server.url}/v1/maps/m/places/bulk", files={"archive": ("a.tgz", tar_archive(rows))},
-                                      headers=HEADERS)
+                response = httpx.post(f"{server.url}/v1/maps/m/places/bulk",
+                                      files={"archive": ("a.tgz", tar_archive(rows))}, headers=HEADERS)
                 assert response.status_code == 202, response.text
                 bulk_jobs.append(response.json()["id"])
             uploader = Uploader(server.url, next_upload, acknowledged)

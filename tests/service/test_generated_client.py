@@ -18,7 +18,9 @@ SPEC = Path(__file__).resolve().parents[2] / "docs" / "openapi.json"
 
 
 def test_the_committed_spec_is_the_apps() -> None:
-    assert json.loads(SPEC.read_text()) == openapi_spec(), "docs/openapi.json is stale: run `vxp serve --openapi docs/openapi.json`"
+    assert json.loads(SPEC.read_text()) == openapi_spec(), (
+        "docs/openapi.json is stale: run `vxp serve --openapi docs/openapi.json`"
+    )
 
 
 def generated_client(tmp_path: Path):
@@ -56,7 +58,8 @@ def test_a_generated_client_creates_fills_and_queries_a_map(tmp_path: Path, make
     made = create_map.sync(client=client, body=MapCreate(name="street", modality=MapCreateModality.CLOUD))
     assert isinstance(made, MapOut) and made.name == "street"
     for i in range(3):
-        body = BodyAddPlace(file=File(payload=io.BytesIO(npy_bytes(i)), file_name=f"c{i}.npy"), northing=10.0 * i, easting=5.0)
+        body = BodyAddPlace(file=File(payload=io.BytesIO(npy_bytes(i)), file_name=f"c{i}.npy"), northing=10.0 * i,
+                            easting=5.0)
         placed = add_place.sync_detailed(name="street", client=client, body=body)
         assert placed.status_code in (200, 201), placed.content
     assert show_map.sync(name="street", client=client).size == 3
@@ -67,5 +70,6 @@ def test_a_generated_client_creates_fills_and_queries_a_map(tmp_path: Path, make
     assert answer.results[0].place.northing == 10.0 and answer.results[0].distance < 1e-4  # the same scan
 
     missing = query_file.sync_detailed(name="nowhere", client=client,
-                                       body=BodyQueryFile(file=File(payload=io.BytesIO(npy_bytes(1)), file_name="q.npy")))
+                                       body=BodyQueryFile(file=File(payload=io.BytesIO(npy_bytes(1)),
+                                                                    file_name="q.npy")))
     assert missing.status_code == 404 and isinstance(missing.parsed, ErrorBody) and "nowhere" in missing.parsed.error

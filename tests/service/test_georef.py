@@ -191,7 +191,8 @@ def test_a_damaged_or_foreign_tile_is_an_error_naming_it() -> None:
 
 
 def test_the_trajectory_csv_is_validated_line_by_line() -> None:
-    rows = parse_trajectory('northing,easting,height,yaw,timestamp,tags\n1,2,3,0.5,,\n4,5,6,-1,12.5,"{""run"": ""a""}"\n')
+    rows = parse_trajectory('northing,easting,height,yaw,timestamp,tags\n'
+                            '1,2,3,0.5,,\n4,5,6,-1,12.5,"{""run"": ""a""}"\n')
     assert [(r.line, r.pose, r.tags) for r in rows] == [
         (2, Pose(1.0, 2.0, 3.0, 0.5, None), {}), (3, Pose(4.0, 5.0, 6.0, -1.0, 12.5), {"run": "a"})]
     bad = {

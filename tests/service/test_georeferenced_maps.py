@@ -47,11 +47,12 @@ def _cosine(a: list[float], b: list[float]) -> float:
 def test_tiles_and_a_trajectory_become_a_map_that_answers_queries(client, world: np.ndarray) -> None:
     west, east = world[world[:, 0] < E0 + 80], world[world[:, 0] >= E0 + 80]  # the scan split over two tiles
     trajectory = ("northing,easting,height,yaw,tags\n"
-                  f"{POSE['northing']},{POSE['easting']},{POSE['height']},{POSE['yaw']},\"{{\"\"run\"\": \"\"survey\"\"}}\"\n"
+                  f"{POSE['northing']},{POSE['easting']},{POSE['height']},{POSE['yaw']},"
+                  "\"{\"\"run\"\": \"\"survey\"\"}\"\n"
                   f"{N0 + 5000},{E0},100,0,\n"  # outside every tile
                   f"{POSE['northing']},{POSE['easting']},{POSE['height'] + 500},0,\n").encode()  # nothing in range
-    archive = tar_archive({"tiles/west.las": las_bytes(west, "1.2"), "tiles/east.laz": las_bytes(east, "1.4", compress=True),
-                    "trajectory.csv": trajectory})
+    archive = tar_archive({"tiles/west.las": las_bytes(west, "1.2"),
+                           "tiles/east.laz": las_bytes(east, "1.4", compress=True), "trajectory.csv": trajectory})
     assert client.post("/v1/maps", json={"name": "survey", "modality": "cloud"}, headers=admin()).status_code == 201
     submitted = client.post("/v1/maps/survey/places/georeferenced", files={"archive": ("a.tar", archive)},
                             headers=admin())
@@ -62,7 +63,9 @@ def test_tiles_and_a_trajectory_become_a_map_that_answers_queries(client, world:
     assert [(e["line"], e["file"]) for e in job["errors"]] == [(3, "trajectory.csv"), (4, "trajectory.csv")]
     assert "outside every tile" in job["errors"][0]["error"] and "line 3" in job["errors"][0]["error"]
     place = client.get("/v1/maps/survey/places").json()["places"][0]
-    assert (place["northing"], place["easting"], place["tags"]) == (POSE["northing"], POSE["easting"], {"run": "survey"})
+    assert (place["northing"], place["easting"], place["tags"]) == (
+        POSE["northing"], POSE["easting"], {"run": "survey"}
+    )
 
     # The cut is the scan again (up to the tiles' 1 mm grid): the scan in its own frame finds it, the same encoding.
     scan = kitti(0).tobytes()
@@ -93,7 +96,8 @@ def test_georeferenced_jobs_are_refused_for_image_maps_and_bad_archives(client) 
     cases = {
         tar_archive({"trajectory.csv": trajectory}): "no tiles",
         tar_archive({"t.las": las_bytes(np.array([[E0, N0, 0.0, 0.5]]))}): "no trajectory.csv",
-        tar_archive({"t.las": b"LASF", "trajectory.csv": b"northing,easting,yaw\n0,0,0\n"}): "lacks the columns ['height']",
+        tar_archive({"t.las": b"LASF", "trajectory.csv": b"northing,easting,yaw\n0,0,0\n"}):
+            "lacks the columns ['height']",
     }
     for data, message in cases.items():
         answer = client.post("/v1/maps/lidar/places/georeferenced", files={"archive": ("a.tar", data)}, headers=admin())

@@ -120,8 +120,8 @@ def test_ready_names_the_loaded_encoder_and_queries_use_it(with_variants: Path, 
         encoded = client.post("/v1/encode", files={"file": ("a.png", png)})
         assert encoded.status_code == 200, encoded.text
     pixels = np.asarray(Image.open(io.BytesIO(png)).convert("RGB"))
-    np.testing.assert_allclose(encoded.json()["descriptor"], _descriptor_of(with_variants / "image_encoder.slow.onnx", pixels),
-                               rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(encoded.json()["descriptor"],
+                               _descriptor_of(with_variants / "image_encoder.slow.onnx", pixels), rtol=1e-5, atol=1e-5)
 
 
 def test_vxp_serve_refuses_an_unknown_variant_in_one_line(with_variants: Path, tmp_path: Path) -> None:

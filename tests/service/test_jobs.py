@@ -195,7 +195,8 @@ def zip_rows(text: str) -> bytes:
 
 
 REFUSED = {
-    "path traversal": (lambda: zip_archive({"../evil.npy": npy_bytes(0), "places.csv": manifest([("../evil.npy", 0, 0)])}),
+    "path traversal": (lambda: zip_archive({"../evil.npy": npy_bytes(0),
+                                            "places.csv": manifest([("../evil.npy", 0, 0)])}),
                        422, "escapes the archive"),
     "absolute path": (lambda: tar_archive({"/etc/x.npy": npy_bytes(0), "places.csv": b"file,northing,easting\n"}),
                       422, "absolute"),

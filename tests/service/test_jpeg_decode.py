@@ -73,7 +73,8 @@ def test_the_scale_is_the_smallest_that_still_fills_the_encoder_input() -> None:
     png = io.BytesIO()
     Image.fromarray(rgb).save(png, "PNG")
     decoded = decode(png.getvalue(), LIMITS, "frame.png", image_size=lambda w, h: (1, 1))  # PNG: always whole
-    assert decoded.scale == 1.0 and decoded.array.shape == rgb.shape and decoded.source_size == (rgb.shape[1], rgb.shape[0])
+    assert decoded.scale == 1.0 and decoded.array.shape == rgb.shape
+    assert decoded.source_size == (rgb.shape[1], rgb.shape[0])
 
 
 @pytest.mark.parametrize("frame", KITTI_FRAMES, ids=lambda p: p.stem)

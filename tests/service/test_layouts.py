@@ -106,13 +106,15 @@ def test_a_file_without_a_singling_signature_is_ambiguous() -> None:
     assert "xyzi (16 bytes a point): 4th column in [0, 1] but x, y, z lie there too" in message
     assert "xyzir (20 bytes a point): ring column in [0, 255] but x, y, z are integers in [0, 255] too" in message
     assert "xyz (12" not in message  # 160 is not a multiple of 12
-    assert message.endswith("declare it with the point_layout form field (xyzi, xyzir or xyz) or the map's point_layout")
+    assert message.endswith("declare it with the point_layout form field (xyzi, xyzir or xyz)"
+                            " or the map's point_layout")
     assert decode(zeros, LIMITS, layout="xyzir").array.shape == (8, 4)
 
 
 def test_normalised_xyz_is_ambiguous_with_xyzi() -> None:
     cloud = np.random.default_rng(0).uniform(0, 1, (40, 3)).astype("<f4")  # 480 bytes: 12, 16 and 20 aligned
-    with pytest.raises(AmbiguousLayout, match=r"xyzi .*lie there too; xyzir .*not an integral ring index.*; xyz .*no column signature"):
+    with pytest.raises(AmbiguousLayout, match=r"xyzi .*lie there too; xyzir .*not an integral ring index.*; "
+                                              r"xyz .*no column signature"):
         decode(cloud.tobytes(), LIMITS)
     np.testing.assert_array_equal(decode(cloud.tobytes(), LIMITS, layout="xyz").array, cloud)
 
@@ -298,7 +300,8 @@ def test_cloudcompare_scalar_intensity_in_ply() -> None:
 
 
 def test_ascii_precision_is_the_step_of_the_digits_written() -> None:
-    header = b"ply\nformat ascii 1.0\nelement vertex 2\nproperty double x\nproperty double y\nproperty double z\nend_header\n"
+    header = (b"ply\nformat ascii 1.0\nelement vertex 2\n"
+              b"property double x\nproperty double y\nproperty double z\nend_header\n")
     truth = np.array([[500_000.1234, 5_000_000.5678, 12.25], [500_001.0, 5_000_022.0, 13.0]])
     for row_format, step in (("{:.3f}", 0.001), ("{:.6g}", 10.0), ("{:.10g}", 0.001), ("{:.0f}", 1.0)):
         text = "".join(" ".join(row_format.format(v) for v in row) + "\n" for row in truth).encode()

@@ -110,7 +110,8 @@ def _npy(points: np.ndarray) -> bytes:
 
 
 def test_a_map_stores_and_shows_its_profile_and_layout(client) -> None:
-    body = {"name": "nusc", "modality": "cloud", "point_layout": "xyzir", "profile": {"lidar_to_encoder": NUSCENES_LIDAR}}
+    body = {"name": "nusc", "modality": "cloud", "point_layout": "xyzir",
+            "profile": {"lidar_to_encoder": NUSCENES_LIDAR}}
     created = client.post("/v1/maps", json=body, headers=admin())
     assert created.status_code == 201, created.text
     shown = client.get("/v1/maps/nusc").json()
@@ -155,9 +156,11 @@ def test_a_cloud_from_another_rig_gives_the_training_rig_descriptor(client) -> N
 def test_an_image_query_with_intrinsics_and_a_bad_profile_field(client) -> None:
     rgb = _gradient(640, 480)
     camera = {"width": 640, "height": 480, "fx": 384.0, "fy": 384.0, "cx": 319.5, "cy": 239.5}
-    ok = client.post("/v1/encode", files={"file": ("a.png", _png(rgb))}, data={"profile": json.dumps({"camera": camera})})
+    ok = client.post("/v1/encode", files={"file": ("a.png", _png(rgb))},
+                     data={"profile": json.dumps({"camera": camera})})
     assert ok.status_code == 200, ok.text
-    for profile, message in [("{not json", "profile: Invalid JSON"), ('{"camera": {"width": 640}}', "profile.camera.height"),
+    for profile, message in [("{not json", "profile: Invalid JSON"),
+                             ('{"camera": {"width": 640}}', "profile.camera.height"),
                              (json.dumps({"camera": {**camera, "width": 320}}), "the profile's camera is 320 x 480")]:
         answer = client.post("/v1/encode", files={"file": ("a.png", _png(rgb))}, data={"profile": profile})
         assert answer.status_code == 422, answer.text

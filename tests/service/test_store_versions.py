@@ -15,6 +15,7 @@ from service.store import SCHEMA_VERSION, Store, schema_version
 from tests.service.conftest import ADMIN, png_bytes, wait_ready
 
 FIXTURE = Path(__file__).resolve().parents[1] / "data" / "store_v1"
+ALL_PLACES = "SELECT id, map_id, content_hash, northing, tags, descriptor FROM places ORDER BY id"
 
 
 def _schema(path: Path) -> list[tuple[str, str]]:
@@ -40,7 +41,7 @@ def test_the_fixture_is_a_version_1_store() -> None:
 def test_an_old_store_is_migrated_keeping_every_place_and_a_backup(tmp_path: Path) -> None:
     folder = _old_store(tmp_path)
     with sqlite3.connect(folder / "vxp.sqlite3") as conn:
-        before = conn.execute("SELECT id, map_id, content_hash, northing, tags, descriptor FROM places ORDER BY id").fetchall()
+        before = conn.execute(ALL_PLACES).fetchall()
     store = Store(folder)
     try:
         maps = {m.name: m for m in store.list_maps()}
@@ -54,7 +55,7 @@ def test_an_old_store_is_migrated_keeping_every_place_and_a_backup(tmp_path: Pat
         store.close()
     with sqlite3.connect(folder / "vxp.sqlite3") as conn:
         assert conn.execute("PRAGMA user_version").fetchone()[0] == SCHEMA_VERSION
-        after = conn.execute("SELECT id, map_id, content_hash, northing, tags, descriptor FROM places ORDER BY id").fetchall()
+        after = conn.execute(ALL_PLACES).fetchall()
         assert conn.execute("SELECT kind, status FROM jobs").fetchall() == [("places", "done")]
     assert after == before
     backup = folder / "vxp.sqlite3.v1.bak"

@@ -91,10 +91,10 @@ def test_a_modified_variant_is_refused(with_variants: Path, tmp_path: Path) -> N
     shutil.copytree(with_variants, copy)
     with open(copy / "image_encoder.fast.onnx", "ab") as handle:
         handle.write(b"tampered")
-    with pytest.raises(ConfigError, match="image_encoder.fast.onnx: its sha256 is .* modified after export"):
+    with pytest.raises(ConfigError, match=r"image_encoder\.fast\.onnx: its sha256 is .* modified after export"):
         Encoders(copy, threads=1)
     (copy / "image_encoder.fast.onnx").unlink()
-    with pytest.raises(ConfigError, match="image_encoder.fast.onnx does not exist"):
+    with pytest.raises(ConfigError, match=r"image_encoder\.fast\.onnx does not exist"):
         Encoders(copy, threads=1)
     Encoders(copy, threads=1, image_encoder="slow").close()  # the others still load
 
@@ -120,8 +120,8 @@ def test_ready_names_the_loaded_encoder_and_queries_use_it(with_variants: Path, 
         encoded = client.post("/v1/encode", files={"file": ("a.png", png)})
         assert encoded.status_code == 200, encoded.text
     pixels = np.asarray(Image.open(io.BytesIO(png)).convert("RGB"))
-    np.testing.assert_allclose(encoded.json()["descriptor"], _descriptor_of(with_variants / "image_encoder.slow.onnx", pixels),
-                               rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(encoded.json()["descriptor"],
+                               _descriptor_of(with_variants / "image_encoder.slow.onnx", pixels), rtol=1e-5, atol=1e-5)
 
 
 def test_vxp_serve_refuses_an_unknown_variant_in_one_line(with_variants: Path, tmp_path: Path) -> None:

@@ -82,7 +82,7 @@ def test_a_preset_extends_another_and_overrides_what_it_sets(tmp_path: Path) -> 
     "files, message",
     [
         ({"a.yaml": "extends: b.yaml\n", "b.yaml": "extends: a.yaml\n"},
-         r"extend each other in a loop \(a.yaml -> b.yaml -> a.yaml\)"),
+         r"extend each other in a loop \(a\.yaml -> b\.yaml -> a\.yaml\)"),
         ({"a.yaml": "extends: [b, c]\n"}, r"extends must name one preset"),
         ({"a.yaml": "extends: missing.yaml\n"}, r"missing.yaml: config file not found"),
     ],

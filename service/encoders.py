@@ -8,62 +8,35 @@ from __future__ import annotations
 
 import hashlib
 import time
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-from common.manifest import MANIFEST_FILE, ImageVariant, ManifestError, read_manifest
+from common.manifest import MANIFEST_FILE, Manifest, ManifestError, read_manifest
 from service import metrics
 from service.batching import MicroBatcher
 from service.errors import BadInput, ConfigError
-from service.profiles import TrainingCamera
 
 FP32 = "fp32"  # the name of image_encoder.onnx among the variants
 AUTO = "auto"  # the shipped variant with the largest measured speed-up, else fp32
 
 
-@dataclass(frozen=True)
-class Manifest:
-    """What the service takes from the artifact folder's manifest (common/manifest.py defines and checks it)."""
-
-    method: str  # vxp, or a baseline: cattaneo | liploc
-    descriptor_dim: int
-    metric: str
-    image_file: str
-    image_input: str
-    image_output: str
-    image_width: int
-    image_height: int
-    cloud_file: str
-    point_cloud_range: tuple[float, float, float, float, float, float]
-    camera: TrainingCamera
-    model_hash: str
-    image_variants: dict[str, ImageVariant]  # name -> variant (format 3; none before)
-
-    @classmethod
-    def read(cls, folder: Path) -> Manifest:
-        path = folder / MANIFEST_FILE
-        try:
-            read = read_manifest(folder)
-        except FileNotFoundError:
-            raise ConfigError(f"{path} does not exist: --artifacts must be a folder written by `vxp export`") from None
-        except ManifestError as err:
-            raise ConfigError(str(err)) from None
-        image, cloud, camera = read.image_encoder, read.cloud_encoder, read.camera
-        return cls(
-            method=read.method, descriptor_dim=read.descriptor_dim, metric=read.metric, image_file=image.file,
-            image_input=image.input, image_output=image.output, image_width=image.width, image_height=image.height,
-            cloud_file=cloud.file, point_cloud_range=cloud.point_cloud_range,
-            camera=TrainingCamera(camera.image_width, camera.image_height, camera.fx, camera.fy, camera.cx, camera.cy),
-            model_hash=read.model_hash, image_variants=image.variants,
-        )
+def load_manifest(folder: Path) -> Manifest:
+    """The artifact folder's manifest, read and checked by common/manifest.py; a missing or bad one is a
+    ConfigError naming the problem."""
+    try:
+        return read_manifest(folder)
+    except FileNotFoundError:
+        raise ConfigError(f"{folder / MANIFEST_FILE} does not exist: --artifacts must be a folder written by"
+                          " `vxp export`") from None
+    except ManifestError as err:
+        raise ConfigError(str(err)) from None
 
 
 def model_hash(folder: Path, manifest: Manifest) -> str:
     """sha256 of the image encoder's bytes followed by the cloud encoder's, as the manifest records it."""
     digest = hashlib.sha256()
-    for name in (manifest.image_file, manifest.cloud_file):
+    for name in (manifest.image_encoder.file, manifest.cloud_encoder.file):
         digest.update((folder / name).read_bytes())
     return digest.hexdigest()
 
@@ -72,13 +45,14 @@ def choose_image_encoder(folder: Path, manifest: Manifest, wanted: str) -> tuple
     """The name and file of the image encoder to load: `wanted` is fp32, a shipped variant, or auto (the shipped
     variant with the largest speed-up, else fp32). A variant's file must match the sha256 its manifest records."""
     if wanted == AUTO:
-        wanted = max(manifest.image_variants, key=lambda n: manifest.image_variants[n].speedup, default=FP32)
+        variants = manifest.image_encoder.variants
+        wanted = max(variants, key=lambda n: variants[n].speedup, default=FP32)
     if wanted == FP32:
-        return FP32, manifest.image_file
-    variant = manifest.image_variants.get(wanted)
+        return FP32, manifest.image_encoder.file
+    variant = manifest.image_encoder.variants.get(wanted)
     if variant is None:
         raise ConfigError(f"VXP_IMAGE_ENCODER={wanted}: {folder / 'manifest.json'} ships no such image encoder; choose"
-                          f" from {', '.join([AUTO, FP32, *manifest.image_variants])}")
+                          f" from {', '.join([AUTO, FP32, *manifest.image_encoder.variants])}")
     path = folder / variant.file
     if not path.is_file():
         raise ConfigError(f"{path} does not exist (image encoder variant {wanted} in manifest.json)")
@@ -91,8 +65,8 @@ def choose_image_encoder(folder: Path, manifest: Manifest, wanted: str) -> tuple
 
 def check_artifacts(folder: Path) -> Manifest:
     """The folder's manifest, once its encoder files exist and match the recorded model hash."""
-    manifest = Manifest.read(folder)
-    for name in (manifest.image_file, manifest.cloud_file):
+    manifest = load_manifest(folder)
+    for name in (manifest.image_encoder.file, manifest.cloud_encoder.file):
         if not (folder / name).is_file():
             raise ConfigError(f"{folder / name} does not exist (named in manifest.json)")
     actual = model_hash(folder, manifest)
@@ -127,7 +101,7 @@ class Encoders:
                                                    providers=["CPUExecutionProvider"])
         torch.set_num_threads(threads)
         self._torch = torch
-        self._cloud = torch.jit.load(str(folder / self.manifest.cloud_file), map_location="cpu").eval()
+        self._cloud = torch.jit.load(str(folder / self.manifest.cloud_encoder.file), map_location="cpu").eval()
         self._images = MicroBatcher(self._run_images, image_batch, batch_window_s, "vxp-image-batches",
                                     lambda n: metrics.BATCH_SIZE.observe(n, stage="image encode"))
 
@@ -141,8 +115,9 @@ class Encoders:
     def encode_image(self, rgb: np.ndarray) -> tuple[np.ndarray, float]:
         """The descriptor float32 [D] of a uint8 image of the encoder's input size (profiles.fit_image makes one),
         and the seconds it took."""
-        if (rgb.shape[1], rgb.shape[0]) != (self.manifest.image_width, self.manifest.image_height):
-            raise ValueError(f"the image encoder takes {self.manifest.image_width} x {self.manifest.image_height}"
+        encoder = self.manifest.image_encoder
+        if (rgb.shape[1], rgb.shape[0]) != (encoder.width, encoder.height):
+            raise ValueError(f"the image encoder takes {encoder.width} x {encoder.height}"
                              f" images, got {rgb.shape[1]} x {rgb.shape[0]}")
         start = time.perf_counter()
         descriptor = self._images.submit(np.ascontiguousarray(rgb, dtype=np.uint8))
@@ -150,15 +125,17 @@ class Encoders:
 
     def _run_images(self, images: list[np.ndarray]) -> np.ndarray:
         batch = np.stack(images)
-        return self._image.run([self.manifest.image_output], {self.manifest.image_input: batch})[0]
+        encoder = self.manifest.image_encoder
+        return self._image.run([encoder.output], {encoder.input: batch})[0]
 
     def encode_cloud(self, points: np.ndarray) -> tuple[np.ndarray, float]:
         """The descriptor float32 [D] of N x 3|4 points in the encoder's LiDAR frame, and the seconds it took."""
-        low, high = np.array(self.manifest.point_cloud_range[:3]), np.array(self.manifest.point_cloud_range[3:])
+        box = self.manifest.cloud_encoder.point_cloud_range
+        low, high = np.array(box[:3]), np.array(box[3:])
         inside = ((points[:, :3] >= low) & (points[:, :3] < high)).all(axis=1)
         if not inside.any():
             raise BadInput(
-                f"no point of the cloud lies inside the encoder's range {list(self.manifest.point_cloud_range)}"
+                f"no point of the cloud lies inside the encoder's range {list(box)}"
                 " (x_min, y_min, z_min, x_max, y_max, z_max in the LiDAR frame, metres)"
             )
         start = time.perf_counter()

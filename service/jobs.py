@@ -172,7 +172,7 @@ class JobRunner:
         tiles, rows = georef.load_georef_archive(
             path, settings.max_archive_members, settings.max_unpacked_bytes, settings.max_tile_bytes,
             "VXP_MAX_TILE_BYTES", settings.max_georeferenced_points, settings.max_georeferenced_points)
-        point_cloud_range = self.retrieval.encoders.manifest.point_cloud_range
+        point_cloud_range = self.retrieval.encoders.manifest.cloud_encoder.point_cloud_range
         lidar = record.profile.get("virtual_lidar")
         for row, cut in georef.cut_trajectory(tiles, rows, point_cloud_range, lidar=lidar):
             yield row.line, georef.TRAJECTORY_NAME, partial(self._add_cut, record, row, cut)

@@ -24,12 +24,12 @@ request (a query from another vehicle); a request's part replaces the map's, a p
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 from PIL import Image
 
+from common.manifest import Camera
 from service.errors import BadInput
 
 PARTS = ("lidar_to_encoder", "camera", "virtual_lidar")
@@ -38,18 +38,6 @@ VIRTUAL_LIDAR_FIELDS = ("beams", "top_deg", "bottom_deg", "azimuth_steps")
 ORTHONORMAL_TOLERANCE = 1e-4
 # The training view may be at most this much wider (padded black) or narrower (magnified) than a query image.
 MIN_VIEW, MAX_VIEW = 0.05, 4.0
-
-
-@dataclass(frozen=True)
-class TrainingCamera:
-    """The manifest's `camera`: the calibrated image size and normalised intrinsics training used."""
-
-    image_width: int
-    image_height: int
-    fx: float
-    fy: float
-    cx: float
-    cy: float
 
 
 def check_profile(profile: dict[str, Any], where: str = "profile") -> dict[str, Any]:
@@ -141,7 +129,7 @@ def to_encoder_frame(points: np.ndarray, profile: dict[str, Any]) -> np.ndarray:
     return moved
 
 
-def view_box(width: int, height: int, profile: dict[str, Any], camera: TrainingCamera
+def view_box(width: int, height: int, profile: dict[str, Any], camera: Camera
              ) -> tuple[float, float, float, float]:
     """The box of a width x height query image (continuous pixel coordinates, possibly beyond the image) that the
     training camera would see: through the profile's camera intrinsics, else the centred crop of the training
@@ -160,7 +148,7 @@ def view_box(width: int, height: int, profile: dict[str, Any], camera: TrainingC
     return box
 
 
-def decode_size(width: int, height: int, profile: dict[str, Any], camera: TrainingCamera, input_width: int,
+def decode_size(width: int, height: int, profile: dict[str, Any], camera: Camera, input_width: int,
                 input_height: int) -> tuple[int, int]:
     """The smallest size a width x height image may be decoded at (formats.decode's `image_size`) for fit_image to
     still resize its view box down, never up, to the encoder's input_width x input_height."""
@@ -169,7 +157,7 @@ def decode_size(width: int, height: int, profile: dict[str, Any], camera: Traini
     return math.ceil(width * scale), math.ceil(height * scale)
 
 
-def fit_image(rgb: np.ndarray, profile: dict[str, Any], camera: TrainingCamera, width: int, height: int,
+def fit_image(rgb: np.ndarray, profile: dict[str, Any], camera: Camera, width: int, height: int,
               source_size: tuple[int, int] | None = None, scale: float = 1.0) -> np.ndarray:
     """An H x W x 3 uint8 image as the encoder's height x width input: the part of the image the training camera
     would see (view_box), resized as training resized (bilinear, antialiased); parts outside the image are black.
@@ -192,7 +180,7 @@ def _centre_crop(width: int, height: int, aspect: float) -> tuple[float, float, 
     return (0, (height - kept) / 2, width, (height + kept) / 2)
 
 
-def _training_view(intrinsics: dict[str, float], camera: TrainingCamera) -> tuple[float, float, float, float]:
+def _training_view(intrinsics: dict[str, float], camera: Camera) -> tuple[float, float, float, float]:
     """The box of the query image (continuous coordinates, pixel i covering [i, i + 1)) that sees the training
     camera's field of view: the training image's edge at normalised coordinate a is the ray (a - cx) / fx, which
     the query camera images at fx_q * ray + cx_q + 0.5 (the 0.5: OpenCV's pixel centres are at integers)."""

@@ -20,8 +20,9 @@ import faiss
 import numpy as np
 
 from common.fsio import remove_temporaries
+from common.manifest import Manifest
 from service import metrics
-from service.encoders import Encoders, Manifest
+from service.encoders import Encoders
 from service.errors import BadInput, Conflict, NotFound, NotReady
 from service.formats import Decoded, Limits, check_layout, decode
 from service.georef import georeferenced_message, move_to_sensor, plainly_georeferenced
@@ -85,15 +86,17 @@ def image_decode_size(manifest: Manifest, profile: dict[str, Any]) -> Callable[[
     """decode's `image_size` for this encoder and sensor profile: the size a JPEG of a given size is decoded at."""
 
     def size(width: int, height: int) -> tuple[int, int]:
-        return decode_size(width, height, profile, manifest.camera, manifest.image_width, manifest.image_height)
+        encoder = manifest.image_encoder
+        return decode_size(width, height, profile, manifest.camera, encoder.width, encoder.height)
 
     return size
 
 
 def encoder_image(decoded: Decoded, manifest: Manifest, profile: dict[str, Any]) -> np.ndarray:
     """A decoded image as the image encoder's input: the training camera's view of it, at the encoder's size."""
-    return fit_image(decoded.array, profile, manifest.camera, manifest.image_width, manifest.image_height,
-                     decoded.source_size, decoded.scale)
+    encoder = manifest.image_encoder
+    return fit_image(decoded.array, profile, manifest.camera, encoder.width, encoder.height, decoded.source_size,
+                     decoded.scale)
 
 
 def encoder_cloud(decoded: Decoded, manifest: Manifest, sensing: Sensing, name: str = "file") -> np.ndarray:
@@ -101,9 +104,9 @@ def encoder_cloud(decoded: Decoded, manifest: Manifest, sensing: Sensing, name: 
     sensor's pose (georef.move_to_sensor; the pose defines that frame itself), else the cloud as decoded, refused
     when plainly georeferenced, moved by the profile's lidar_to_encoder."""
     if sensing.origin is not None:
-        return move_to_sensor(decoded, sensing.origin, manifest.point_cloud_range, name,
+        return move_to_sensor(decoded, sensing.origin, manifest.cloud_encoder.point_cloud_range, name,
                               sensing.profile.get("virtual_lidar"))
-    if plainly_georeferenced(decoded.array, manifest.point_cloud_range):
+    if plainly_georeferenced(decoded.array, manifest.cloud_encoder.point_cloud_range):
         raise BadInput(georeferenced_message(name))
     return to_encoder_frame(np.ascontiguousarray(decoded.array, dtype=np.float32), sensing.profile)
 

@@ -26,7 +26,7 @@ from tqdm import tqdm
 
 from common.fsio import add_tar_member, atomic_file
 from model.errors import VxpError
-from service.encoders import Manifest
+from service.encoders import load_manifest
 from service.errors import ConfigError, ServiceError
 from service.formats import Decoded
 from service.georef import (
@@ -77,7 +77,7 @@ def _run(args: argparse.Namespace) -> int:
     if mode is None:
         raise VxpError(f"--out {args.out}: the archive's name must end in one of {', '.join(TAR_MODES)}")
     if args.artifacts is not None:
-        point_cloud_range = check_range(Manifest.read(args.artifacts).point_cloud_range)
+        point_cloud_range = check_range(load_manifest(args.artifacts).cloud_encoder.point_cloud_range)
     else:
         point_cloud_range = check_range(args.range)
     lidar = None

@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 
-from service.encoders import Manifest, choose_image_encoder
+from service.encoders import choose_image_encoder, load_manifest
 from service.errors import ConfigError
 
 DEMO_ARTIFACTS = Path(__file__).resolve().parents[2] / "demo" / "artifacts"
@@ -32,22 +32,22 @@ def _with_manifest(artifacts: Path, dest: Path, **changes) -> Path:
 def test_format_1_is_vxp_and_the_committed_demo_artifacts_read() -> None:
     demo = json.loads((DEMO_ARTIFACTS / "manifest.json").read_text())
     assert demo["format"] == "vxp-artifacts/1" and "method" not in demo  # the fixture of the previous version
-    manifest = Manifest.read(DEMO_ARTIFACTS)
+    manifest = load_manifest(DEMO_ARTIFACTS)
     assert manifest.method == "vxp" and manifest.descriptor_dim == demo["descriptor_dim"]
 
 
 def test_the_committed_format_2_manifest_reads_without_variants() -> None:
     raw = json.loads((ARTIFACTS_V2 / "manifest.json").read_text())
     assert raw["format"] == "vxp-artifacts/2" and "variants" not in raw["image_encoder"]
-    manifest = Manifest.read(ARTIFACTS_V2)
-    assert (manifest.method, manifest.descriptor_dim, manifest.image_variants) == ("vxp", 256, {})
+    manifest = load_manifest(ARTIFACTS_V2)
+    assert (manifest.method, manifest.descriptor_dim, manifest.image_encoder.variants) == ("vxp", 256, {})
     assert choose_image_encoder(ARTIFACTS_V2, manifest, "auto") == ("fp32", "image_encoder.onnx")
-    assert choose_image_encoder(DEMO_ARTIFACTS, Manifest.read(DEMO_ARTIFACTS), "auto") == ("fp32", "image_encoder.onnx")
+    assert choose_image_encoder(DEMO_ARTIFACTS, load_manifest(DEMO_ARTIFACTS), "auto") == ("fp32", "image_encoder.onnx")
 
 
 def test_format_2_names_its_method(artifacts: Path, tmp_path: Path) -> None:
     folder = _with_manifest(artifacts, tmp_path / "liploc", format="vxp-artifacts/2", method="liploc")
-    assert Manifest.read(folder).method == "liploc"
+    assert load_manifest(folder).method == "liploc"
 
 
 @pytest.mark.parametrize("changes, message", [
@@ -62,4 +62,4 @@ def test_format_2_names_its_method(artifacts: Path, tmp_path: Path) -> None:
 def test_a_manifest_that_contradicts_its_version_is_refused(artifacts: Path, tmp_path: Path, changes, message) -> None:
     folder = _with_manifest(artifacts, tmp_path / "bad", **changes)
     with pytest.raises(ConfigError, match=message):
-        Manifest.read(folder)
+        load_manifest(folder)

@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from service.encoders import Manifest
+from service.encoders import load_manifest
 from service.errors import BadInput, ServiceError
 from service.formats import Limits, decode
 from service.georef import (
@@ -265,8 +265,8 @@ def test_a_bad_archive_fails_as_a_whole_naming_the_tile_or_the_problem(tmp_path:
 
 
 def test_a_georeferenced_query_is_recognised_and_moved_by_its_origin_pose(artifacts: Path) -> None:
-    manifest = Manifest.read(artifacts)
-    assert list(manifest.point_cloud_range) == RANGE
+    manifest = load_manifest(artifacts)
+    assert list(manifest.cloud_encoder.point_cloud_range) == RANGE
     limits = Limits(max_points=1_000_000, max_image_pixels=1)
     world = ground(E0, E0 + 100, seed=8)
     pose = Pose(northing=N0 + 50.0, easting=E0 + 40.0, height=101.0, yaw=0.4)

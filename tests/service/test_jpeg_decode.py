@@ -49,11 +49,11 @@ def _descriptor(demo: Encoders, data: bytes, profile: dict, draft: bool) -> tupl
     m = demo.manifest
 
     def image_size(width: int, height: int) -> tuple[int, int]:
-        return decode_size(width, height, profile, m.camera, m.image_width, m.image_height)
+        return decode_size(width, height, profile, m.camera, m.image_encoder.width, m.image_encoder.height)
 
     decoded = decode(data, LIMITS, "photo.jpg", image_size=image_size if draft else None)
-    rgb = fit_image(decoded.array, profile, m.camera, m.image_width, m.image_height, decoded.source_size,
-                    decoded.scale)
+    rgb = fit_image(decoded.array, profile, m.camera, m.image_encoder.width, m.image_encoder.height,
+                    decoded.source_size, decoded.scale)
     return demo.encode_image(rgb)[0], decoded.scale
 
 

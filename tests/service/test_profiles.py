@@ -9,11 +9,13 @@ import numpy as np
 import pytest
 from PIL import Image
 
+from common.manifest import Camera
 from service.errors import BadInput
-from service.profiles import TrainingCamera, check_profile, fit_image, to_encoder_frame
+from service.profiles import check_profile, fit_image, to_encoder_frame
 from tests.service.conftest import admin, cloud_array, npy_bytes
 
-CAMERA = TrainingCamera(image_width=320, image_height=240, fx=0.6, fy=0.8, cx=0.5, cy=0.5)  # the test manifest's
+CAMERA = Camera(image_width=320, image_height=240, fx=0.6, fy=0.8, cx=0.5, cy=0.5,  # the test manifest's
+                lidar_to_camera=tuple(tuple(float(i == j) for j in range(4)) for i in range(4)))
 NUSCENES_LIDAR = [[0, 1, 0, 0], [-1, 0, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]]  # LIDAR_TOP (x right, y forward) -> ours
 
 

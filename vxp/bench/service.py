@@ -32,7 +32,7 @@ from tqdm import tqdm
 
 from common.report import command, relative, table, write_report
 from model.errors import VxpError
-from service.encoders import Manifest
+from service.encoders import load_manifest
 from service.index import HNSW_EF_SEARCH, INDEX_KINDS, IVF_NPROBE, build_index, set_search_parameters
 from service.settings import Settings
 from vxp.bench import machine
@@ -145,11 +145,12 @@ def http_rows(artifacts: Path, http_queries: int, clients: int) -> list[dict[str
     import httpx
     from PIL import Image
 
-    manifest = Manifest.read(artifacts)
-    low, high = np.array(manifest.point_cloud_range[:3]), np.array(manifest.point_cloud_range[3:])
+    manifest = load_manifest(artifacts)
+    box, encoder = manifest.cloud_encoder.point_cloud_range, manifest.image_encoder
+    low, high = np.array(box[:3]), np.array(box[3:])
 
     def image(i: int) -> bytes:
-        pixels = np.random.default_rng(i).integers(0, 256, (manifest.image_height, manifest.image_width, 3), np.uint8)
+        pixels = np.random.default_rng(i).integers(0, 256, (encoder.height, encoder.width, 3), np.uint8)
         buffer = io.BytesIO()
         Image.fromarray(pixels).save(buffer, format="JPEG")
         return buffer.getvalue()
@@ -275,7 +276,7 @@ def run_http(args: argparse.Namespace) -> int:
         bare: dict[str, dict[str, tuple[float, float]]] = {}
         server = f"the running service at {args.url}, map `{args.map}`"
     else:
-        manifest = Manifest.read(args.artifacts)
+        manifest = load_manifest(args.artifacts)
         bare, threads = {}, {}
         for path, env in args.paths:
             # the settings the path's server reads, parsed as the server parses them

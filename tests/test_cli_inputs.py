@@ -3,12 +3,14 @@ to the mistake by its config.yaml, no empty output folder. Every input is checke
 
 from __future__ import annotations
 
+from contextlib import contextmanager
 from pathlib import Path
 
 import pytest
 
+from model.train import cli as train_cli
 from model.train.cli import prepare_run
-from model.train.run_config import CONFIG_NAME, new_run_config, save_run_config
+from model.train.run_config import CONFIG_NAME, new_run_config, read_run_config, save_run_config
 from vxp.cli import main
 
 
@@ -69,3 +71,26 @@ def test_a_run_started_on_a_wrong_dataset_takes_the_right_one_next(town: Path, t
 def test_an_existing_runs_config_stays_fixed(untrained: Path, town: Path, tmp_path: Path, capsys) -> None:
     assert main(["train", "all", "--run", str(untrained), "--set", "seed=3"]) == 2
     assert "this run's config is fixed" in capsys.readouterr().err
+
+
+def test_a_run_another_process_began_meanwhile_keeps_that_process_s_config(town: Path, tmp_path: Path,
+                                                                           monkeypatch) -> None:
+    """Two `vxp train` on one new folder: both check it as new, the second takes the lock once the first has saved
+    its config, and then trains on that config instead of writing its own over it."""
+    run, trained = tmp_path / "run", []
+    first = new_run_config(town, "cpu", ["seed=5"])
+    real_lock = train_cli.lock_run
+
+    @contextmanager
+    def lock_after_the_first(run_dir: Path):
+        save_run_config(run_dir, first)  # what the first process wrote while this one waited for the lock
+        with real_lock(run_dir):
+            yield
+
+    monkeypatch.setattr(train_cli, "lock_run", lock_after_the_first)
+    monkeypatch.setattr(train_cli, "train_stage", lambda run_dir, dataset, cfg, stage, *rest: trained.append(cfg))
+    assert main(["train", "image", "--run", str(run), "--dataset", str(town), "--quiet"]) == 0
+    assert [cfg.seed for cfg in trained] == [5] and read_run_config(run).seed == 5
+    # one that asked for another config is refused, as after the first had finished
+    assert main(["train", "image", "--run", str(tmp_path / "other"), "--dataset", str(town), "--set", "seed=6"]) == 2
+    assert read_run_config(tmp_path / "other").seed == 5

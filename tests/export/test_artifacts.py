@@ -167,7 +167,10 @@ def test_cli_refuses_an_existing_folder_unless_forced(artifacts: Path, trained: 
     (out / "stale.txt").write_text("old")
     with pytest.raises(VxpError, match="already exists"):
         cli.run(parser.parse_args([str(trained), "--out", str(out), "--samples", "4", "--quiet"]))
-    assert cli.run(parser.parse_args([str(trained), "--out", str(out), "--samples", "4", "--force", "--quiet"])) == 0
+    # --variants none: whether a variant ships is decided by this machine's speed (tests/export/test_variants.py
+    # gives the bar its figures); this test is about the folder being replaced
+    forced = [str(trained), "--out", str(out), "--samples", "4", "--force", "--variants", "none", "--quiet"]
+    assert cli.run(parser.parse_args(forced)) == 0
     assert "image min cosine" in capsys.readouterr().out
     assert sorted(p.name for p in out.iterdir()) == ["cloud_encoder.pt", "image_encoder.onnx", "manifest.json"]
     # Same run, same weights: the exported encoders are byte-identical, so maps stay valid across re-exports.

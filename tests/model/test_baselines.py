@@ -37,7 +37,9 @@ def _train(run: Path, town: Path, preset: str, overrides: list[str], *extra: str
 def _evaluate_and_export(run: Path, tmp_path: Path) -> tuple[dict, dict]:
     assert main(["eval", str(run), "--quiet"]) == 0
     results = json.loads((run / "eval" / "results.json").read_text())["modes"]
-    assert main(["export", str(run), "--out", str(tmp_path / "artifacts"), "--samples", "4", "--quiet"]) == 0
+    # --variants none: a variant ships or not by this machine's speed, which is not what these tests are about
+    assert main(["export", str(run), "--out", str(tmp_path / "artifacts"), "--samples", "4", "--variants", "none",
+                 "--quiet"]) == 0
     return results, json.loads((tmp_path / "artifacts" / "manifest.json").read_text())
 
 

@@ -62,7 +62,9 @@ def test_an_old_run_resumes_evaluates_and_exports(trained: Path, town: Path, tmp
     assert main(["eval", str(run), "--modes", "2D-3D", "--quiet"]) == 0
     figures = json.loads((run / "eval" / "results.json").read_text())["modes"]["2D-3D"]
     assert figures["mean"]["num_evaluated"] > 0
-    assert main(["export", str(run), "--out", str(tmp_path / "artifacts"), "--samples", "4", "--quiet"]) == 0
+    # --variants none: a variant ships or not by this machine's speed, which is not what this test is about
+    assert main(["export", str(run), "--out", str(tmp_path / "artifacts"), "--samples", "4", "--variants", "none",
+                 "--quiet"]) == 0
     manifest = json.loads((tmp_path / "artifacts" / "manifest.json").read_text())
     assert manifest["format"] == "vxp-artifacts/3" and manifest["cloud_encoder"]["voxel_size"] == [0.8, 0.8, 0.4]
     assert manifest["method"] == "vxp"  # an old run is VXP's

@@ -13,6 +13,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from common.fsio import write_atomic
+
 FORMAT = "vxp-artifacts/3"
 METHODS = ("vxp", "cattaneo", "liploc")  # VXP and the paper's baselines
 FORMATS = {"vxp-artifacts/1": ("vxp",), "vxp-artifacts/2": METHODS, FORMAT: METHODS}  # format -> its methods
@@ -178,7 +180,7 @@ def write_manifest(folder: Path, manifest: Manifest) -> dict[str, Any]:
     """Write folder/manifest.json; returns the JSON object written. What the reader would refuse is never written."""
     raw = manifest.to_json()
     Manifest.from_json(raw)
-    (Path(folder) / MANIFEST_FILE).write_text(json.dumps(raw, indent=2) + "\n", encoding="utf-8")
+    write_atomic(Path(folder) / MANIFEST_FILE, (json.dumps(raw, indent=2) + "\n").encode("utf-8"))
     return raw
 
 

@@ -121,7 +121,7 @@ class JobRunner:
                 self._finish(job_id, "failed", "internal error while processing the archive")
 
     def _run(self, job: JobRecord) -> None:
-        if job.status in ("done", "failed"):
+        if job.status not in ("queued", "running"):
             return
         record = self.store.get_map(self.store.map_name(job.map_id))
         # Checked again, as on submission: a restart may bring other artifacts or limits, the archive may be damaged.

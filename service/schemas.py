@@ -215,7 +215,8 @@ class JobOut(BaseModel):
     map: str
     kind: Literal["places", "georeferenced"] = Field(description="places: files and places.csv; georeferenced:"
                                                      " point-cloud tiles and trajectory.csv, cut per pose.")
-    status: Literal["queued", "running", "done", "failed"]
+    status: Literal["queued", "running", "done", "failed", "map deleted"] = Field(
+        description="map deleted: the map was deleted before the job finished (the job's record stays).")
     total: int = Field(description="Rows in the manifest.")
     processed: int
     added: int
@@ -227,8 +228,8 @@ class JobOut(BaseModel):
     finished_at: float | None
 
     @classmethod
-    def of(cls, job: JobRecord, map_name: str) -> JobOut:
-        return cls(id=job.id, map=map_name, kind=job.kind, status=job.status, total=job.total,  # type: ignore[arg-type]
+    def of(cls, job: JobRecord) -> JobOut:
+        return cls(id=job.id, map=job.map_name, kind=job.kind, status=job.status, total=job.total,  # type: ignore[arg-type]
                    processed=job.processed, added=job.added, existing=job.existing, failed=job.failed,
                    errors=[JobError(**e) for e in job.errors], starts=job.starts, created_at=job.created_at,
                    finished_at=job.finished_at)

@@ -15,6 +15,7 @@ import re
 import sqlite3
 import threading
 import time
+import zlib
 from collections.abc import Iterator
 from contextlib import closing, contextmanager
 from dataclasses import dataclass
@@ -81,6 +82,40 @@ MIGRATIONS = (
     ALTER TABLE maps ADD COLUMN profile TEXT NOT NULL DEFAULT '{}';
     ALTER TABLE jobs ADD COLUMN kind TEXT NOT NULL DEFAULT 'places';
     """,
+    # 2 -> 3: each descriptor's checksum (`descriptor_checksum`), so a damaged row is found; the job that added a
+    # place, so a job's counts are read from the record after restarts; jobs keep their record (and the map's name)
+    # when their map is deleted: the table is rebuilt without the cascading foreign key.
+    """
+    ALTER TABLE places ADD COLUMN descriptor_checksum INTEGER NOT NULL DEFAULT 0;
+    UPDATE places SET descriptor_checksum = vxp_descriptor_checksum(content_hash, descriptor);
+    ALTER TABLE places ADD COLUMN job_id TEXT;
+    CREATE INDEX places_job ON places (job_id) WHERE job_id IS NOT NULL;
+    CREATE TABLE jobs_v3 (
+        id TEXT PRIMARY KEY,
+        map_id INTEGER NOT NULL,
+        map_name TEXT NOT NULL,
+        archive TEXT NOT NULL,
+        status TEXT NOT NULL,
+        total INTEGER NOT NULL,
+        processed INTEGER NOT NULL DEFAULT 0,
+        added INTEGER NOT NULL DEFAULT 0,
+        existing INTEGER NOT NULL DEFAULT 0,
+        failed INTEGER NOT NULL DEFAULT 0,
+        errors TEXT NOT NULL DEFAULT '[]',
+        starts INTEGER NOT NULL DEFAULT 0,
+        created_at REAL NOT NULL,
+        finished_at REAL,
+        kind TEXT NOT NULL DEFAULT 'places'
+    );
+    INSERT INTO jobs_v3 (id, map_id, map_name, archive, status, total, processed, added, existing, failed, errors,
+        starts, created_at, finished_at, kind)
+        SELECT jobs.id, jobs.map_id, COALESCE(maps.name, 'map ' || jobs.map_id), jobs.archive, jobs.status,
+        jobs.total, jobs.processed, jobs.added, jobs.existing, jobs.failed, jobs.errors, jobs.starts,
+        jobs.created_at, jobs.finished_at, jobs.kind FROM jobs LEFT JOIN maps ON maps.id = jobs.map_id;
+    DROP TABLE jobs;
+    ALTER TABLE jobs_v3 RENAME TO jobs;
+    CREATE INDEX jobs_map ON jobs (map_id)
+    """,
 )
 SCHEMA_VERSION = 1 + len(MIGRATIONS)
 
@@ -133,8 +168,9 @@ class PlaceRecord:
 class JobRecord:
     id: str
     map_id: int
+    map_name: str  # kept when the map is deleted
     archive: str
-    status: str  # queued, running, done, failed
+    status: str  # queued, running, done, failed, map deleted
     total: int
     processed: int
     added: int
@@ -153,6 +189,19 @@ def check_map_name(name: str) -> str:
             f"map name {name!r} is invalid: use 1-64 letters, digits, '_', '.' or '-', starting with a letter or digit"
         )
     return name
+
+
+def descriptor_checksum(content_hash: str, blob: bytes) -> int:
+    """CRC-32 of a place's content hash and descriptor bytes: a damaged blob, or one moved to another row, no
+    longer matches the checksum stored beside it."""
+    return zlib.crc32(blob, zlib.crc32(content_hash.encode()))
+
+
+def _connect(path: Path) -> sqlite3.Connection:
+    """A connection in autocommit mode (transactions are explicit), with the SQL functions the migrations use."""
+    conn = sqlite3.connect(path, isolation_level=None, check_same_thread=False, timeout=30)
+    conn.create_function("vxp_descriptor_checksum", 2, descriptor_checksum, deterministic=True)
+    return conn
 
 
 def schema_version(conn: sqlite3.Connection) -> int:
@@ -223,8 +272,7 @@ class Store:
     def _conn(self) -> sqlite3.Connection:
         conn = getattr(self._local, "conn", None)
         if conn is None:
-            # Autocommit mode: transactions are explicit (BEGIN IMMEDIATE ... COMMIT in `_write`).
-            conn = sqlite3.connect(self.path, isolation_level=None, check_same_thread=False, timeout=30)
+            conn = _connect(self.path)  # transactions: BEGIN IMMEDIATE ... COMMIT in `_write`
             conn.execute("PRAGMA journal_mode=WAL")
             conn.execute("PRAGMA synchronous=FULL")
             conn.execute("PRAGMA foreign_keys=ON")
@@ -296,24 +344,31 @@ class Store:
         return row[0]
 
     def delete_map(self, map_id: int) -> None:
+        """Delete the map and its places; its jobs keep their record, and an unfinished one ends 'map deleted'."""
         with self._write() as conn:
             conn.execute("DELETE FROM maps WHERE id = ?", (map_id,))
+            conn.execute("UPDATE jobs SET status = 'map deleted', finished_at = ? WHERE map_id = ?"
+                         " AND status IN ('queued', 'running')", (time.time(), map_id))
 
     # --- places -----------------------------------------------------------------------------------------------
 
     def add_place(
-        self, map_id: int, content_hash: str, pose: Pose, tags: dict[str, str], descriptor: np.ndarray
+        self, map_id: int, content_hash: str, pose: Pose, tags: dict[str, str], descriptor: np.ndarray,
+        job_id: str | None = None,
     ) -> tuple[PlaceRecord, bool]:
-        """Insert a place (durable on return); the same content hash in the same map returns the existing one."""
+        """Insert a place (durable on return), recording the job that added it if any; the same content hash in the
+        same map returns the existing one."""
+        blob = np.asarray(descriptor, dtype="<f4").tobytes()
         with self._write() as conn:
             if conn.execute("SELECT 1 FROM maps WHERE id = ?", (map_id,)).fetchone() is None:
                 raise NotFound(f"map {map_id} was deleted")
             cursor = conn.execute(
                 "INSERT INTO places (map_id, content_hash, northing, easting, height, yaw, timestamp, tags,"
-                " descriptor, created_at) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?)"
+                " descriptor, descriptor_checksum, job_id, created_at) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)"
                 " ON CONFLICT (map_id, content_hash) DO NOTHING",
                 (map_id, content_hash, pose.northing, pose.easting, pose.height, pose.yaw, pose.timestamp,
-                 json.dumps(tags, sort_keys=True), np.asarray(descriptor, dtype="<f4").tobytes(), time.time()),
+                 json.dumps(tags, sort_keys=True), blob, descriptor_checksum(content_hash, blob), job_id,
+                 time.time()),
             )
             created = cursor.rowcount == 1
             row = conn.execute(
@@ -396,9 +451,9 @@ class Store:
     def create_job(self, job_id: str, map_id: int, archive: str, total: int, kind: str = "places") -> JobRecord:
         with self._write() as conn:
             conn.execute(
-                "INSERT INTO jobs (id, map_id, archive, status, total, created_at, kind)"
-                " VALUES (?, ?, ?, 'queued', ?, ?, ?)",
-                (job_id, map_id, archive, total, time.time(), kind),
+                "INSERT INTO jobs (id, map_id, map_name, archive, status, total, created_at, kind)"
+                " SELECT ?, id, name, ?, 'queued', ?, ?, ? FROM maps WHERE id = ?",
+                (job_id, archive, total, time.time(), kind, map_id),
             )
         return self.get_job(job_id)
 

@@ -16,5 +16,4 @@ router = APIRouter(prefix="/v1/jobs", tags=["places"])
 @router.get("/{job_id}", response_model=JobOut, dependencies=Reader, responses=errors(*READ_ERRORS),
             openapi_extra=OPTIONAL_AUTH, summary="Progress and outcome of a bulk upload job")
 def show_job(job_id: Annotated[str, Path(max_length=64)], runner: JobRunnerDep) -> JobOut:
-    job = runner.store.get_job(job_id)
-    return JobOut.of(job, runner.store.map_name(job.map_id))
+    return JobOut.of(runner.store.get_job(job_id))

@@ -90,7 +90,7 @@ def add_places_georeferenced(name: MapPath, retrieval: RetrievalDep, runner: Job
 def _submit(name: str, retrieval: Retrieval, runner: JobRunner, archive: UploadFile, kind: str) -> JobOut:
     record = retrieval.get_map(name)
     retrieval.check_model(record)
-    return JobOut.of(runner.submit(record, archive.file, kind), record.name)
+    return JobOut.of(runner.submit(record, archive.file, kind))
 
 
 @router.get("", response_model=PlaceList, dependencies=Reader, responses=errors(*READ_ERRORS),

@@ -1,5 +1,6 @@
-"""The store's schema version: a store written by the previous release (tests/data/store_v1, committed) is migrated
-at start and serves its maps; a fresh store and a migrated one have the same schema; a newer store is refused."""
+"""The store's schema version: stores written by earlier releases (tests/data/store_v1 and store_v2, committed) are
+migrated at start and serve their maps; a fresh store and a migrated one have the same schema; a newer store is
+refused."""
 
 from __future__ import annotations
 
@@ -11,10 +12,14 @@ import numpy as np
 import pytest
 
 from service.errors import ConfigError
-from service.store import SCHEMA_VERSION, Store, schema_version
+from service.store import SCHEMA_VERSION, Store, descriptor_checksum, schema_version
 from tests.service.conftest import ADMIN, png_bytes, wait_ready
 
-FIXTURE = Path(__file__).resolve().parents[1] / "data" / "store_v1"
+DATA = Path(__file__).resolve().parents[1] / "data"
+ARTIFACTS = DATA / "store_v1" / "artifacts"  # the store_v2 fixture was written with the same encoders
+OLD_STORES = {1: DATA / "store_v1" / "store", 2: DATA / "store_v2" / "store"}
+TOWN_DAY_PROFILES = {1: {}, 2: {"lidar_to_encoder": [[0.0, -1.0, 0.0, 0.0], [1.0, 0.0, 0.0, 0.0], [0.0, 0.0, 1.0, 0.0],
+                                                     [0.0, 0.0, 0.0, 1.0]]}}
 ALL_PLACES = "SELECT id, map_id, content_hash, northing, tags, descriptor FROM places ORDER BY id"
 
 
@@ -24,22 +29,30 @@ def _schema(path: Path) -> list[tuple[str, str]]:
     return [(name, " ".join(sql.split())) for name, sql in rows]
 
 
-def _old_store(tmp_path: Path) -> Path:
-    folder = tmp_path / "store"
-    shutil.copytree(FIXTURE / "store", folder)
+def _old_store(tmp_path: Path, version: int = 1) -> Path:
+    folder = tmp_path / f"store_v{version}"
+    shutil.copytree(OLD_STORES[version], folder)
     return folder
 
 
 def test_the_fixture_is_a_version_1_store() -> None:
-    with sqlite3.connect(FIXTURE / "store" / "vxp.sqlite3") as conn:
+    with sqlite3.connect(OLD_STORES[1] / "vxp.sqlite3") as conn:
         assert conn.execute("PRAGMA user_version").fetchone()[0] == 0
         assert schema_version(conn) == 1
         columns = [row[1] for row in conn.execute("PRAGMA table_info(maps)")]
     assert "profile" not in columns
 
 
-def test_an_old_store_is_migrated_keeping_every_place_and_a_backup(tmp_path: Path) -> None:
-    folder = _old_store(tmp_path)
+def test_the_second_fixture_is_a_version_2_store() -> None:
+    with sqlite3.connect(OLD_STORES[2] / "vxp.sqlite3") as conn:
+        assert schema_version(conn) == 2
+        columns = [row[1] for row in conn.execute("PRAGMA table_info(places)")]
+    assert "descriptor_checksum" not in columns
+
+
+@pytest.mark.parametrize("version", sorted(OLD_STORES))
+def test_an_old_store_is_migrated_keeping_every_place_and_a_backup(tmp_path: Path, version: int) -> None:
+    folder = _old_store(tmp_path, version)
     with sqlite3.connect(folder / "vxp.sqlite3") as conn:
         before = conn.execute(ALL_PLACES).fetchall()
     store = Store(folder)
@@ -47,7 +60,8 @@ def test_an_old_store_is_migrated_keeping_every_place_and_a_backup(tmp_path: Pat
         maps = {m.name: m for m in store.list_maps()}
         assert {name: (m.modality, m.index_kind, m.size) for name, m in maps.items()} == {
             "town-day": ("cloud", "exact", 3), "town-images": ("image", "hnsw", 4)}
-        assert all(m.point_layout == "auto" and m.profile == {} for m in maps.values())
+        assert all(m.point_layout == "auto" for m in maps.values())
+        assert maps["town-day"].profile == TOWN_DAY_PROFILES[version] and maps["town-images"].profile == {}
         ids, vectors = store.descriptors(maps["town-day"].id, 16)
         assert ids.tolist() == [1, 2, 3] and np.isfinite(vectors).all()
         assert store.get_place(maps["town-day"].id, 2).tags == {"run": "day"}
@@ -57,16 +71,37 @@ def test_an_old_store_is_migrated_keeping_every_place_and_a_backup(tmp_path: Pat
         assert conn.execute("PRAGMA user_version").fetchone()[0] == SCHEMA_VERSION
         after = conn.execute(ALL_PLACES).fetchall()
         assert conn.execute("SELECT kind, status FROM jobs").fetchall() == [("places", "done")]
+        assert conn.execute("SELECT map_name FROM jobs").fetchall() == [("town-images",)]
+        assert conn.execute("SELECT COUNT(*) FROM places WHERE descriptor_checksum = 0").fetchone()[0] == 0
     assert after == before
-    backup = folder / "vxp.sqlite3.v1.bak"
-    assert _schema(backup) == _schema(FIXTURE / "store" / "vxp.sqlite3")
+    backup = folder / f"vxp.sqlite3.v{version}.bak"
+    assert _schema(backup) == _schema(OLD_STORES[version] / "vxp.sqlite3")
 
 
-def test_a_fresh_store_and_a_migrated_one_have_the_same_schema(tmp_path: Path) -> None:
+@pytest.mark.parametrize("version", sorted(OLD_STORES))
+def test_a_migrated_store_has_each_descriptors_checksum_and_keeps_jobs_of_a_deleted_map(
+        tmp_path: Path, version: int) -> None:
+    folder = _old_store(tmp_path, version)
+    store = Store(folder)
+    try:
+        images = store.get_map("town-images")
+        (job_id,) = [row[0] for row in sqlite3.connect(folder / "vxp.sqlite3").execute("SELECT id FROM jobs")]
+        store.delete_map(images.id)
+        job = store.get_job(job_id)  # version 2 deleted a map's jobs with it
+        assert (job.map_name, job.status, job.added) == ("town-images", "done", 4)
+    finally:
+        store.close()
+    with sqlite3.connect(folder / "vxp.sqlite3") as conn:
+        rows = conn.execute("SELECT content_hash, descriptor, descriptor_checksum FROM places").fetchall()
+    assert len(rows) == 3 and all(descriptor_checksum(h, blob) == checksum for h, blob, checksum in rows)
+
+
+@pytest.mark.parametrize("version", sorted(OLD_STORES))
+def test_a_fresh_store_and_a_migrated_one_have_the_same_schema(tmp_path: Path, version: int) -> None:
     fresh = tmp_path / "fresh"
     fresh.mkdir()
     Store(fresh).close()
-    migrated = _old_store(tmp_path)
+    migrated = _old_store(tmp_path, version)
     Store(migrated).close()
     assert _schema(fresh / "vxp.sqlite3") == _schema(migrated / "vxp.sqlite3")
     with sqlite3.connect(fresh / "vxp.sqlite3") as conn:
@@ -81,14 +116,16 @@ def test_a_store_of_a_newer_release_is_refused(tmp_path: Path) -> None:
         Store(folder)
 
 
-def test_the_service_serves_the_maps_of_an_old_store(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+@pytest.mark.parametrize("version", sorted(OLD_STORES))
+def test_the_service_serves_the_maps_of_an_old_store(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+                                                     version: int) -> None:
     from fastapi.testclient import TestClient
 
     from service.main import create_app
     from service.settings import Settings
 
-    folder = _old_store(tmp_path)
-    monkeypatch.setenv("VXP_ARTIFACTS", str(FIXTURE / "artifacts"))
+    folder = _old_store(tmp_path, version)
+    monkeypatch.setenv("VXP_ARTIFACTS", str(ARTIFACTS))
     monkeypatch.setenv("VXP_STORE", str(folder))
     monkeypatch.setenv("VXP_ADMIN_TOKEN", ADMIN)
     monkeypatch.setenv("VXP_THREADS", "1")

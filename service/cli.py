@@ -18,7 +18,7 @@ from pathlib import Path
 from service.encoders import check_artifacts, choose_image_encoder
 from service.errors import ConfigError
 from service.settings import ENV_PREFIX, Settings
-from service.store import StoreLock
+from service.store import Store
 
 STARTUP_FAILURE = 3  # uvicorn's exit status for an app that did not start (its lifespan failed)
 
@@ -36,10 +36,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--image-encoder", metavar="NAME",
                         help="fp32, a faster variant the artifact folder ships (its manifest lists them), or auto: the"
                         " shipped variant measured fastest at export, else fp32 (or VXP_IMAGE_ENCODER; default auto)")
-    parser.add_argument("--log-level", default="info", choices=["critical", "error", "warning", "info", "debug"])
+    parser.add_argument("--log-level", default="info", choices=["critical", "error", "warning", "info", "debug"],
+                        help="level of the service's log and uvicorn's (default info)")
     # uvicorn's own choices; auto takes httptools and uvloop, which install with the service
     parser.add_argument("--http", default="auto", choices=["auto", "h11", "httptools"],
-                        help="HTTP parser (default auto: httptools, else the pure-Python h11)")
+                        help="HTTP parser (default auto: httptools; the pure-Python h11); both refuse request headers"
+                        " beyond VXP_MAX_HEADER_BYTES")
     parser.add_argument("--loop", default="auto", choices=["auto", "asyncio", "uvloop"],
                         help="event loop (default auto: uvloop, else asyncio's)")
     parser.add_argument("--openapi", type=Path, metavar="FILE",
@@ -77,18 +79,23 @@ def serve(settings: Settings, args: argparse.Namespace, listener: socket.socket 
     import uvicorn
 
     from service.main import create_app
+    from service.server import http_protocol, log_config
 
     try:
         listener = listener or listen(args.host, args.port)
     except ConfigError as err:
         return fail(str(err))
     with listener:
+        # The log is configured here (uvicorn.Config does it), so that the checks' own lines are printed too.
+        config = uvicorn.Config(create_app(settings), host=args.host, port=args.port, log_level=args.log_level,
+                                log_config=log_config(args.log_level), http=http_protocol(args.http), loop=args.loop,
+                                h11_max_incomplete_event_size=settings.max_header_bytes)
         try:
             manifest = check_artifacts(settings.artifacts)
             image_encoder, image_file = choose_image_encoder(settings.artifacts, manifest, settings.image_encoder)
             if settings.seed_archive is not None and not settings.seed_archive.is_file():
                 raise ConfigError(f"the seed archive {settings.seed_archive} does not exist")
-            StoreLock(settings.store).release()  # a store in use as one line here; the service takes it for good
+            Store(settings.store).close()  # a store in use, unreadable or too new as one line here; the app reopens it
         except ConfigError as err:
             return fail(str(err))
         except OSError as err:
@@ -98,8 +105,6 @@ def serve(settings: Settings, args: argparse.Namespace, listener: socket.socket 
             print("vxp serve: no admin token (VXP_ADMIN_TOKEN): the service is read-only", file=sys.stderr)
         host, port = listener.getsockname()[:2]
         print(f"vxp serve: listening on http://{f'[{host}]' if ':' in host else host}:{port}", file=sys.stderr)
-        config = uvicorn.Config(create_app(settings), host=args.host, port=args.port, log_level=args.log_level,
-                                http=args.http, loop=args.loop)
         server = uvicorn.Server(config)
         with contextlib.suppress(KeyboardInterrupt):  # as uvicorn.run: Ctrl+C before its signal handlers are in place
             server.run(sockets=[listener])

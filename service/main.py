@@ -1,5 +1,5 @@
-"""Builds the FastAPI app: routes, error handlers, body-size and metrics middleware, and the lifespan that loads
-the encoders, the record and the indexes.
+"""Builds the FastAPI app: routes, error handlers, authentication, body-size and metrics middleware, and the
+lifespan that loads the encoders, the record and the indexes.
 
 Run it with `vxp serve --artifacts DIR --store DIR` or `uvicorn --factory service.main:create_app` (settings from
 VXP_* environment variables, see service/settings.py).
@@ -24,6 +24,7 @@ from starlette.routing import BaseRoute, Match
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from service import metrics, timing
+from service.auth import Authenticate, may_read, scope_credentials
 from service.errors import ServiceError, TooLarge
 from service.jobs import JobRunner
 from service.retrieval import Retrieval
@@ -133,10 +134,11 @@ class BodyLimit:
 
 class Metrics:
     """Count requests and time them, labelled by the route's path template (not the raw path); every response gets
-    its Server-Timing header (service/timing.py)."""
+    its Server-Timing header (service/timing.py), but where a read token is set only a client that may read gets it
+    (the breakdown tells how the service spends its time)."""
 
-    def __init__(self, app: ASGIApp) -> None:
-        self.app = app
+    def __init__(self, app: ASGIApp, settings: Settings) -> None:
+        self.app, self.settings = app, settings
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
         if scope["type"] != "http":
@@ -144,6 +146,7 @@ class Metrics:
             return
         start = time.perf_counter()
         status = 500
+        timed = not self.settings.read_token or may_read(self.settings, await scope_credentials(scope))
 
         with timing.request() as record:
 
@@ -151,8 +154,9 @@ class Metrics:
                 nonlocal status
                 if event["type"] == "http.response.start":
                     status = event["status"]
-                    value = timing.header_value(record, start, time.perf_counter())
-                    event = {**event, "headers": [*event.get("headers", []), (b"server-timing", value.encode())]}
+                    if timed:
+                        value = timing.header_value(record, start, time.perf_counter())
+                        event = {**event, "headers": [*event.get("headers", []), (b"server-timing", value.encode())]}
                 await send(event)
 
             try:
@@ -226,5 +230,6 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         routes += module.router.routes
     install_error_handlers(app)
     app.add_middleware(BodyLimit, settings=settings, archive_routes=[r for r in routes if takes_archive(r)])
-    app.add_middleware(Metrics)
+    app.add_middleware(Authenticate, settings=settings, routes=app.router.routes)  # runs before BodyLimit
+    app.add_middleware(Metrics, settings=settings)
     return app

@@ -5,6 +5,7 @@ from __future__ import annotations
 from typing import Annotated, Literal
 
 from pydantic import BaseModel, ConfigDict, Field
+from pydantic.json_schema import SkipJsonSchema
 
 from service.formats import LAYOUTS
 from service.retrieval import MAX_K, Hit
@@ -28,19 +29,28 @@ class ErrorBody(BaseModel):
         None, description="Per-field problems of a request that failed validation.")
 
 
+# None is only the Python default of a field that is left out (of a form, or an answer), never sent as null: the spec
+# gives the field's type alone, not "or null".
+Absent = SkipJsonSchema[None]
+
+
 class Health(BaseModel):
     status: Literal["ok"] = "ok"
 
 
 class Ready(BaseModel):
+    """Whether the service is ready: all of it to a client that may read (every client without VXP_READ_TOKEN),
+    `ready` alone to others (probes)."""
+
     ready: bool
-    model_hash: str = Field(examples=[SHA256])
-    method: str = Field("", description="The method of the loaded encoders: vxp, or a baseline (cattaneo, liploc).",
-                        examples=["vxp"])
-    descriptor_dim: int = Field(examples=[256])
-    image_encoder: str = Field("", description="The image encoder loaded: fp32, or a faster variant the artifact folder"
-                               " ships (VXP_IMAGE_ENCODER).", examples=["fp32", "int8-dynamic"])
-    maps: int = Field(description="Maps whose index is loaded.", examples=[2])
+    model_hash: str | Absent = Field(None, examples=[SHA256])
+    method: str | Absent = Field(None, description="The method of the loaded encoders: vxp, or a baseline"
+                                 " (cattaneo, liploc).", examples=["vxp"])
+    descriptor_dim: int | Absent = Field(None, examples=[256])
+    image_encoder: str | Absent = Field(None, description="The image encoder loaded: fp32, or a faster variant"
+                                        " the artifact folder ships (VXP_IMAGE_ENCODER).",
+                                        examples=["fp32", "int8-dynamic"])
+    maps: int | Absent = Field(None, description="Maps whose index is loaded.", examples=[2])
 
 
 # Numbers of a profile are strict: true/false are not numbers (pydantic would read them as 1 and 0).

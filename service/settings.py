@@ -48,6 +48,8 @@ class Settings:
     seed_archive: Path | None = None  # a bulk archive (places.csv + files) to fill `seed_map` on first start
     seed_map: str = "demo"
     seed_modality: str = "cloud"
+    # Hostile requests at the edge (issue 34)
+    max_header_bytes: int = 64 * 1024  # request line and headers of one request (`vxp serve`: 431 or 400 above)
 
     @classmethod
     def from_env(cls, environ: dict[str, str] | None = None) -> Settings:

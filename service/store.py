@@ -218,7 +218,12 @@ class Store:
         self._write_lock = threading.Lock()
         self._connections: list[sqlite3.Connection] = []
         self._connections_lock = threading.Lock()
-        migrate(self._conn(), self.path)
+        try:
+            migrate(self._conn(), self.path)
+        except sqlite3.DatabaseError as err:  # not an SQLite file, or a damaged one: a named error, not a trace
+            self.close()
+            raise ConfigError(f"the store's record {self.path} cannot be read ({err}): restore it from a backup,"
+                              " or move it away to start an empty store") from None
 
     def _conn(self) -> sqlite3.Connection:
         conn = getattr(self._local, "conn", None)

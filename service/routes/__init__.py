@@ -7,18 +7,15 @@ from typing import Annotated, Any
 
 from fastapi import Depends, File, Form, Path, UploadFile
 from pydantic import ValidationError
-from pydantic.json_schema import SkipJsonSchema
 
 from service.errors import BadInput
 from service.retrieval import Sensing
-from service.schemas import LAYOUT_DOC, NAME_PATTERN, ErrorBody, PointLayout, SensorProfile
+from service.schemas import LAYOUT_DOC, NAME_PATTERN, Absent, ErrorBody, PointLayout, SensorProfile
 from service.settings import Settings
 from service.store import MapRecord, Pose
 
 MapPath = Annotated[str, Path(pattern=NAME_PATTERN, description="The map's name.", examples=["town-day"])]
-# Optional form fields: a form cannot carry null, so an absent value is a field left out. The spec says "number" (or
-# "string"), not "or null"; None is only the Python default, kept out of the schema.
-Absent = SkipJsonSchema[None]
+# Optional form fields: a form cannot carry null, so an absent value is a field left out (schemas.Absent).
 OptionalForm = Annotated[float | Absent, Form(allow_inf_nan=False)]
 ARCHIVE_LIMIT = (f"The request may be up to VXP_MAX_ARCHIVE_BYTES ({Settings.max_archive_bytes >> 30} GiB by default),"
                  f" where other uploads may be up to VXP_MAX_BODY_BYTES ({Settings.max_body_bytes >> 20} MiB);"
@@ -42,6 +39,12 @@ _DESCRIPTIONS = {
 
 def errors(*codes: int) -> dict[int | str, dict[str, Any]]:
     return {code: {"model": ErrorBody, "description": _DESCRIPTIONS[code]} for code in codes}
+
+
+def json_errors(*codes: int) -> dict[int | str, dict[str, Any]]:
+    """errors() of a route whose own answer is not JSON: a model would be listed under the route's media type."""
+    body = {"application/json": {"schema": {"$ref": "#/components/schemas/ErrorBody"}}}
+    return {code: {"description": _DESCRIPTIONS[code], "content": body} for code in codes}
 
 
 READ_ERRORS = (401, 403, 404, 422, 503)

@@ -15,6 +15,7 @@ import uvicorn
 
 from service.cli import add_arguments, build_settings, main
 from service.errors import ConfigError
+from service.server import BoundedHttpTools
 from service.settings import Settings
 from service.store import Store
 
@@ -108,7 +109,7 @@ def test_options_reach_the_app_settings_without_touching_the_environment(
     assert (settings.artifacts, settings.store, settings.max_points) == (artifacts, tmp_path / "store", 10)
     assert served["bound"] == [("127.0.0.1", port)]  # the socket the service answers on, bound before it started
     assert (config.host, config.port, config.log_level) == ("127.0.0.1", port, "info")
-    assert (config.http, config.loop) == ("auto", "auto")
+    assert (config.http, config.loop) == (BoundedHttpTools, "auto")  # httptools, with a bound on the headers
     assert main(["--artifacts", str(artifacts), "--store", str(tmp_path / "store"), "--port", str(port), "--http",
                  "h11", "--loop", "asyncio"]) == 0
     assert (served["config"].http, served["config"].loop) == ("h11", "asyncio")

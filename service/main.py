@@ -230,6 +230,6 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         routes += module.router.routes
     install_error_handlers(app)
     app.add_middleware(BodyLimit, settings=settings, archive_routes=[r for r in routes if takes_archive(r)])
-    app.add_middleware(Authenticate, settings=settings, routes=app.router.routes)  # runs before BodyLimit
+    app.add_middleware(Authenticate, settings=settings, routes=routes)  # runs before BodyLimit
     app.add_middleware(Metrics, settings=settings)
     return app

@@ -4,13 +4,15 @@ from __future__ import annotations
 
 
 class ServiceError(Exception):
-    """A request the service refuses; never a bug. `status` is the HTTP status of the response."""
+    """A request the service refuses; never a bug. `status` is the HTTP status of the response, `headers` any
+    headers it carries (Retry-After of a 503)."""
 
     status = 400
 
-    def __init__(self, message: str) -> None:
+    def __init__(self, message: str, headers: dict[str, str] | None = None) -> None:
         super().__init__(message)
         self.message = message
+        self.headers = headers or {}
 
 
 class BadInput(ServiceError):
@@ -45,6 +47,15 @@ class Conflict(ServiceError):
 
 class NotReady(ServiceError):
     status = 503
+
+
+class Busy(ServiceError):
+    """The service is at its capacity (service/admission.py): retry after the seconds its Retry-After header says."""
+
+    status = 503
+
+    def __init__(self, message: str, retry_after: int) -> None:
+        super().__init__(message, {"Retry-After": str(retry_after)})
 
 
 class ConfigError(Exception):

@@ -187,7 +187,7 @@ def install_error_handlers(app: FastAPI) -> None:
 
     @app.exception_handler(ServiceError)
     async def service_error(_: Request, err: ServiceError) -> JSONResponse:
-        return JSONResponse({"error": err.message}, status_code=err.status)
+        return JSONResponse({"error": err.message}, status_code=err.status, headers=err.headers or None)
 
     @app.exception_handler(RequestValidationError)
     async def validation_error(_: Request, err: RequestValidationError) -> JSONResponse:
@@ -198,7 +198,8 @@ def install_error_handlers(app: FastAPI) -> None:
     @app.exception_handler(HTTPException)
     async def http_error(request: Request, err: HTTPException) -> JSONResponse:
         if isinstance(err.__cause__, ServiceError):  # FastAPI wraps errors raised while reading the body
-            return JSONResponse({"error": err.__cause__.message}, status_code=err.__cause__.status)
+            cause = err.__cause__
+            return JSONResponse({"error": cause.message}, status_code=cause.status, headers=cause.headers or None)
         headers = _allow_header(request, err) if err.status_code == 405 else err.headers
         return JSONResponse({"error": str(err.detail)}, status_code=err.status_code, headers=headers)
 

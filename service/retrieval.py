@@ -12,7 +12,6 @@ import logging
 import math
 import threading
 import time
-from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -22,12 +21,14 @@ import numpy as np
 from common.fsio import remove_temporaries
 from common.manifest import Manifest
 from service import metrics
+from service.admission import Admission
+from service.decoding import DecodePool, ImageFit, decode_cost, decode_upload
 from service.encoders import Encoders
 from service.errors import BadInput, Conflict, NotFound, NotReady
-from service.formats import Decoded, Limits, check_layout, decode
+from service.formats import Decoded, Limits, check_layout
 from service.georef import georeferenced_message, move_to_sensor, plainly_georeferenced
 from service.index import INDEX_KINDS, MapIndex, exact_search
-from service.profiles import check_profile, decode_size, fit_image, merge, to_encoder_frame
+from service.profiles import check_profile, merge, to_encoder_frame
 from service.settings import Settings
 from service.store import MapRecord, PlaceRecord, Pose, Store, check_map_name, check_pose
 from service.timing import stage
@@ -82,21 +83,11 @@ def content_hash(data: bytes, pose: Pose, sensing: Sensing | None = None) -> str
     return digest.hexdigest()
 
 
-def image_decode_size(manifest: Manifest, profile: dict[str, Any]) -> Callable[[int, int], tuple[int, int]]:
-    """decode's `image_size` for this encoder and sensor profile: the size a JPEG of a given size is decoded at."""
-
-    def size(width: int, height: int) -> tuple[int, int]:
-        encoder = manifest.image_encoder
-        return decode_size(width, height, profile, manifest.camera, encoder.width, encoder.height)
-
-    return size
-
-
-def encoder_image(decoded: Decoded, manifest: Manifest, profile: dict[str, Any]) -> np.ndarray:
-    """A decoded image as the image encoder's input: the training camera's view of it, at the encoder's size."""
+def image_fit(manifest: Manifest, profile: dict[str, Any], draft: bool = True) -> ImageFit:
+    """How an uploaded image becomes this image encoder's input: the training camera's view of it, at the encoder's
+    size; `draft`: a JPEG may be decoded at a reduced DCT scale that still fills that input (jpeg_draft)."""
     encoder = manifest.image_encoder
-    return fit_image(decoded.array, profile, manifest.camera, encoder.width, encoder.height, decoded.source_size,
-                     decoded.scale)
+    return ImageFit(encoder.width, encoder.height, manifest.camera, profile, draft)
 
 
 def encoder_cloud(decoded: Decoded, manifest: Manifest, sensing: Sensing, name: str = "file") -> np.ndarray:
@@ -117,6 +108,9 @@ class Retrieval:
     def __init__(self, settings: Settings) -> None:
         self.settings = settings
         self.limits = Limits(settings.max_points, settings.max_image_pixels)
+        # Decodes run in worker processes, as many at once as the workers and the memory budget allow.
+        self.decodes = Admission(settings.decode_budget_bytes, settings.decode_workers or None,
+                                 settings.decode_wait_seconds, "VXP_DECODE_BUDGET_BYTES")
         self.encoders = Encoders(settings.artifacts, settings.threads, settings.image_batch,
                                  settings.batch_window_ms / 1e3, settings.onnx_spinning, settings.image_encoder)
         faiss.omp_set_num_threads(settings.threads)
@@ -129,6 +123,7 @@ class Retrieval:
         self.ready = threading.Event()
         for record in self.store.list_maps():
             self._indexes[record.id] = self._new_index(record)
+        self.pool = DecodePool(settings.decode_workers, settings.decode_seconds, settings.decode_memory_bytes)
 
     @property
     def model_hash(self) -> str:
@@ -163,6 +158,7 @@ class Retrieval:
         for index in indexes:
             index.close()
         self.encoders.close()
+        self.pool.close()
         self.store.close()
 
     # --- maps -------------------------------------------------------------------------------------------------
@@ -209,23 +205,22 @@ class Retrieval:
     # --- places -----------------------------------------------------------------------------------------------
 
     def decode(self, data: bytes, name: str = "file", sensing: Sensing | None = None) -> Decoded:
-        """An upload as an array; a JPEG no larger than encode's fit to the encoder's input needs (jpeg_draft)."""
+        """An upload as an array, decoded in a worker process (service/decoding.py) once the decode budget admits
+        its estimated cost; an image comes back as the image encoder's input (image_fit)."""
         sensing = sensing or Sensing()
-        image_size = image_decode_size(self.encoders.manifest, sensing.profile) if self.settings.jpeg_draft else None
-        with stage("decode"):
-            return decode(data, self.limits, name, sensing.point_layout, image_size)
+        fit = image_fit(self.encoders.manifest, sensing.profile, self.settings.jpeg_draft)
+        with self.decodes.admit(decode_cost(data, fit), f"decoding {name}"), stage("decode"):
+            return self.pool.run(decode_upload, data, self.limits, name, sensing.point_layout, fit, name=name)
 
     def encode(self, decoded: Decoded, sensing: Sensing | None = None, name: str = "file") -> np.ndarray:
-        """The descriptor of a decoded upload, once its sensing is applied: an image fitted to the encoder's input,
-        a cloud moved into the encoder's LiDAR frame (by the sensor's pose when it is georeferenced, else by the
-        profile's lidar_to_encoder)."""
+        """The descriptor of an upload as `decode` gives it (an image already the encoder's input), once its
+        sensing is applied: a cloud moved into the encoder's LiDAR frame (by the sensor's pose when it is
+        georeferenced, else by the profile's lidar_to_encoder)."""
         sensing = sensing or Sensing()
         manifest = self.encoders.manifest
         if decoded.modality == "image":
-            with stage("decode"):  # the encoder's input, from the decoded image
-                rgb = encoder_image(decoded, manifest, sensing.profile)
             with stage("encode"):
-                descriptor, seconds = self.encoders.encode_image(rgb)
+                descriptor, seconds = self.encoders.encode_image(decoded.array)
         else:
             with stage("decode"):
                 points = encoder_cloud(decoded, manifest, sensing, name)

@@ -13,7 +13,7 @@ ENV_PREFIX = "VXP_"
 ADMIN_TOKEN_ENV = "VXP_ADMIN_TOKEN"
 
 MIB = 1 << 20
-MAY_BE_ZERO = {"VXP_BATCH_WINDOW_MS"}
+MAY_BE_ZERO = {"VXP_BATCH_WINDOW_MS", "VXP_DECODE_WORKERS", "VXP_DECODE_WAIT_SECONDS"}
 
 
 @dataclass(frozen=True)
@@ -48,6 +48,13 @@ class Settings:
     seed_archive: Path | None = None  # a bulk archive (places.csv + files) to fill `seed_map` on first start
     seed_map: str = "demo"
     seed_modality: str = "cloud"
+    # Decode isolation and memory budget (service/decoding.py, service/admission.py)
+    decode_workers: int = CORES  # processes that decode uploads (0: in the request's thread, no deadline or cap)
+    decode_seconds: float = 20.0  # a decode running longer is killed with its worker (422)
+    decode_memory_bytes: int = 1024 * MIB  # memory one decode may take in its worker (413 above)
+    decode_budget_bytes: int = 2048 * MIB  # estimated memory of all decodes at once (more wait, then 503)
+    decode_wait_seconds: float = 5.0  # how long a decode waits for room in the budget before its 503
+    max_unpack_ratio: int = 200  # an archive may unpack to at most this many times its size (gzip bombs; 413)
 
     @classmethod
     def from_env(cls, environ: dict[str, str] | None = None) -> Settings:

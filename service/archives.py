@@ -1,7 +1,9 @@
 """Bulk archives: a tar or zip's members read safely, and the CSV manifests that say what the members are.
 
 Reading checks every archive against bombs and escapes before anything is taken from it: limits on members and
-unpacked size, member names that would leave the archive (absolute, Windows or climbing paths), links, devices and
+unpacked size (absolute, and relative to the archive's own size: listing a compressed tar decompresses every member
+it passes, so a small gzip bomb of zeros would otherwise keep the request busy for its whole unpacked size), member
+names that would leave the archive (absolute, Windows or climbing paths), links, devices and
 encrypted members refused, and each member read no further than its limit (the size in a header may lie).
 
 A manifest is a CSV with a header; missing, unknown and repeated columns are refused, and every problem names its
@@ -36,6 +38,10 @@ MANIFEST_NAME = "places.csv"
 REQUIRED_COLUMNS = ("file", "northing", "easting")
 OPTIONAL_COLUMNS = ("height", "yaw", "timestamp", "tags")
 MAX_MANIFEST_BYTES = 64 << 20
+# Real archives of point clouds and images unpack to a few times their size; zeros gzip 1000 to 1. Past the floor,
+# an archive may unpack to at most MAX_UNPACK_RATIO times its size (listing stops at the member that crosses it).
+MAX_UNPACK_RATIO = 100
+UNPACK_RATIO_FLOOR = 64 << 20
 # What zipfile, tarfile and their decompressors raise on a damaged archive,
 ARCHIVE_ERRORS = (zipfile.BadZipFile, tarfile.TarError, EOFError, OSError, zlib.error, lzma.LZMAError)
 # and on a member: NotImplementedError for a zip compression method zipfile lacks.
@@ -109,15 +115,20 @@ def _not_regular(name: str) -> BadInput:
 
 
 def list_members(path: Path, max_members: int, max_unpacked: int) -> list[Member]:
-    """The archive's regular files, checked against the limits while reading (a bomb is stopped early)."""
+    """The archive's regular files, checked against the limits while reading: each member's declared size counts
+    before the listing reads past its data, so a bomb is stopped at its first oversized member."""
     members: list[Member] = []
     total = 0
+    packed = path.stat().st_size
     for name, size, _ in _files(path):
         total += size
         if len(members) >= max_members:
             raise TooLarge(f"the archive has more than {max_members} members (VXP_MAX_ARCHIVE_MEMBERS)")
         if total > max_unpacked:
             raise TooLarge(f"the archive unpacks to more than {max_unpacked} bytes (VXP_MAX_UNPACKED_BYTES)")
+        if total > max(UNPACK_RATIO_FLOOR, MAX_UNPACK_RATIO * packed):
+            raise TooLarge(f"the archive of {packed} bytes unpacks to more than {MAX_UNPACK_RATIO} times its size"
+                           f" ({total} bytes or more at member {name!r}): an archive bomb, refused")
         members.append(Member(name, size))
     names = [m.name for m in members]
     if len(set(names)) != len(names):

@@ -54,7 +54,6 @@ class Settings:
     decode_memory_bytes: int = 1024 * MIB  # memory one decode may take in its worker (413 above)
     decode_budget_bytes: int = 2048 * MIB  # estimated memory of all decodes at once (more wait, then 503)
     decode_wait_seconds: float = 5.0  # how long a decode waits for room in the budget before its 503
-    max_unpack_ratio: int = 200  # an archive may unpack to at most this many times its size (gzip bombs; 413)
 
     @classmethod
     def from_env(cls, environ: dict[str, str] | None = None) -> Settings:

@@ -1,0 +1,61 @@
+"""The admission layer (service/admission.py): a weighted budget with slots; 413 for a cost over the budget, 503 with
+Retry-After when the budget is full. Costs are given, and no test waits on the clock (wait_seconds 0)."""
+
+from __future__ import annotations
+
+import pytest
+
+from service.admission import Admission
+from service.errors import Busy, TooLarge
+from tests.service.conftest import png_bytes
+
+
+def test_a_cost_over_the_budget_is_413_naming_the_setting() -> None:
+    admission = Admission(100, None, 0.0, "VXP_SOME_BUDGET")
+    with pytest.raises(TooLarge, match="VXP_SOME_BUDGET") as refused:
+        with admission.admit(101, "decoding a.png"):
+            pass
+    assert refused.value.status == 413 and "decoding a.png" in refused.value.message
+
+
+def test_costs_share_the_budget_and_a_full_one_is_503_with_retry_after() -> None:
+    admission = Admission(100, None, 0.0, "VXP_SOME_BUDGET")
+    with admission.admit(60, "first"), admission.admit(40, "second"):
+        assert admission.used == 100
+        with pytest.raises(Busy) as busy:
+            with admission.admit(1, "third"):
+                pass
+        assert busy.value.status == 503 and busy.value.headers["Retry-After"] == "1"
+        assert "VXP_SOME_BUDGET" in busy.value.message
+    assert admission.used == 0
+    with admission.admit(100, "the whole budget, once the others are done"):
+        pass
+
+
+def test_slots_bound_the_holders_whatever_their_cost() -> None:
+    admission = Admission(100, 1, 0.0, "VXP_SOME_BUDGET")
+    with admission.admit(1, "first"):
+        with pytest.raises(Busy):
+            with admission.admit(1, "second"):
+                pass
+    with admission.admit(1, "second, later"):
+        pass
+
+
+def test_the_budget_is_released_when_the_work_fails() -> None:
+    admission = Admission(100, None, 0.0, "VXP_SOME_BUDGET")
+    with pytest.raises(ValueError):
+        with admission.admit(100, "failing"):
+            raise ValueError("the decode failed")
+    assert admission.used == 0
+
+
+def test_a_full_decode_budget_answers_503_with_retry_after(make_client) -> None:
+    client = make_client(decode_wait_seconds="0")
+    decodes = client.app.state.retrieval.decodes
+    with decodes.admit(decodes.budget, "a decode holding the whole budget"):
+        response = client.post("/v1/encode", files={"file": ("x.png", png_bytes(0))})
+    assert response.status_code == 503, response.text
+    assert response.headers["retry-after"] == "1"
+    assert "VXP_DECODE_BUDGET_BYTES" in response.json()["error"]
+    assert client.post("/v1/encode", files={"file": ("x.png", png_bytes(0))}).status_code == 200

@@ -36,7 +36,7 @@ _DESCRIPTIONS = {
     413: "Too large: body, points, pixels or archive beyond the configured limits.",
     415: "The file's format is not recognised.",
     422: "The request or the file's content is invalid.",
-    503: "The service is still loading its indexes.",
+    503: "The service is still loading its indexes, or its decodes fill their memory budget (Retry-After).",
 }
 
 

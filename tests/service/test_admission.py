@@ -12,9 +12,8 @@ from tests.service.conftest import png_bytes
 
 def test_a_cost_over_the_budget_is_413_naming_the_setting() -> None:
     admission = Admission(100, None, 0.0, "VXP_SOME_BUDGET")
-    with pytest.raises(TooLarge, match="VXP_SOME_BUDGET") as refused:
-        with admission.admit(101, "decoding a.png"):
-            pass
+    with pytest.raises(TooLarge, match="VXP_SOME_BUDGET") as refused, admission.admit(101, "decoding a.png"):
+        pass
     assert refused.value.status == 413 and "decoding a.png" in refused.value.message
 
 
@@ -22,9 +21,8 @@ def test_costs_share_the_budget_and_a_full_one_is_503_with_retry_after() -> None
     admission = Admission(100, None, 0.0, "VXP_SOME_BUDGET")
     with admission.admit(60, "first"), admission.admit(40, "second"):
         assert admission.used == 100
-        with pytest.raises(Busy) as busy:
-            with admission.admit(1, "third"):
-                pass
+        with pytest.raises(Busy) as busy, admission.admit(1, "third"):
+            pass
         assert busy.value.status == 503 and busy.value.headers["Retry-After"] == "1"
         assert "VXP_SOME_BUDGET" in busy.value.message
     assert admission.used == 0
@@ -34,19 +32,16 @@ def test_costs_share_the_budget_and_a_full_one_is_503_with_retry_after() -> None
 
 def test_slots_bound_the_holders_whatever_their_cost() -> None:
     admission = Admission(100, 1, 0.0, "VXP_SOME_BUDGET")
-    with admission.admit(1, "first"):
-        with pytest.raises(Busy):
-            with admission.admit(1, "second"):
-                pass
+    with admission.admit(1, "first"), pytest.raises(Busy), admission.admit(1, "second"):
+        pass
     with admission.admit(1, "second, later"):
         pass
 
 
 def test_the_budget_is_released_when_the_work_fails() -> None:
     admission = Admission(100, None, 0.0, "VXP_SOME_BUDGET")
-    with pytest.raises(ValueError):
-        with admission.admit(100, "failing"):
-            raise ValueError("the decode failed")
+    with pytest.raises(ValueError), admission.admit(100, "failing"):
+        raise ValueError("the decode failed")
     assert admission.used == 0
 
 

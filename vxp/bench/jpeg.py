@@ -26,7 +26,7 @@ from model.eval.artifacts import artifact_descriptors
 from model.eval.recall import RunSamples, evaluate_run_pairs, one_percent_k
 from service.encoders import Encoders
 from service.formats import Limits, decode
-from service.retrieval import encoder_image, image_decode_size
+from service.retrieval import image_fit
 from vxp.bench import machine
 from vxp.bench.load import image_size
 
@@ -44,11 +44,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def service_descriptors(encoders, jpegs: list[bytes], draft: bool) -> tuple[np.ndarray, list[float]]:
     """Descriptors of JPEG uploads through the service's decode, fit and encoder; the decode scales used."""
     limits = Limits(max_points=1, max_image_pixels=200_000_000)
-    size = image_decode_size(encoders.manifest, {}) if draft else None
+    fit = image_fit(encoders.manifest, {})
     rows, scales = [], []
     for data in jpegs:
-        decoded = decode(data, limits, "photo.jpg", "auto", size)
-        rows.append(encoders.encode_image(encoder_image(decoded, encoders.manifest, {}))[0])
+        decoded = decode(data, limits, "photo.jpg", "auto", fit.decode_size if draft else None)
+        rows.append(encoders.encode_image(fit.fit(decoded))[0])
         scales.append(decoded.scale)
     return np.stack(rows), scales
 

@@ -32,7 +32,7 @@ from common.report import table
 from model.errors import VxpError
 from service.encoders import Encoders
 from service.formats import Limits, decode
-from service.retrieval import Sensing, encoder_cloud, encoder_image, image_decode_size
+from service.retrieval import Sensing, encoder_cloud, image_fit
 from service.settings import Settings
 from service.timing import parse_header
 
@@ -140,14 +140,15 @@ def bare_ms(artifacts: Path, files: dict[str, list[bytes]], settings: Settings, 
     out = {}
     for kind, blobs in files.items():
         decodes, encodes = [], []
-        image_size = image_decode_size(m, {}) if kind == "image" and settings.jpeg_draft else None
+        fit = image_fit(m, {})
+        image_size = fit.decode_size if kind == "image" and settings.jpeg_draft else None
         for data in blobs:
             for _ in range(repeats):
                 start = time.perf_counter()
                 decoded = decode(data, limits, "bench", "xyzi" if kind == "cloud" else "auto", image_size)
                 decodes.append(time.perf_counter() - start)
             if kind == "image":
-                rgb = encoder_image(decoded, m, {})
+                rgb = fit.fit(decoded)
                 encodes += [encoders.encode_image(rgb)[1] for _ in range(repeats)]
             else:
                 points = encoder_cloud(decoded, m, Sensing(), "bench")

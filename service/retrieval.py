@@ -204,12 +204,14 @@ class Retrieval:
 
     # --- places -----------------------------------------------------------------------------------------------
 
-    def decode(self, data: bytes, name: str = "file", sensing: Sensing | None = None) -> Decoded:
+    def decode(self, data: bytes, name: str = "file", sensing: Sensing | None = None, patient: bool = False
+               ) -> Decoded:
         """An upload as an array, decoded in a worker process (service/decoding.py) once the decode budget admits
-        its estimated cost; an image comes back as the image encoder's input (image_fit)."""
+        its estimated cost (waiting a bounded time, then 503; `patient`: as long as it takes); an image comes back
+        as the image encoder's input (image_fit)."""
         sensing = sensing or Sensing()
         fit = image_fit(self.encoders.manifest, sensing.profile, self.settings.jpeg_draft)
-        with self.decodes.admit(decode_cost(data, fit), f"decoding {name}"), stage("decode"):
+        with self.decodes.admit(decode_cost(data, fit), f"decoding {name}", patient), stage("decode"):
             return self.pool.run(decode_upload, data, self.limits, name, sensing.point_layout, fit, name=name)
 
     def encode(self, decoded: Decoded, sensing: Sensing | None = None, name: str = "file") -> np.ndarray:
@@ -234,11 +236,12 @@ class Retrieval:
         sensing: Sensing | None = None,
     ) -> tuple[PlaceRecord, bool]:
         """Decode, encode and durably record one place; returns it and whether it is new (not a duplicate).
-        `sensing` defaults to the map's layout and profile."""
+        `sensing` defaults to the map's layout and profile. Writes (admin uploads, bulk jobs' rows) wait for room in
+        the decode budget rather than fail for a busy moment."""
         self.check_model(record)
         check_pose(pose)
         sensing = sensing or Sensing.of(record)
-        decoded = self.decode(data, name, sensing)
+        decoded = self.decode(data, name, sensing, patient=True)
         if decoded.modality != record.modality:
             raise BadInput(
                 f"map {record.name!r} holds {record.modality} places; {name} is {decoded.format.upper()},"

@@ -3,6 +3,8 @@ Retry-After when the budget is full. Costs are given, and no test waits on the c
 
 from __future__ import annotations
 
+import threading
+
 import pytest
 
 from service.admission import Admission
@@ -54,3 +56,19 @@ def test_a_full_decode_budget_answers_503_with_retry_after(make_client) -> None:
     assert response.headers["retry-after"] == "1"
     assert "VXP_DECODE_BUDGET_BYTES" in response.json()["error"]
     assert client.post("/v1/encode", files={"file": ("x.png", png_bytes(0))}).status_code == 200
+
+
+def test_a_patient_holder_waits_for_room_instead_of_503() -> None:
+    admission = Admission(100, None, 0.0, "VXP_SOME_BUDGET")
+    admitted = threading.Event()
+
+    def patient() -> None:
+        with admission.admit(100, "a bulk job's row", patient=True):
+            admitted.set()
+
+    with admission.admit(100, "a query"):
+        waiter = threading.Thread(target=patient)
+        waiter.start()
+        assert not admitted.wait(0.2)  # still waiting, not refused
+    waiter.join(timeout=30)
+    assert admitted.is_set()

@@ -13,7 +13,7 @@ ENV_PREFIX = "VXP_"
 ADMIN_TOKEN_ENV = "VXP_ADMIN_TOKEN"
 
 MIB = 1 << 20
-MAY_BE_ZERO = {"VXP_BATCH_WINDOW_MS"}
+MAY_BE_ZERO = {"VXP_BATCH_WINDOW_MS", "VXP_DECODE_WORKERS", "VXP_DECODE_WAIT_SECONDS"}
 
 
 @dataclass(frozen=True)
@@ -50,6 +50,12 @@ class Settings:
     seed_modality: str = "cloud"
     # Hostile requests at the edge (issue 34)
     max_header_bytes: int = 64 * 1024  # request line and headers of one request (`vxp serve`: 431 or 400 above)
+    # Decode isolation and memory budget (service/decoding.py, service/admission.py)
+    decode_workers: int = CORES  # processes that decode uploads (0: in the request's thread, no deadline or cap)
+    decode_seconds: float = 20.0  # a decode running longer is killed with its worker (422)
+    decode_memory_bytes: int = 1024 * MIB  # memory one decode may take in its worker (413 above)
+    decode_budget_bytes: int = 2048 * MIB  # estimated memory of all decodes at once (more wait, then 503)
+    decode_wait_seconds: float = 5.0  # how long a decode waits for room in the budget before its 503
 
     @classmethod
     def from_env(cls, environ: dict[str, str] | None = None) -> Settings:

@@ -2,12 +2,17 @@
 
 One index per map, over the places' descriptors with the place ids as FAISS ids (IndexIDMap2): exact L2 by
 default, HNSW or IVF for large maps. The file `indexes/map_<id>.faiss` is only a cache: it is written atomically
-a moment after changes, and at start an index whose ids differ from the record's is rebuilt from the record.
+a moment after changes, then its sidecar `map_<id>.faiss.json` (SHA-256, size, ids, kind; `check_index_file`), and
+at start an index whose file fails its sidecar (damaged, torn from it by a kill between the two writes, or written
+before sidecars existed) or whose ids differ from the record's intact places is rebuilt from the record. The
+record's damaged rows (service/store.py check_rows) are left out of the index and reported (`MapIndex.damaged`).
 A rebuild builds a new index beside the old one and swaps it in whole, so searches never see one half-built.
 """
 
 from __future__ import annotations
 
+import hashlib
+import json
 import logging
 import math
 import threading
@@ -33,6 +38,7 @@ IVF_MIN_PLACES = 10_000  # below this an IVF map is searched exactly (exact sear
 IVF_NPROBE = 32  # lists probed, whatever nlist (4 sqrt(n)): meets the 1M-place target (benchmarks/service.md)
 IVF_TRAIN_POINTS_PER_LIST = 64  # k-means sample, below FAISS's default 256 to keep a 1M-place build short
 SAVE_DUTY_FACTOR = 20  # periodic saves take at most ~1/20 of the time
+SIDECAR_FORMAT = "vxp-index/1"
 
 log = logging.getLogger("vxp.service")
 
@@ -110,6 +116,53 @@ def _is_ivf(index: faiss.IndexIDMap2) -> bool:
     return isinstance(faiss.downcast_index(index.index), faiss.IndexIVFFlat)
 
 
+def sidecar_path(path: Path) -> Path:
+    return path.with_name(path.name + ".json")
+
+
+def sidecar(data: bytes | memoryview, index: faiss.IndexIDMap2, kind: str) -> bytes:
+    """What `check_index_file` verifies an index file by: its SHA-256 and size, its ids' count, kind and width."""
+    return json.dumps({"format": SIDECAR_FORMAT, "sha256": hashlib.sha256(data).hexdigest(), "bytes": len(data),
+                       "ids": int(index.ntotal), "kind": kind, "dim": int(index.d)}, sort_keys=True).encode()
+
+
+class IndexFileError(Exception):
+    """An index file that cannot be trusted; the message says why (the file is rebuilt from the record)."""
+
+
+def check_index_file(path: Path, kind: str, dim: int) -> faiss.IndexIDMap2:
+    """The index saved at `path`, once it matches its sidecar (checksum, size, ids, kind, width) and is an index of
+    `kind` over `dim` values; else IndexFileError saying what is wrong. FileNotFoundError if there is no file."""
+    data = np.fromfile(path, dtype=np.uint8)
+    try:
+        meta = json.loads(sidecar_path(path).read_bytes())
+    except FileNotFoundError:
+        raise IndexFileError("it has no checksum (no sidecar: written before checksums, or torn by a kill)") from None
+    except ValueError:
+        raise IndexFileError("its sidecar is unreadable") from None
+    if not isinstance(meta, dict) or meta.get("format") != SIDECAR_FORMAT:
+        raise IndexFileError("its sidecar is not of format " + SIDECAR_FORMAT)
+    if meta.get("bytes") != data.size or meta.get("sha256") != hashlib.sha256(data).hexdigest():
+        raise IndexFileError(f"it does not match its checksum ({data.size} bytes, the sidecar says {meta.get('bytes')}"
+                             " bytes and another SHA-256)")
+    if meta.get("kind") != kind or meta.get("dim") != dim:
+        raise IndexFileError(f"its sidecar says a {meta.get('kind')} index of width {meta.get('dim')}, the map's is"
+                             f" {kind} of width {dim}")
+    try:
+        # deserialize_index already returns the concrete class; a second downcast wrapper would free it twice.
+        index = faiss.deserialize_index(data)
+    except RuntimeError as err:
+        raise IndexFileError(f"FAISS cannot read it ({str(err).splitlines()[0]})") from None
+    wanted = {"exact": (faiss.IndexFlatL2,), "hnsw": (faiss.IndexHNSWFlat,),
+              "ivf": (faiss.IndexFlatL2, faiss.IndexIVFFlat)}[kind]
+    if not isinstance(index, faiss.IndexIDMap2) or index.d != dim or not isinstance(
+            faiss.downcast_index(index.index), wanted):
+        raise IndexFileError(f"it is not a {kind} index of width {dim}")
+    if index.ntotal != meta.get("ids"):
+        raise IndexFileError(f"it holds {index.ntotal} ids, its sidecar says {meta.get('ids')}")
+    return index
+
+
 class MapIndex:
     """The searchable index of one map. Writers (add, remove, rebuild) are serialised; searches run concurrently,
     up to `search_batch` concurrent ones together in one FAISS call (service/batching.py)."""
@@ -117,12 +170,17 @@ class MapIndex:
     def __init__(self, record: MapRecord, store: Store, folder: Path, search_batch: int = 1,
                  batch_window_s: float = 0.0) -> None:
         self.map_id = record.id
+        self.name = record.name
         self.kind = record.index_kind
         self.dim = record.descriptor_dim
         self.path = folder / f"map_{record.id}.faiss"
         self._store = store
         self._index: faiss.IndexIDMap2 | None = None  # None until loaded
         self._ids: set[int] = set()
+        # Places whose row in the record is damaged (id -> what is wrong), left out of the index until re-uploaded
+        # or deleted; and what was found wrong with the index file and repaired, since start.
+        self.damaged: dict[int, str] = {}
+        self.repairs: list[str] = []
         self._lock = ReadWriteLock()  # guards self._index against searches during an add
         self._writer = threading.Lock()  # one writer at a time; a rebuild holds it while building off-lock
         self._version = 0  # bumped by every change; compared with the saved version
@@ -142,43 +200,58 @@ class MapIndex:
         return len(self._ids)
 
     def load(self) -> str:
-        """Load the saved index if its ids equal the record's, else rebuild it; returns 'loaded' or 'rebuilt'."""
+        """Load the saved index if it matches its sidecar and holds the record's intact places, else rebuild it;
+        returns 'loaded' or 'rebuilt'. The record's damaged rows are found either way (`damaged`)."""
         with self._writer:
-            expected = self._store.place_ids(self.map_id)
+            self.note_damaged(self._store.damaged_places(self.map_id, self.dim))
+            expected = np.setdiff1d(self._store.place_ids(self.map_id), list(self.damaged))
             saved = self._read_saved()
             if saved is not None and np.array_equal(np.sort(index_ids(saved)), expected):
                 self._swap(saved)
                 self._saved_version = self._version
                 return "loaded"
-            log.info("index of map %d disagrees with the record (or is missing); rebuilding", self.map_id)
+            if saved is not None:
+                log.info("index of map %s disagrees with the record; rebuilding", self.name)
             self._rebuild_locked()
             return "rebuilt"
 
     def _read_saved(self) -> faiss.IndexIDMap2 | None:
-        if not self.path.is_file():
-            return None
+        """The saved index, if its file is there and checks (check_index_file); a file that does not is named in a
+        warning and in `repairs`, and never served."""
         try:
-            # deserialize_index already returns the concrete class; a second downcast wrapper would free it twice.
-            index = faiss.deserialize_index(np.fromfile(self.path, dtype=np.uint8))
-        except RuntimeError as err:
-            log.warning("index file %s is unreadable (%s); rebuilding", self.path, err)
+            index = check_index_file(self.path, self.kind, self.dim)
+        except FileNotFoundError:
             return None
-        if not isinstance(index, faiss.IndexIDMap2) or index.d != self.dim:
-            return None
-        inner = faiss.downcast_index(index.index)
-        wanted = {"exact": (faiss.IndexFlatL2,), "hnsw": (faiss.IndexHNSWFlat,),
-                  "ivf": (faiss.IndexFlatL2, faiss.IndexIVFFlat)}[self.kind]
-        if not isinstance(inner, wanted):
+        except IndexFileError as err:
+            log.warning("index file %s of map %s cannot be trusted: %s; rebuilding it from the record", self.path,
+                        self.name, err)
+            self.repairs.append(f"{self.path.name}: {err}; rebuilt from the record")
             return None
         set_search_parameters(index)
         return index
+
+    def note_damaged(self, damaged: dict[int, str]) -> None:
+        """Record damaged rows of the record found by a check; new ones are named in a warning."""
+        new = {i: why for i, why in damaged.items() if i not in self.damaged}
+        if new:
+            log.warning("map %s: %d damaged places left out of the index and of queries (%s): upload their files"
+                        " again or delete them", self.name, len(new),
+                        "; ".join(f"place {i}: {why}" for i, why in new.items()))
+            self.damaged = dict(sorted({**self.damaged, **new}.items()))
+
+    def _forget_damaged(self, place_id: int) -> None:
+        """The place was written again or deleted. `damaged` is replaced, never changed in place: readers iterate it
+        without the lock."""
+        if place_id in self.damaged:
+            self.damaged = {i: why for i, why in self.damaged.items() if i != place_id}
 
     def rebuild(self) -> None:
         with self._writer:
             self._rebuild_locked()
 
     def _rebuild_locked(self) -> None:
-        ids, vectors = self._store.descriptors(self.map_id, self.dim)
+        ids, vectors, damaged = self._store.descriptors(self.map_id, self.dim)
+        self.note_damaged(damaged)
         self._swap(build_index(self.kind, self.dim, ids, vectors))
 
     def _swap(self, index: faiss.IndexIDMap2) -> None:
@@ -191,6 +264,7 @@ class MapIndex:
     def add(self, place_id: int, vector: np.ndarray) -> None:
         """Add a committed place. Before the index is loaded this is a no-op: loading reads the record after it."""
         with self._writer:
+            self._forget_damaged(place_id)  # a damaged row written again (Retrieval.add_place)
             if self._index is None or place_id in self._ids:
                 return  # a rebuild that read the record after the commit already holds it
             with self._lock.write():
@@ -203,6 +277,7 @@ class MapIndex:
     def remove(self, place_id: int) -> None:
         """Drop a place deleted from the record (exact: in place; HNSW and IVF: a rebuild, swapped in whole)."""
         with self._writer:
+            self._forget_damaged(place_id)
             if self._index is None or place_id not in self._ids:
                 return
             if self.kind == "exact":
@@ -260,7 +335,10 @@ class MapIndex:
             version = self._version
             start = time.monotonic()
             data = faiss.serialize_index(self._index)
+            meta = sidecar(data, self._index, self.kind)
+        # The file, then its sidecar: a kill between the two leaves a pair that does not match (rebuilt at start).
         write_atomic(self.path, memoryview(data))
+        write_atomic(sidecar_path(self.path), meta)
         self._saved_version = version
         self._next_save = time.monotonic() + SAVE_DUTY_FACTOR * (time.monotonic() - start)
         return True
@@ -270,6 +348,7 @@ class MapIndex:
         with self._writer, self._lock.write():
             self._index, self._ids = None, set()
         self.path.unlink(missing_ok=True)
+        sidecar_path(self.path).unlink(missing_ok=True)
         self.close()
 
     def close(self) -> None:

@@ -250,12 +250,17 @@ class Retrieval:
                 f" {'an image' if decoded.modality == 'image' else 'a point cloud'}"
             )
         digest = content_hash(data, pose, sensing)
-        existing = self.store.find_place(record.id, digest)
-        if existing is not None:  # a retried or resumed upload: no need to encode it again
-            return existing, False
-        descriptor = self.encode(decoded, sensing, name)
-        place, created = self.store.add_place(record.id, digest, pose, tags, descriptor)
         index = self.index_of(record)
+        existing = self.store.find_place(record.id, digest)
+        if existing is not None and existing.id not in index.damaged:
+            return existing, False  # a retried or resumed upload: no need to encode it again
+        descriptor = self.encode(decoded, sensing, name)
+        if existing is not None:  # the file of a damaged place, uploaded again: its row is repaired
+            self.store.replace_descriptor(record.id, existing.id, descriptor)
+            place, created = existing, False
+            log.warning("map %s: place %d repaired from its file, uploaded again", record.name, existing.id)
+        else:
+            place, created = self.store.add_place(record.id, digest, pose, tags, descriptor)
         index.add(place.id, descriptor)
         metrics.INDEX_SIZE.set(index.size, map=record.name)
         return place, created
@@ -307,5 +312,6 @@ class Retrieval:
         if prior.radius <= 0:
             raise BadInput(f"prior radius must be positive, got {prior.radius}")
         candidates = self.store.ids_within(record.id, prior.northing, prior.easting, prior.radius)
-        ids, vectors = self.store.descriptors(record.id, self.dim, only=candidates)
+        ids, vectors, damaged = self.store.descriptors(record.id, self.dim, only=candidates)
+        self.index_of(record).note_damaged(damaged)  # the answer names them (QueryOut.damaged_places)
         return exact_search(descriptor, ids, vectors, k)

@@ -7,6 +7,7 @@ from typing import Annotated, Literal
 from pydantic import BaseModel, ConfigDict, Field
 
 from service.formats import LAYOUTS
+from service.index import MapIndex
 from service.retrieval import MAX_K, Hit
 from service.store import JobRecord, MapRecord, PlaceRecord
 
@@ -102,6 +103,18 @@ class MapCreate(BaseModel):
                                    " also the default of queries to this map.")
 
 
+class Integrity(BaseModel):
+    """What the checksums found wrong with the map's stored data (service/store.py check_rows, service/index.py
+    check_index_file)."""
+
+    damaged_places: list[int] = Field(description="Places whose stored descriptor is damaged (fails its checksum or"
+                                      " is not finite): left out of the index and of every answer until their file"
+                                      " is uploaded again (which repairs the row) or they are deleted.",
+                                      examples=[[]])
+    repairs: list[str] = Field(description="What was found wrong with the map's index file since the service"
+                               " started and rebuilt from the record.", examples=[[]])
+
+
 class MapOut(BaseModel):
     name: str = Field(examples=["town-day"])
     modality: Modality
@@ -111,16 +124,19 @@ class MapOut(BaseModel):
     point_layout: PointLayout
     profile: SensorProfile
     size: int = Field(description="Places in the record.", examples=[1200])
-    index_size: int = Field(description="Places in the loaded index (equals size once loaded).", examples=[1200])
+    index_size: int = Field(description="Places in the loaded index (once loaded: size less the damaged places).",
+                            examples=[1200])
     comparable: bool = Field(description="False when the map was filled by a model other than the loaded one.")
     created_at: float = Field(description="Unix time.", examples=[1767225600.0])
+    integrity: Integrity
 
     @classmethod
-    def of(cls, record: MapRecord, index_size: int, model_hash: str) -> MapOut:
+    def of(cls, record: MapRecord, index: MapIndex, model_hash: str) -> MapOut:
         return cls(name=record.name, modality=record.modality, index_kind=record.index_kind,  # type: ignore[arg-type]
                    point_layout=record.point_layout, profile=SensorProfile(**record.profile),
                    model_hash=record.model_hash, descriptor_dim=record.descriptor_dim, size=record.size,
-                   index_size=index_size, comparable=record.model_hash == model_hash, created_at=record.created_at)
+                   index_size=index.size, comparable=record.model_hash == model_hash, created_at=record.created_at,
+                   integrity=Integrity(damaged_places=list(index.damaged), repairs=list(index.repairs)))
 
 
 class MapList(BaseModel):
@@ -195,13 +211,17 @@ class QueryOut(BaseModel):
     query_point_layout: PointLayout | None = Field(None, description="The layout a headerless query was read with.")
     k: int
     results: list[HitOut]
+    damaged_places: list[int] = Field(description="Places of the map whose stored descriptor is damaged: no answer"
+                                      " holds them, so one may lack its true nearest place while this is not empty"
+                                      " (GET /v1/maps/{name} shows them).", examples=[[]])
 
     @classmethod
-    def of(cls, map_name: str, modality: str, fmt: str, k: int, hits: list[Hit], layout: str | None = None) -> QueryOut:
+    def of(cls, map_name: str, modality: str, fmt: str, k: int, hits: list[Hit], damaged: list[int],
+           layout: str | None = None) -> QueryOut:
         results = [HitOut(rank=i + 1, distance=h.distance, place=PlaceOut.of(h.place, map_name))
                    for i, h in enumerate(hits)]
         return cls(map=map_name, query_modality=modality, query_format=fmt,  # type: ignore[arg-type]
-                   query_point_layout=layout, k=k, results=results)
+                   query_point_layout=layout, k=k, results=results, damaged_places=damaged)
 
 
 class JobError(BaseModel):

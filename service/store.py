@@ -20,7 +20,7 @@ from collections.abc import Iterator
 from contextlib import closing, contextmanager
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 
@@ -416,22 +416,34 @@ class Store:
         rows = self._conn().execute("SELECT id FROM places WHERE map_id = ? ORDER BY id", (map_id,))
         return np.fromiter((row[0] for row in rows), dtype=np.int64)
 
-    def descriptors(self, map_id: int, dim: int, only: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
-        """(ids int64 [n], descriptors float32 [n, D]) of a map's places (all, or those in `only`), in id order."""
+    def descriptors(self, map_id: int, dim: int, only: np.ndarray | None = None) -> Descriptors:
+        """The intact descriptors of a map's places (all, or those in `only`), in id order, and the damaged rows
+        (service/store.py check_rows), which are never returned as data."""
         if only is None:
-            rows = self._conn().execute("SELECT id, descriptor FROM places WHERE map_id = ? ORDER BY id", (map_id,))
+            rows = self._conn().execute(f"SELECT {_CHECKED_COLUMNS} FROM places WHERE map_id = ? ORDER BY id",
+                                        (map_id,))
         else:
             rows = self._conn().execute(
-                "SELECT id, descriptor FROM places WHERE map_id = ? AND id IN (SELECT value FROM json_each(?))"
+                f"SELECT {_CHECKED_COLUMNS} FROM places WHERE map_id = ? AND id IN (SELECT value FROM json_each(?))"
                 " ORDER BY id",
                 (map_id, json.dumps(only.tolist())),
             )
-        ids, blobs = [], []
-        for place_id, blob in rows:
-            ids.append(place_id)
-            blobs.append(blob)
-        vectors = np.frombuffer(b"".join(blobs), dtype="<f4").reshape(len(ids), dim)
-        return np.asarray(ids, dtype=np.int64), vectors.astype(np.float32)
+        return check_rows(rows.fetchall(), dim)
+
+    def damaged_places(self, map_id: int, dim: int) -> dict[int, str]:
+        return damaged_places(self._conn(), map_id, dim)
+
+    def replace_descriptor(self, map_id: int, place_id: int, descriptor: np.ndarray) -> None:
+        """Write a place's descriptor (and its checksum) again: the repair of a damaged row by a new upload of its
+        file, which gives the same content hash."""
+        blob = np.asarray(descriptor, dtype="<f4").tobytes()
+        with self._write() as conn:
+            row = conn.execute("SELECT content_hash FROM places WHERE map_id = ? AND id = ?",
+                               (map_id, place_id)).fetchone()
+            if row is None:
+                raise NotFound(f"place {place_id} does not exist in this map")
+            conn.execute("UPDATE places SET descriptor = ?, descriptor_checksum = ? WHERE id = ?",
+                         (blob, descriptor_checksum(row[0], blob), place_id))
 
     def ids_within(self, map_id: int, northing: float, easting: float, radius: float) -> np.ndarray:
         """Ids of the places within `radius` metres of (northing, easting): a box query, then the exact circle."""
@@ -476,6 +488,46 @@ class Store:
 
 
 _PLACE_COLUMNS = "id, map_id, content_hash, northing, easting, height, yaw, timestamp, tags, created_at"
+_CHECKED_COLUMNS = "id, content_hash, descriptor, descriptor_checksum"
+CHECK_CHUNK = 10_000  # rows verified at a time by damaged_places
+
+
+class Descriptors(NamedTuple):
+    ids: np.ndarray  # int64 [n]: the intact rows
+    vectors: np.ndarray  # float32 [n, D]
+    damaged: dict[int, str]  # place id -> what is wrong with its row
+
+
+def check_rows(rows: list[tuple[int, str, bytes, int]], dim: int) -> Descriptors:
+    """Split (id, content hash, descriptor, checksum) rows into the intact descriptors and the damaged rows: a blob
+    that is not D float32 values, fails its checksum (descriptor_checksum) or holds a NaN or infinite value. A damaged
+    row cannot be repaired from the record (its descriptor is the record): the place's file must be uploaded again."""
+    size = 4 * dim
+    ids, blobs, damaged = [], [], {}
+    for place_id, content_hash, blob, checksum in rows:
+        if not isinstance(blob, bytes) or len(blob) != size:
+            damaged[place_id] = f"the descriptor has {len(blob) if isinstance(blob, bytes) else 0} bytes, not {size}"
+        elif descriptor_checksum(content_hash, blob) != checksum:
+            damaged[place_id] = "the descriptor fails its checksum"
+        else:
+            ids.append(place_id)
+            blobs.append(blob)
+    vectors = np.frombuffer(b"".join(blobs), dtype="<f4").reshape(len(ids), dim).astype(np.float32)
+    finite = np.isfinite(vectors).all(axis=1)
+    if not finite.all():
+        for place_id in np.asarray(ids)[~finite].tolist():
+            damaged[place_id] = "the descriptor holds NaN or infinite values"
+        ids, vectors = [i for i, ok in zip(ids, finite) if ok], vectors[finite]
+    return Descriptors(np.asarray(ids, dtype=np.int64), vectors, dict(sorted(damaged.items())))
+
+
+def damaged_places(conn: sqlite3.Connection, map_id: int, dim: int) -> dict[int, str]:
+    """The damaged rows of a map (check_rows), read CHECK_CHUNK rows at a time so a large map is never held whole."""
+    cursor = conn.execute(f"SELECT {_CHECKED_COLUMNS} FROM places WHERE map_id = ? ORDER BY id", (map_id,))
+    damaged: dict[int, str] = {}
+    while rows := cursor.fetchmany(CHECK_CHUNK):
+        damaged.update(check_rows(rows, dim).damaged)
+    return damaged
 
 
 def _place(row: sqlite3.Row) -> PlaceRecord:

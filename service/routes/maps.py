@@ -14,7 +14,7 @@ router = APIRouter(prefix="/v1/maps", tags=["maps"])
 
 def _out(retrieval: Retrieval, name: str) -> MapOut:
     record = retrieval.get_map(name)
-    return MapOut.of(record, retrieval.index_of(record).size, retrieval.model_hash)
+    return MapOut.of(record, retrieval.index_of(record), retrieval.model_hash)
 
 
 @router.post("", status_code=201, response_model=MapOut, dependencies=Admin,

@@ -75,7 +75,8 @@ def query_file(
             data = read_upload(file, settings.max_body_bytes)
         decoded = retrieval.decode(data, filename, how)
         hits = retrieval.query(record, retrieval.encode(decoded, how, filename), k, prior)
-        return QueryOut.of(record.name, decoded.modality, decoded.format, k, hits, decoded.layout)
+        return QueryOut.of(record.name, decoded.modality, decoded.format, k, hits,
+                           list(retrieval.index_of(record).damaged), decoded.layout)
 
 
 @router.post("/v1/maps/{name}/query/descriptor", response_model=QueryOut, dependencies=Reader,
@@ -90,7 +91,7 @@ def query_descriptor(name: MapPath, body: DescriptorQuery, retrieval: RetrievalD
         descriptor = retrieval.check_descriptor(body.descriptor)
         prior = Prior(body.prior.northing, body.prior.easting, body.prior.radius) if body.prior else None
         hits = retrieval.query(record, descriptor, body.k, prior)
-        return QueryOut.of(record.name, "descriptor", "json", body.k, hits)
+        return QueryOut.of(record.name, "descriptor", "json", body.k, hits, list(retrieval.index_of(record).damaged))
 
 
 def _prior(northing: float | None, easting: float | None, radius: float | None) -> Prior | None:

@@ -62,8 +62,8 @@ def test_an_old_store_is_migrated_keeping_every_place_and_a_backup(tmp_path: Pat
             "town-day": ("cloud", "exact", 3), "town-images": ("image", "hnsw", 4)}
         assert all(m.point_layout == "auto" for m in maps.values())
         assert maps["town-day"].profile == TOWN_DAY_PROFILES[version] and maps["town-images"].profile == {}
-        ids, vectors = store.descriptors(maps["town-day"].id, 16)
-        assert ids.tolist() == [1, 2, 3] and np.isfinite(vectors).all()
+        ids, vectors, damaged = store.descriptors(maps["town-day"].id, 16)
+        assert ids.tolist() == [1, 2, 3] and np.isfinite(vectors).all() and damaged == {}
         assert store.get_place(maps["town-day"].id, 2).tags == {"run": "day"}
     finally:
         store.close()

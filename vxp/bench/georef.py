@@ -144,7 +144,7 @@ def _map_descriptors(store_folder: Path, names: list[str], dim: int) -> dict[str
         out = {}
         for name in names:
             record = store.get_map(name)
-            ids, vectors = store.descriptors(record.id, dim)
+            ids, vectors, _ = store.descriptors(record.id, dim)
             rows = store.places_by_id(record.id, ids.tolist())
             order = np.argsort([int(rows[int(i)].tags["row"]) for i in ids])
             out[name] = vectors[order]

@@ -41,6 +41,7 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
         "convert a downloaded dataset (kitti, oxford, vivid, nuscenes, kitti360) into a place dataset",
     ),
     "georef": ("vxp.georef", "cut per-pose LiDAR scans out of georeferenced LAS/LAZ/PLY tiles into a bulk archive"),
+    "store": ("vxp.store", "check a stopped service store: SQLite, schema, descriptor checksums, index files"),
 }
 
 # The import names of the `train` extra's distributions (pyproject.toml; tests/test_base_install.py keeps the two

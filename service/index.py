@@ -5,7 +5,8 @@ default, HNSW or IVF for large maps. The file `indexes/map_<id>.faiss` is only a
 a moment after changes, then its sidecar `map_<id>.faiss.json` (SHA-256, size, ids, kind; `check_index_file`), and
 at start an index whose file fails its sidecar (damaged, torn from it by a kill between the two writes, or written
 before sidecars existed) or whose ids differ from the record's intact places is rebuilt from the record. The
-record's damaged rows (service/store.py check_rows) are left out of the index and reported (`MapIndex.damaged`).
+record's damaged rows (service/store.py check_rows) are restored from a verified index file that holds their very
+descriptor (it matches the row's checksum), else left out of the index and reported (`MapIndex.damaged`).
 A rebuild builds a new index beside the old one and swaps it in whole, so searches never see one half-built.
 """
 
@@ -178,7 +179,7 @@ class MapIndex:
         self._index: faiss.IndexIDMap2 | None = None  # None until loaded
         self._ids: set[int] = set()
         # Places whose row in the record is damaged (id -> what is wrong), left out of the index until re-uploaded
-        # or deleted; and what was found wrong with the index file and repaired, since start.
+        # or deleted; and what was found wrong and repaired since start (the index file rebuilt, rows restored).
         self.damaged: dict[int, str] = {}
         self.repairs: list[str] = []
         self._lock = ReadWriteLock()  # guards self._index against searches during an add
@@ -203,9 +204,10 @@ class MapIndex:
         """Load the saved index if it matches its sidecar and holds the record's intact places, else rebuild it;
         returns 'loaded' or 'rebuilt'. The record's damaged rows are found either way (`damaged`)."""
         with self._writer:
-            self.note_damaged(self._store.damaged_places(self.map_id, self.dim))
-            expected = np.setdiff1d(self._store.place_ids(self.map_id), list(self.damaged))
+            damaged = self._store.damaged_places(self.map_id, self.dim)
             saved = self._read_saved()
+            self.note_damaged(self._restore_from(saved, damaged) if saved is not None else damaged)
+            expected = np.setdiff1d(self._store.place_ids(self.map_id), list(self.damaged))
             if saved is not None and np.array_equal(np.sort(index_ids(saved)), expected):
                 self._swap(saved)
                 self._saved_version = self._version
@@ -229,6 +231,25 @@ class MapIndex:
             return None
         set_search_parameters(index)
         return index
+
+    def _restore_from(self, saved: faiss.IndexIDMap2, damaged: dict[int, str]) -> dict[int, str]:
+        """Write back the damaged rows of which the verified index file holds the very descriptor (its checksum
+        matches the row's; exact and HNSW indexes keep the vectors whole, IVF lists cannot be read back by id);
+        returns the rows still damaged."""
+        held = set(index_ids(saved).tolist()) if damaged else set()
+        left = dict(damaged)
+        for place_id in [i for i in damaged if i in held]:
+            try:
+                vector = saved.reconstruct(place_id)
+            except RuntimeError:  # an IVF index keeps no map from ids to its vectors
+                break
+            if self._store.replace_descriptor(self.map_id, place_id, vector, matching=True):
+                log.warning("map %s: place %d restored from the index file %s, whose copy matches its checksum",
+                            self.name, place_id, self.path)
+                self.repairs.append(f"place {place_id}: descriptor restored from {self.path.name}, whose copy"
+                                    " matches the row's checksum")
+                del left[place_id]
+        return left
 
     def note_damaged(self, damaged: dict[int, str]) -> None:
         """Record damaged rows of the record found by a check; new ones are named in a warning."""

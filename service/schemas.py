@@ -111,8 +111,9 @@ class Integrity(BaseModel):
                                       " is not finite): left out of the index and of every answer until their file"
                                       " is uploaded again (which repairs the row) or they are deleted.",
                                       examples=[[]])
-    repairs: list[str] = Field(description="What was found wrong with the map's index file since the service"
-                               " started and rebuilt from the record.", examples=[[]])
+    repairs: list[str] = Field(description="What was found wrong and repaired since the service started: an index"
+                               " file rebuilt from the record, a damaged row restored from the index file's copy"
+                               " of its descriptor (the copy matches the row's checksum).", examples=[[]])
 
 
 class MapOut(BaseModel):

@@ -433,17 +433,22 @@ class Store:
     def damaged_places(self, map_id: int, dim: int) -> dict[int, str]:
         return damaged_places(self._conn(), map_id, dim)
 
-    def replace_descriptor(self, map_id: int, place_id: int, descriptor: np.ndarray) -> None:
-        """Write a place's descriptor (and its checksum) again: the repair of a damaged row by a new upload of its
-        file, which gives the same content hash."""
+    def replace_descriptor(self, map_id: int, place_id: int, descriptor: np.ndarray, matching: bool = False) -> bool:
+        """Write a place's descriptor again: with a new checksum (the repair by a new upload of the place's file, which
+        gives the same content hash), or, `matching`, only if it is the descriptor the row's checksum was made of (a
+        copy from a verified index file) and finite. True if it was written."""
         blob = np.asarray(descriptor, dtype="<f4").tobytes()
         with self._write() as conn:
-            row = conn.execute("SELECT content_hash FROM places WHERE map_id = ? AND id = ?",
+            row = conn.execute("SELECT content_hash, descriptor_checksum FROM places WHERE map_id = ? AND id = ?",
                                (map_id, place_id)).fetchone()
             if row is None:
                 raise NotFound(f"place {place_id} does not exist in this map")
+            checksum = descriptor_checksum(row[0], blob)
+            if matching and (checksum != row[1] or not np.isfinite(descriptor).all()):
+                return False
             conn.execute("UPDATE places SET descriptor = ?, descriptor_checksum = ? WHERE id = ?",
-                         (blob, descriptor_checksum(row[0], blob), place_id))
+                         (blob, checksum, place_id))
+        return True
 
     def ids_within(self, map_id: int, northing: float, easting: float, radius: float) -> np.ndarray:
         """Ids of the places within `radius` metres of (northing, easting): a box query, then the exact circle."""

@@ -83,8 +83,8 @@ def _check_map(conn: sqlite3.Connection, folder: Path, map_id: int, name: str, k
     ids = np.fromiter((row[0] for row in conn.execute("SELECT id FROM places WHERE map_id = ? ORDER BY id",
                                                       (map_id,))), dtype=np.int64)
     damaged = damaged_places(conn, map_id, dim)
-    problems = [f"map {name}: place {place_id}: {why} (upload its file again, or delete it)"
-                for place_id, why in damaged.items()]
+    problems = [f"map {name}: place {place_id}: {why} (the next start restores it if the index file holds a copy that"
+                " matches its checksum; else upload its file again, or delete it)" for place_id, why in damaged.items()]
     path = folder / "indexes" / f"map_{map_id}.faiss"
     if not path.is_file():
         state = "no index file (built at the next start)"

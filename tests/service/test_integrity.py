@@ -115,6 +115,22 @@ def test_zeroed_index_vectors_are_rebuilt_from_the_record(make_client, caplog, c
     assert store_check(folder, capsys)[0] == 0  # the rebuilt index was saved with its sidecar
 
 
+def test_a_flipped_descriptor_is_restored_from_the_index_files_copy(make_client, caplog) -> None:
+    client, ids = filled(make_client)
+    folder = stop(client)
+    descriptors = record_descriptors(folder)
+    queries = reference_queries(descriptors)
+    write_blob(folder, ids[7], flipped(descriptors[ids[7]]))
+    caplog.set_level(logging.WARNING, logger="vxp.service")
+    again = make_client()
+    assert answers(again, queries[:PLACES])[7][0] == (ids[7], 0.0)
+    shown = again.get("/v1/maps/m").json()["integrity"]
+    assert shown["damaged_places"] == []
+    assert f"place {ids[7]}: descriptor restored from map_1.faiss" in shown["repairs"][0]
+    assert any(f"place {ids[7]} restored" in r.getMessage() for r in caplog.records)
+    assert record_descriptors(stop(again))[ids[7]] == descriptors[ids[7]]
+
+
 def test_a_flipped_descriptor_is_named_left_out_and_repaired_by_a_new_upload(make_client, caplog, capsys) -> None:
     client, ids = filled(make_client)
     folder = stop(client)
@@ -122,6 +138,9 @@ def test_a_flipped_descriptor_is_named_left_out_and_repaired_by_a_new_upload(mak
     damaged, deleted = ids[7], ids[9]
     for place_id in (damaged, deleted):
         write_blob(folder, place_id, flipped(descriptors[place_id]))
+    index_file = folder / "indexes" / "map_1.faiss"
+    index_file.unlink()  # no copy to restore them from
+    sidecar_path(index_file).unlink()
     code, out = store_check(folder, capsys)
     assert code == 1 and f"place {damaged}: the descriptor fails its checksum" in out and f"place {deleted}:" in out
     caplog.set_level(logging.WARNING, logger="vxp.service")

@@ -236,3 +236,14 @@ def test_an_index_file_without_sidecar_or_torn_from_it_is_rebuilt_once(saved) ->
     sidecar.write_bytes(old)  # a kill between the index file's write and its sidecar's
     torn = MapIndex(store.get_map("m"), store, index.path.parent)
     assert torn.load() == "rebuilt" and torn.size == 21 and "does not match its checksum" in torn.repairs[0]
+
+
+def test_an_hnsw_index_file_restores_a_damaged_row(saved) -> None:
+    store, index = saved
+    conn = store._conn()
+    rows = dict(conn.execute("SELECT id, descriptor FROM places"))
+    conn.execute("UPDATE places SET descriptor = ? WHERE id = 4", (flipped(rows[4]),))
+    again = MapIndex(store.get_map("m"), store, index.path.parent)
+    assert again.load() == "loaded" and again.damaged == {}
+    assert dict(conn.execute("SELECT id, descriptor FROM places"))[4] == rows[4]
+    assert len(again.repairs) == 1 and "place 4: descriptor restored" in again.repairs[0]

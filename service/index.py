@@ -121,10 +121,10 @@ def sidecar_path(path: Path) -> Path:
     return path.with_name(path.name + ".json")
 
 
-def sidecar(data: bytes | memoryview, index: faiss.IndexIDMap2, kind: str) -> bytes:
-    """What `check_index_file` verifies an index file by: its SHA-256 and size, its ids' count, kind and width."""
-    return json.dumps({"format": SIDECAR_FORMAT, "sha256": hashlib.sha256(data).hexdigest(), "bytes": len(data),
-                       "ids": int(index.ntotal), "kind": kind, "dim": int(index.d)}, sort_keys=True).encode()
+def sidecar(data: np.ndarray, ids: int, kind: str, dim: int) -> bytes:
+    """What `check_index_file` verifies an index file by (its SHA-256 and size, kind and width), and its ids' count."""
+    return json.dumps({"format": SIDECAR_FORMAT, "sha256": hashlib.sha256(data).hexdigest(), "bytes": int(data.size),
+                       "ids": ids, "kind": kind, "dim": dim}, sort_keys=True).encode()
 
 
 class IndexFileError(Exception):
@@ -159,8 +159,6 @@ def check_index_file(path: Path, kind: str, dim: int) -> faiss.IndexIDMap2:
     if not isinstance(index, faiss.IndexIDMap2) or index.d != dim or not isinstance(
             faiss.downcast_index(index.index), wanted):
         raise IndexFileError(f"it is not a {kind} index of width {dim}")
-    if index.ntotal != meta.get("ids"):
-        raise IndexFileError(f"it holds {index.ntotal} ids, its sidecar says {meta.get('ids')}")
     return index
 
 
@@ -182,6 +180,7 @@ class MapIndex:
         # or deleted; and what was found wrong and repaired since start (the index file rebuilt, rows restored).
         self.damaged: dict[int, str] = {}
         self.repairs: list[str] = []
+        self._damage_lock = threading.Lock()  # prior searches note damage outside the writer lock
         self._lock = ReadWriteLock()  # guards self._index against searches during an add
         self._writer = threading.Lock()  # one writer at a time; a rebuild holds it while building off-lock
         self._version = 0  # bumped by every change; compared with the saved version
@@ -253,17 +252,18 @@ class MapIndex:
 
     def note_damaged(self, damaged: dict[int, str]) -> None:
         """Record damaged rows of the record found by a check; new ones are named in a warning."""
-        new = {i: why for i, why in damaged.items() if i not in self.damaged}
+        with self._damage_lock:
+            new = {i: why for i, why in damaged.items() if i not in self.damaged}
+            self.damaged = dict(sorted({**self.damaged, **new}.items()))
         if new:
             log.warning("map %s: %d damaged places left out of the index and of queries (%s): upload their files"
                         " again or delete them", self.name, len(new),
                         "; ".join(f"place {i}: {why}" for i, why in new.items()))
-            self.damaged = dict(sorted({**self.damaged, **new}.items()))
 
     def _forget_damaged(self, place_id: int) -> None:
         """The place was written again or deleted. `damaged` is replaced, never changed in place: readers iterate it
         without the lock."""
-        if place_id in self.damaged:
+        with self._damage_lock:
             self.damaged = {i: why for i, why in self.damaged.items() if i != place_id}
 
     def rebuild(self) -> None:
@@ -356,10 +356,10 @@ class MapIndex:
             version = self._version
             start = time.monotonic()
             data = faiss.serialize_index(self._index)
-            meta = sidecar(data, self._index, self.kind)
+            ids = int(self._index.ntotal)
         # The file, then its sidecar: a kill between the two leaves a pair that does not match (rebuilt at start).
         write_atomic(self.path, memoryview(data))
-        write_atomic(sidecar_path(self.path), meta)
+        write_atomic(sidecar_path(self.path), sidecar(data, ids, self.kind, self.dim))
         self._saved_version = version
         self._next_save = time.monotonic() + SAVE_DUTY_FACTOR * (time.monotonic() - start)
         return True

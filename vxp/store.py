@@ -54,7 +54,8 @@ def check(folder: Path) -> int:
             problems = [f"{database}: SQLite cannot read it ({err})"]
     for line in problems:
         print(f"DAMAGED: {line}")
-    print(f"vxp store check: {folder}: " + (f"{len(problems)} problems found" if problems else "no damage found"))
+    found = f"{len(problems)} problem{'s' if len(problems) > 1 else ''} found" if problems else "no damage found"
+    print(f"vxp store check: {folder}: {found}")
     return 1 if problems else 0
 
 

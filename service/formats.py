@@ -51,6 +51,7 @@ import numpy as np
 from PIL import Image, UnidentifiedImageError
 
 from service.errors import BadInput, TooLarge, UnsupportedFormat
+from service.las import check_header
 
 Modality = Literal["image", "cloud"]
 # Given an image's width and height in the file, the smallest width and height its user needs (see decode).
@@ -374,27 +375,22 @@ def _las(data: bytes, max_points: int) -> _Parsed:
     import laspy
     import lazrs
 
+    checked = check_header(data)  # every count and offset against the file's size, before laspy trusts them
+    _check_count(checked.point_count, max_points)
     try:
         with laspy.open(io.BytesIO(data)) as reader:
-            header = reader.header
-            _check_count(header.point_count, max_points)
-            compressed = header.are_points_compressed
-            if not compressed:
-                needed = header.offset_to_point_data + header.point_count * header.point_format.size
-                if needed > len(data):
-                    raise ValueError(
-                        f"the header announces {header.point_count} points ({needed} bytes) but the file has"
-                        f" {len(data)} bytes"
-                    )
-            points = reader.read_points(header.point_count)
+            points = reader.read_points(checked.point_count)
     except (laspy.errors.LaspyException, lazrs.LazrsError) as err:
         raise ValueError(str(err)) from None
-    if len(points) != header.point_count:
-        raise ValueError(f"the header announces {header.point_count} points, the file holds {len(points)}")
-    # x, y, z are offset + scale * int32 in float64: exact to the scale, whatever the magnitude.
+    if len(points) != checked.point_count:
+        raise ValueError(f"the header announces {checked.point_count} points, the file holds {len(points)}")
+    # x, y, z are offset + scale * int32 in float64: exact to the scale, whatever the magnitude; in metres.
+    factors = np.array([checked.horizontal_unit[1]] * 2 + [checked.vertical_unit[1]])
     xyz = np.stack([np.asarray(points.x), np.asarray(points.y), np.asarray(points.z)], axis=1).astype(np.float64)
+    if (factors != 1.0).any():
+        xyz *= factors
     intensity = np.asarray(points.intensity, dtype=np.float64)[:, None] / 65535.0
-    return np.hstack([xyz, intensity]), [], float(np.max(np.abs(header.scales)))
+    return np.hstack([xyz, intensity]), [], float(np.max(np.abs(np.array(checked.scales) * factors)))
 
 
 _PLY_TYPES = {

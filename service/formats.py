@@ -42,7 +42,9 @@ from __future__ import annotations
 
 import io
 import math
+import struct
 import warnings
+import zlib
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Literal
@@ -155,6 +157,10 @@ def check_cloud(points: np.ndarray, max_points: int, name: str) -> np.ndarray:
     points = np.ascontiguousarray(points, dtype=np.float64)
     if not np.isfinite(points).all():
         raise BadInput(f"{name}: the point cloud has NaN or infinite coordinates")
+    low, high = points[:, :3].min(axis=0), points[:, :3].max(axis=0)
+    if (low == high).all():  # zeros read as points, or a placeholder: no shape to recognise a place by
+        where = ", ".join(f"{v:g}" for v in low)
+        raise BadInput(f"{name}: all {points.shape[0]} points lie at one location ({where}); not a point cloud")
     return points
 
 
@@ -199,6 +205,8 @@ def _decode_image(data: bytes, limits: Limits, name: str, image_size: ImageSize 
                     f"{name}: {width} x {height} pixels exceed the limit of {limits.max_image_pixels}"
                     " (VXP_MAX_IMAGE_PIXELS)"
                 )
+            if image.format == "PNG":
+                _check_png_data(data, name, width, height)
             scale = 1.0
             if image_size is not None and width and height:
                 drafted = image.draft("RGB", image_size(width, height))
@@ -210,6 +218,40 @@ def _decode_image(data: bytes, limits: Limits, name: str, image_size: ImageSize 
     if rgb.shape[0] == 0 or rgb.shape[1] == 0:
         raise BadInput(f"{name}: the image has no pixels")
     return rgb, (width, height), scale
+
+
+_PNG_CHANNELS = {0: 1, 2: 3, 3: 1, 4: 2, 6: 4}  # colour type -> samples a pixel
+_ADAM7 = ((0, 0, 8, 8), (4, 0, 8, 8), (0, 4, 4, 8), (2, 0, 4, 4), (0, 2, 2, 4), (1, 0, 2, 2), (0, 1, 1, 2))
+
+
+def _check_png_data(data: bytes, name: str, width: int, height: int) -> None:
+    """Refuse a PNG whose image data inflates to fewer bytes than its pixels need: PIL decodes such a file (a
+    complete zlib stream of a few rows) without a word and leaves the other rows black. The inflated bytes are
+    counted in bounded pieces, never held; counting stops once the image's share is reached."""
+    depth, colour, interlace = data[24], data[25], data[28]  # IHDR, which PIL has just read
+    bits = depth * _PNG_CHANNELS.get(colour, 4)
+    passes = _ADAM7 if interlace else ((0, 0, 1, 1),)
+    needed = 0
+    for x0, y0, dx, dy in passes:
+        columns, rows = -(-max(width - x0, 0) // dx), -(-max(height - y0, 0) // dy)
+        if columns and rows:
+            needed += rows * (1 + -(-columns * bits // 8))
+    inflate, inflated, position = zlib.decompressobj(), 0, 8
+    while position + 8 <= len(data) and inflated < needed and not inflate.eof:
+        length, kind = struct.unpack_from(">I4s", data, position)
+        position += 8
+        if kind == b"IDAT":
+            pending = data[position:position + length]
+            while pending and inflated < needed and not inflate.eof:
+                try:
+                    inflated += len(inflate.decompress(pending, 1 << 20))
+                except zlib.error as err:
+                    raise BadInput(f"{name} could not be decoded as an image: {err}") from None
+                pending = inflate.unconsumed_tail
+        position += length + 4  # the payload and its CRC
+    if inflated < needed:
+        raise BadInput(f"{name}: the PNG's image data ends after {inflated} of the {needed} bytes its {width} x"
+                       f" {height} pixels need; the file is truncated")
 
 
 # --- headerless .bin ------------------------------------------------------------------------------------------
@@ -321,6 +363,9 @@ def _text_step(tokens: Sequence[str], magnitude: float) -> float:
 
 
 def _ascii_table(body: bytes, count: int, width: int, what: str) -> list[list[str]]:
+    if count * 2 * width > len(body) + 1:  # a value takes a digit and a separator at least
+        raise ValueError(f"the header announces {count} {what} of {width} values, more than the {len(body)} bytes of"
+                         " text can hold")
     rows = body.decode("ascii").split("\n", count)[:count]
     if len(rows) < count:
         raise ValueError(f"the header announces {count} {what}, the file holds {len(rows)}")

@@ -158,7 +158,7 @@ def check_cloud(points: np.ndarray, max_points: int, name: str) -> np.ndarray:
     if not np.isfinite(points).all():
         raise BadInput(f"{name}: the point cloud has NaN or infinite coordinates")
     low, high = points[:, :3].min(axis=0), points[:, :3].max(axis=0)
-    if (low == high).all():  # zeros read as points, or a placeholder: no shape to recognise a place by
+    if points.shape[0] > 1 and (low == high).all():  # zeros read as points, or a placeholder: no shape at all
         where = ", ".join(f"{v:g}" for v in low)
         raise BadInput(f"{name}: all {points.shape[0]} points lie at one location ({where}); not a point cloud")
     return points

@@ -184,22 +184,55 @@ def move_to_sensor(decoded: Decoded, origin: Pose, point_cloud_range: Sequence[f
                    lidar: dict[str, float] | None = None) -> np.ndarray:
     """A georeferenced cloud moved into the LiDAR frame of the sensor at `origin`, float32 [N, 3|4]: the origin needs
     northing, easting, height and yaw, and the file a precision fit for map coordinates; with `lidar`, only what that
-    LiDAR would have seen of the range box is kept (see TileMap.cut). Refused when, so moved, it lies far from the
-    sensor (a cloud in the LiDAR frame already)."""
+    LiDAR would have seen of the range box is kept (see TileMap.cut). Refused as a tile map's cut is (the same
+    checks and messages, so a pose a job accepts is accepted here): the origin outside the cloud's extent (a cloud
+    in the LiDAR frame already, most likely), or no point within the range or the virtual LiDAR's view."""
     box = check_range(point_cloud_range)
     check_pose(origin)
     if origin.height is None or origin.yaw is None:
         raise BadInput(f"{name}: a sensor pose needs all of {', '.join(ORIGIN_FIELDS)}")
     _check_precision(decoded.precision, name)
-    moved = to_sensor_frame(decoded.array, origin.northing, origin.easting, origin.height, origin.yaw)
-    if plainly_georeferenced(moved, box):
-        raise BadInput(
-            f"{name}: moved by the given origin pose, the cloud lies far from the sensor; it is probably in the LiDAR"
-            f" frame already: leave out {', '.join(ORIGIN_FIELDS)}, or check them"
-        )
-    if lidar is not None:
-        moved = visible(moved[inside_range(moved, box)], lidar)
-    return np.ascontiguousarray(moved, dtype=np.float32)
+    points = decoded.array
+    bounds = np.array([[*points[:, :3].min(axis=0), *points[:, :3].max(axis=0)]])
+    _check_covered(bounds, origin, name, "the cloud", "the cloud spans",
+                   f"; a cloud in the LiDAR frame already needs no pose: leave out {', '.join(ORIGIN_FIELDS)}")
+    moved = to_sensor_frame(points, origin.northing, origin.easting, origin.height, origin.yaw)
+    seen = _in_view(moved, inside_range(moved, box), origin, box, name, lidar, "cloud")
+    return np.ascontiguousarray(moved if lidar is None else seen, dtype=np.float32)
+
+
+def _check_covered(bounds: np.ndarray, pose: Pose, where: str, what: str, spans: str, hint: str = "") -> None:
+    """BadInput unless (northing, easting) lies in one of the boxes [k, 6] (E, N, Z minima then maxima)."""
+    b, north, east = bounds, pose.northing, pose.easting
+    if ((b[:, 0] <= east) & (east <= b[:, 3]) & (b[:, 1] <= north) & (north <= b[:, 4])).any():
+        return
+    raise BadInput(
+        f"{where}: the pose (northing {north:.3f}, easting {east:.3f}) lies outside {what}; {spans} easting"
+        f" {b[:, 0].min():.3f}..{b[:, 3].max():.3f}, northing {b[:, 1].min():.3f}..{b[:, 4].max():.3f}{hint}"
+    )
+
+
+def _in_view(local: np.ndarray, inside: np.ndarray, pose: Pose, box: Range, where: str,
+             lidar: dict[str, float] | None, what: str) -> np.ndarray:
+    """The sensor-frame points inside the range box that the virtual LiDAR sees (all of them without one);
+    BadInput, naming `where` and the pose, when none are left, saying which step emptied the cut."""
+    at = (f"the pose (northing {pose.northing:.3f}, easting {pose.easting:.3f}, height {pose.height:.3f}, yaw"
+          f" {pose.yaw:.4f})")
+    if not inside.any():
+        footprint = inside_range(np.column_stack([local[:, :2], np.full(len(local), box[2])]), box).sum()
+        hint = (f"; {footprint} point(s) lie within its x, y bounds but none between z {box[2]:g} and {box[5]:g}:"
+                f" is height the LiDAR's height in the {'tiles' if what == 'tile' else 'cloud'}' vertical datum?"
+                if footprint else "")
+        raise BadInput(f"{where}: no {what} point lies within the encoder's range {list(box)} (x forward, y left,"
+                       f" z up, metres) of {at}{hint}")
+    seen = visible(local[inside], lidar)
+    if len(seen) == 0:
+        assert lidar is not None
+        raise BadInput(f"{where}: {int(inside.sum())} {what} point(s) lie within the encoder's range of {at}, but"
+                       f" none within the virtual LiDAR's field of view ({lidar['top_deg']:g} to"
+                       f" {lidar['bottom_deg']:g} degrees of elevation): check the pose's height or the profile's"
+                       " virtual_lidar")
+    return seen
 
 
 def _check_precision(precision: float, name: str) -> None:
@@ -285,17 +318,13 @@ class TileMap:
         iy = np.floor((north - self._origin[1]) / self.cell_size).astype(np.int64)
         return ix, iy
 
-    def covers(self, northing: float, easting: float) -> bool:
-        """Whether (northing, easting) lies in some tile's bounding box."""
-        b = self._bounds
-        return bool(((b[:, 0] <= easting) & (easting <= b[:, 3]) & (b[:, 1] <= northing) & (northing <= b[:, 4])).any())
-
     def cut(self, pose: Pose, point_cloud_range: Sequence[float], where: str = "pose",
             lidar: dict[str, float] | None = None) -> np.ndarray:
         """The tile points inside the range box of the LiDAR at `pose` (height and yaw needed), in its frame, and
         (with `lidar`, a virtual_lidar profile part) only those that LiDAR would have seen: float32 [M, channels].
         The range box is convex and holds the sensor, so every point that hides one inside it is inside it too.
-        BadInput, prefixed by `where`, when the pose lies outside every tile or no point lies within the range."""
+        BadInput, prefixed by `where`, when the pose lies outside every tile, no point lies within the range or the
+        virtual LiDAR sees none of those."""
         box = check_range(point_cloud_range)
         try:
             check_pose(pose)
@@ -303,25 +332,11 @@ class TileMap:
             raise BadInput(f"{where}: {err.message}") from None
         if pose.height is None or pose.yaw is None:
             raise BadInput(f"{where}: a cut needs the pose's height and yaw")
-        if not self.covers(pose.northing, pose.easting):
-            e0, n0, e1, n1 = self.extent
-            raise BadInput(
-                f"{where}: the pose (northing {pose.northing:.3f}, easting {pose.easting:.3f}) lies outside every"
-                f" tile; the {len(self.tiles)} tile(s) span easting {e0:.3f}..{e1:.3f}, northing {n0:.3f}..{n1:.3f}"
-            )
+        _check_covered(self._bounds, pose, where, "every tile", f"the {len(self.tiles)} tile(s) span")
         candidates = self._candidates(pose, box)
         local = to_sensor_frame(candidates, pose.northing, pose.easting, pose.height, pose.yaw)
-        inside = inside_range(local, box)
-        if not inside.any():
-            footprint = inside_range(np.column_stack([local[:, :2], np.full(len(local), box[2])]), box).sum()
-            hint = (f"; {footprint} point(s) lie within its x, y bounds but none between z {box[2]:g} and {box[5]:g}:"
-                    " is height the LiDAR's height in the tiles' vertical datum?" if footprint else "")
-            raise BadInput(
-                f"{where}: no tile point lies within the encoder's range {list(box)} (x forward, y left, z up,"
-                f" metres) of the pose (northing {pose.northing:.3f}, easting {pose.easting:.3f}, height"
-                f" {pose.height:.3f}, yaw {pose.yaw:.4f}){hint}"
-            )
-        return np.ascontiguousarray(visible(local[inside], lidar), dtype=np.float32)
+        return np.ascontiguousarray(_in_view(local, inside_range(local, box), pose, box, where, lidar, "tile"),
+                                    dtype=np.float32)
 
     def _candidates(self, pose: Pose, box: Range) -> np.ndarray:
         """The points of the grid cells under the range box's footprint (a superset of the cut)."""

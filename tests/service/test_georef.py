@@ -282,7 +282,7 @@ def test_a_georeferenced_query_is_recognised_and_moved_by_its_origin_pose(artifa
         np.testing.assert_allclose(moved[:, :3], expected, atol=2e-4)
     local = decode(npy_of(scan.astype(np.float32)), limits, "s.npy")
     np.testing.assert_array_equal(encoder_cloud(local, manifest, Sensing()), scan.astype(np.float32))
-    with pytest.raises(BadInput, match=r"s\.npy: moved by the given origin pose.*LiDAR frame already"):
+    with pytest.raises(BadInput, match=r"s\.npy: the pose .* lies outside the cloud.*LiDAR frame already"):
         move_to_sensor(local, pose, RANGE, "s.npy")
     with pytest.raises(BadInput, match="needs all of origin_northing"):
         move_to_sensor(decoded, Pose(northing=N0, easting=E0), RANGE, "q.npy")

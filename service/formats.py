@@ -416,26 +416,37 @@ def _npy(data: bytes, max_points: int) -> _Parsed:
     return np.load(io.BytesIO(data), allow_pickle=False), [dtype] * 3, 0.0
 
 
+_LAZ_PIECE = 1 << 20  # points a LAZ file is decompressed at a time
+
+
 def _las(data: bytes, max_points: int) -> _Parsed:
     import laspy
     import lazrs
 
     checked = check_header(data)  # every count and offset against the file's size, before laspy trusts them
     _check_count(checked.point_count, max_points)
+    # LAZ packs its points, so its count cannot be checked against the size: read in pieces, memory grows only with
+    # the points the file really holds (one read would allocate the announced count up front).
+    step = _LAZ_PIECE if checked.compressed else max(checked.point_count, 1)
+    pieces: list[np.ndarray] = []
     try:
         with laspy.open(io.BytesIO(data)) as reader:
-            points = reader.read_points(checked.point_count)
+            for start in range(0, checked.point_count, step):
+                points = reader.read_points(min(step, checked.point_count - start))
+                # x, y, z are offset + scale * int32 in float64: exact to the scale, whatever the magnitude.
+                pieces.append(np.stack([np.asarray(points.x), np.asarray(points.y), np.asarray(points.z),
+                                        np.asarray(points.intensity, dtype=np.float64) / 65535.0], axis=1))
+                if len(points) < min(step, checked.point_count - start):
+                    break
     except (laspy.errors.LaspyException, lazrs.LazrsError) as err:
         raise ValueError(str(err)) from None
-    if len(points) != checked.point_count:
-        raise ValueError(f"the header announces {checked.point_count} points, the file holds {len(points)}")
-    # x, y, z are offset + scale * int32 in float64: exact to the scale, whatever the magnitude; in metres.
-    factors = np.array([checked.horizontal_unit[1]] * 2 + [checked.vertical_unit[1]])
-    xyz = np.stack([np.asarray(points.x), np.asarray(points.y), np.asarray(points.z)], axis=1).astype(np.float64)
+    cloud = np.concatenate(pieces) if pieces else np.zeros((0, 4))
+    if len(cloud) != checked.point_count:
+        raise ValueError(f"the header announces {checked.point_count} points, the file holds {len(cloud)}")
+    factors = np.array([checked.horizontal_unit[1]] * 2 + [checked.vertical_unit[1]])  # to metres
     if (factors != 1.0).any():
-        xyz *= factors
-    intensity = np.asarray(points.intensity, dtype=np.float64)[:, None] / 65535.0
-    return np.hstack([xyz, intensity]), [], float(np.max(np.abs(np.array(checked.scales) * factors)))
+        cloud[:, :3] *= factors
+    return cloud, [], float(np.max(np.abs(np.array(checked.scales) * factors)))
 
 
 _PLY_TYPES = {

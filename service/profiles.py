@@ -1,7 +1,8 @@
 """Sensor profiles: how a rig's sensors differ from the one the encoders were trained on, applied before encoding.
 
-A profile has two optional parts, both stored with a map (the rig its places come from) and both may be stated by a
-request (a query from another vehicle); a request's part replaces the map's, a part neither gives is the identity.
+A profile has three optional parts, all stored with a map (the rig its places come from) and all may be stated by a
+request (a query from another vehicle); a request's part replaces the map's, a part given as null clears the map's
+for that request, a part neither gives is the identity.
 
 - `lidar_to_encoder`: the 4 x 4 rigid transform from this LiDAR's frame into the encoder's LiDAR frame (x forward,
   y left, z up: the frame of the manifest's `cloud_encoder.point_cloud_range` and `camera.lidar_to_camera`), applied
@@ -42,17 +43,34 @@ MIN_VIEW, MAX_VIEW = 0.05, 4.0
 
 def check_profile(profile: dict[str, Any], where: str = "profile") -> dict[str, Any]:
     """The profile with its parts checked (finite numbers, a rigid transform, a positive camera); BadInput names
-    the part and the problem. Parts are plain JSON values, as stored and shown."""
+    the part and the problem. Parts are plain JSON values, as stored and shown; a part given as None stays None (a
+    request's null, which merge reads as "not this part")."""
     unknown = [key for key in profile if key not in PARTS]
     if unknown:
         raise BadInput(f"{where} has unknown parts {unknown}; it may have {list(PARTS)}")
     checks = {"lidar_to_encoder": _check_transform, "camera": _check_camera, "virtual_lidar": _check_virtual_lidar}
-    return {part: checks[part](value, f"{where}.{part}") for part, value in profile.items() if value is not None}
+    return {part: None if value is None else checks[part](value, f"{where}.{part}") for part, value in profile.items()}
 
 
 def merge(base: dict[str, Any], override: dict[str, Any] | None) -> dict[str, Any]:
-    """The map's profile with the parts a request states replacing its own."""
-    return {**base, **(override or {})}
+    """The map's profile with the parts a request states replacing its own; a part the request gives as None is
+    dropped (a map's stored camera cleared for the request)."""
+    return {part: value for part, value in {**base, **(override or {})}.items() if value is not None}
+
+
+def camera_warnings(query: dict[str, Any], stored: dict[str, Any]) -> list[str]:
+    """What an image query should be told when its profile and the map's differ on the camera: the map's places
+    were fitted to the encoder one way (centre crop, or resampled through their camera) and the query the other,
+    so the same image no longer finds itself."""
+    if ("camera" in query) == ("camera" in stored):
+        return []
+    if "camera" in query:
+        return [("the query's profile has a camera but the map's has none: its places were encoded as centre crops"
+                 " and this image was resampled through the camera into the training camera's view; the two agree"
+                 " only when the map's images come from the training camera (give the map the camera, or leave it"
+                 " out of the query)")]
+    return [("the map's profile has a camera but this query cleared it: its places were resampled through that"
+             " camera and this image was encoded as a centre crop, so the same image does not find itself")]
 
 
 def _check_transform(value: Any, where: str) -> list[list[float]]:

@@ -6,11 +6,16 @@ from typing import Annotated, Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
+from service.archives import MAX_COORDINATE_M
 from service.formats import LAYOUTS
 from service.retrieval import MAX_K, Hit
 from service.store import JobRecord, MapRecord, PlaceRecord
 
-Finite = Annotated[float, Field(allow_inf_nan=False)]
+# Numbers that must be numbers: true/false are refused (pydantic's lax mode would read them as 1 and 0).
+StrictFinite = Annotated[float, Field(strict=True, allow_inf_nan=False)]
+# A northing, easting or height in metres, |value| <= MAX_COORDINATE_M; a radius up to the widest distance of two.
+Coordinate = Annotated[float, Field(ge=-MAX_COORDINATE_M, le=MAX_COORDINATE_M, allow_inf_nan=False)]
+Radius = Annotated[float, Field(gt=0, le=2 * MAX_COORDINATE_M, allow_inf_nan=False, description="Metres.")]
 NAME_PATTERN = r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$"
 MapName = Annotated[str, Field(pattern=NAME_PATTERN, examples=["town-day"])]
 Modality = Literal["image", "cloud"]
@@ -43,8 +48,6 @@ class Ready(BaseModel):
     maps: int = Field(description="Maps whose index is loaded.", examples=[2])
 
 
-# Numbers of a profile are strict: true/false are not numbers (pydantic would read them as 1 and 0).
-ProfileNumber = Annotated[float, Field(strict=True, allow_inf_nan=False)]
 
 
 class Camera(BaseModel):
@@ -54,10 +57,10 @@ class Camera(BaseModel):
 
     width: Annotated[int, Field(ge=1, le=100_000, examples=[1600])]
     height: Annotated[int, Field(ge=1, le=100_000, examples=[900])]
-    fx: Annotated[ProfileNumber, Field(gt=0, examples=[1266.4])]
-    fy: Annotated[ProfileNumber, Field(gt=0, examples=[1266.4])]
-    cx: Annotated[ProfileNumber, Field(examples=[816.3])]
-    cy: Annotated[ProfileNumber, Field(examples=[491.5])]
+    fx: Annotated[StrictFinite, Field(gt=0, examples=[1266.4])]
+    fy: Annotated[StrictFinite, Field(gt=0, examples=[1266.4])]
+    cx: Annotated[StrictFinite, Field(examples=[816.3])]
+    cy: Annotated[StrictFinite, Field(examples=[491.5])]
 
 
 class VirtualLidar(BaseModel):
@@ -66,8 +69,8 @@ class VirtualLidar(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
     beams: Annotated[int, Field(ge=1, le=512, examples=[32])]
-    top_deg: Annotated[ProfileNumber, Field(ge=-90, le=90, examples=[10.67])]
-    bottom_deg: Annotated[ProfileNumber, Field(ge=-90, le=90, examples=[-30.67])]
+    top_deg: Annotated[StrictFinite, Field(ge=-90, le=90, examples=[10.67])]
+    bottom_deg: Annotated[StrictFinite, Field(ge=-90, le=90, examples=[-30.67])]
     azimuth_steps: Annotated[int, Field(ge=8, le=20_000, examples=[1024])]
 
 
@@ -78,7 +81,7 @@ class SensorProfile(BaseModel):
     model_config = ConfigDict(extra="forbid", json_schema_extra={"examples": [{"lidar_to_encoder": NUSCENES_LIDAR}]})
 
     lidar_to_encoder: Annotated[
-        list[Annotated[list[ProfileNumber], Field(min_length=4, max_length=4)]] | None,
+        list[Annotated[list[StrictFinite], Field(min_length=4, max_length=4)]] | None,
         Field(min_length=4, max_length=4, description="4 x 4 rigid transform, row-major, from this LiDAR's frame"
               " into the encoder's (x forward, y left, z up), applied to every point.")] = None
     camera: Camera | None = Field(None, description="The query camera's intrinsics: images are resampled into the"
@@ -167,16 +170,16 @@ class EncodeOut(BaseModel):
 class PriorIn(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
-    northing: Finite
-    easting: Finite
-    radius: Annotated[float, Field(gt=0, allow_inf_nan=False, description="Metres.")]
+    northing: Coordinate
+    easting: Coordinate
+    radius: Radius
 
 
 class DescriptorQuery(BaseModel):
     model_config = ConfigDict(extra="forbid", json_schema_extra={
         "examples": [{"descriptor": [0.1] * 4, "k": 5, "prior": {"northing": 10.0, "easting": 20.0, "radius": 50.0}}]})
 
-    descriptor: list[Finite] = Field(description="A descriptor of this model's length (descriptor_dim).")
+    descriptor: list[StrictFinite] = Field(description="A descriptor of this model's length (descriptor_dim).")
     k: Annotated[int, Field(ge=1, le=MAX_K)] = 5
     prior: PriorIn | None = None
     model_hash: str | None = Field(None, description="If given, must be the loaded model's hash.")
@@ -195,13 +198,16 @@ class QueryOut(BaseModel):
     query_point_layout: PointLayout | None = Field(None, description="The layout a headerless query was read with.")
     k: int
     results: list[HitOut]
+    warnings: list[str] = Field(default_factory=list, description="What may make the answer wrong although the query"
+                                " was valid, e.g. a camera in the query's profile the map's profile lacks.")
 
     @classmethod
-    def of(cls, map_name: str, modality: str, fmt: str, k: int, hits: list[Hit], layout: str | None = None) -> QueryOut:
+    def of(cls, map_name: str, modality: str, fmt: str, k: int, hits: list[Hit], layout: str | None = None,
+           warnings: list[str] | None = None) -> QueryOut:
         results = [HitOut(rank=i + 1, distance=h.distance, place=PlaceOut.of(h.place, map_name))
                    for i, h in enumerate(hits)]
         return cls(map=map_name, query_modality=modality, query_format=fmt,  # type: ignore[arg-type]
-                   query_point_layout=layout, k=k, results=results)
+                   query_point_layout=layout, k=k, results=results, warnings=warnings or [])
 
 
 class JobError(BaseModel):

@@ -5,13 +5,13 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Annotated, Any
 
-from fastapi import Depends, File, Form, Path, UploadFile
+from fastapi import Depends, File, Form, Path, Request, UploadFile
 from pydantic import ValidationError
 from pydantic.json_schema import SkipJsonSchema
 
 from service.errors import BadInput
 from service.retrieval import Sensing
-from service.schemas import LAYOUT_DOC, NAME_PATTERN, ErrorBody, PointLayout, SensorProfile
+from service.schemas import LAYOUT_DOC, NAME_PATTERN, Coordinate, ErrorBody, PointLayout, SensorProfile
 from service.settings import Settings
 from service.store import MapRecord, Pose
 
@@ -20,6 +20,7 @@ MapPath = Annotated[str, Path(pattern=NAME_PATTERN, description="The map's name.
 # "string"), not "or null"; None is only the Python default, kept out of the schema.
 Absent = SkipJsonSchema[None]
 OptionalForm = Annotated[float | Absent, Form(allow_inf_nan=False)]
+OptionalCoordinate = Annotated[Coordinate | Absent, Form(allow_inf_nan=False)]  # the bound inside: the spec has it
 ARCHIVE_LIMIT = (f"The request may be up to VXP_MAX_ARCHIVE_BYTES ({Settings.max_archive_bytes >> 30} GiB by default),"
                  f" where other uploads may be up to VXP_MAX_BODY_BYTES ({Settings.max_body_bytes >> 20} MiB);"
                  " 413 above.")
@@ -72,13 +73,14 @@ ORIGIN_DOC = ("For a georeferenced cloud (coordinates in a map frame, e.g. UTM):
 
 async def sensing_form(  # async: no thread hand-off (service/deps.py)
     point_layout: Annotated[PointLayout | Absent, Form(description=LAYOUT_DOC + " Default: the map's.")] = None,
-    profile: Annotated[str | Absent, Form(description="A JSON SensorProfile (lidar_to_encoder, camera); its parts"
-                                          " replace the map's.")] = None,
-    origin_northing: Annotated[float | Absent,
-                             Form(allow_inf_nan=False, description=ORIGIN_DOC.format("northing"))] = None,
-    origin_easting: Annotated[float | Absent,
-                             Form(allow_inf_nan=False, description=ORIGIN_DOC.format("easting"))] = None,
-    origin_height: Annotated[float | Absent,
+    profile: Annotated[str | Absent, Form(description="A JSON SensorProfile (lidar_to_encoder, camera,"
+                                          " virtual_lidar); its parts replace the map's, a part given as null"
+                                          " clears the map's for this request.")] = None,
+    origin_northing: Annotated[Coordinate | Absent,
+                               Form(allow_inf_nan=False, description=ORIGIN_DOC.format("northing"))] = None,
+    origin_easting: Annotated[Coordinate | Absent,
+                              Form(allow_inf_nan=False, description=ORIGIN_DOC.format("easting"))] = None,
+    origin_height: Annotated[Coordinate | Absent,
                              Form(allow_inf_nan=False, description=ORIGIN_DOC.format("height"))] = None,
     origin_yaw: Annotated[float | Absent, Form(
         allow_inf_nan=False,
@@ -91,6 +93,18 @@ async def sensing_form(  # async: no thread hand-off (service/deps.py)
 SensingFormDep = Annotated[SensingForm, Depends(sensing_form)]
 
 
+async def no_empty_fields(request: Request) -> None:
+    """Refuse a form field sent empty: FastAPI reads `k=""` as k left out (the default), so garbage would pass as
+    a choice the client did not make. The form is the one FastAPI has parsed already (Starlette keeps it)."""
+    form = await request.form()
+    empty = sorted({key for key, value in form.multi_items() if isinstance(value, str) and value == ""})
+    if empty:
+        raise BadInput(f"form field(s) {', '.join(empty)} are empty: give a value or leave the field out")
+
+
+FormFields = [Depends(no_empty_fields)]  # the dependencies of every operation that takes form fields
+
+
 def _profile(text: str | None) -> dict[str, Any] | None:
     if text is None or not text.strip():
         return None
@@ -100,7 +114,8 @@ def _profile(text: str | None) -> dict[str, Any] | None:
         first = err.errors()[0]
         where = ".".join(str(part) for part in first["loc"])
         raise BadInput(f"profile{'.' + where if where else ''}: {first['msg']}") from None
-    return profile.model_dump(exclude_none=True)
+    # A part given as null stays (None: it clears the map's part for this request); a part left out is absent.
+    return {part: value for part, value in profile.model_dump().items() if part in profile.model_fields_set}
 
 
 def _origin(northing: float | None, easting: float | None, height: float | None, yaw: float | None) -> Pose | None:

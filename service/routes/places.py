@@ -19,12 +19,14 @@ from service.routes import (
     WRITE_ERRORS,
     Absent,
     Archive,
+    FormFields,
     MapPath,
+    OptionalCoordinate,
     OptionalForm,
     SensingFormDep,
     errors,
 )
-from service.schemas import JobOut, PlaceList, PlaceOut
+from service.schemas import Coordinate, JobOut, PlaceList, PlaceOut
 from service.store import Pose
 
 router = APIRouter(prefix="/v1/maps/{name}/places", tags=["places"])
@@ -35,7 +37,7 @@ UPLOAD_DOC = ("An image (JPEG, PNG) or point cloud (LAS, LAZ, PLY, PCD, .npy, KI
 
 
 @router.post(
-    "", status_code=201, response_model=PlaceOut, dependencies=Admin,
+    "", status_code=201, response_model=PlaceOut, dependencies=[*Admin, *FormFields],
     responses={200: {"model": PlaceOut, "description": "The same file at the same pose was already in the map."},
                **errors(BODY_ERROR, *WRITE_ERRORS)},
     summary="Add one place; returns once it is durable",
@@ -46,9 +48,9 @@ def add_place(
     settings: SettingsDep,
     file: Annotated[UploadFile, File(description=UPLOAD_DOC)],
     sensing: SensingFormDep,
-    northing: Annotated[float, Form(allow_inf_nan=False, description="Metres.")],
-    easting: Annotated[float, Form(allow_inf_nan=False, description="Metres.")],
-    height: OptionalForm = None,
+    northing: Annotated[Coordinate, Form(allow_inf_nan=False, description="Metres.")],
+    easting: Annotated[Coordinate, Form(allow_inf_nan=False, description="Metres.")],
+    height: OptionalCoordinate = None,
     yaw: Annotated[float | Absent, Form(allow_inf_nan=False, description="Heading in radians.")] = None,
     timestamp: OptionalForm = None,
     tags: Annotated[str | Absent, Form(description='A JSON object of strings, e.g. {"run": "day-1"}.')] = None,

@@ -5,32 +5,32 @@ from __future__ import annotations
 from typing import Annotated
 
 from fastapi import APIRouter, File, Form, UploadFile
-from pydantic import Field
 
 from service.deps import Reader, RetrievalDep, SettingsDep, read_upload
 from service.errors import Conflict
+from service.profiles import camera_warnings
 from service.retrieval import MAX_K, Prior
 from service.routes import (
     BODY_ERROR,
     OPTIONAL_AUTH,
     READ_ERRORS,
     Absent,
+    FormFields,
     MapPath,
-    OptionalForm,
+    OptionalCoordinate,
     SensingFormDep,
     errors,
     given_together,
 )
 from service.routes.places import UPLOAD_DOC
-from service.schemas import DescriptorQuery, EncodeOut, QueryOut
+from service.schemas import DescriptorQuery, EncodeOut, QueryOut, Radius
 from service.timing import handler, stage
 
 router = APIRouter(tags=["query"])
 FILE_ERRORS = errors(BODY_ERROR, *READ_ERRORS, 409, 413, 415)
-Radius = Annotated[float, Field(gt=0)]  # the bound inside the union, so the spec gets exclusiveMinimum
 
 
-@router.post("/v1/encode", response_model=EncodeOut, dependencies=Reader, responses=FILE_ERRORS,
+@router.post("/v1/encode", response_model=EncodeOut, dependencies=[*Reader, *FormFields], responses=FILE_ERRORS,
              openapi_extra=OPTIONAL_AUTH, summary="Encode an image or a point cloud to its descriptor")
 def encode(
     retrieval: RetrievalDep, settings: SettingsDep, file: Annotated[UploadFile, File(description=UPLOAD_DOC)],
@@ -48,7 +48,7 @@ def encode(
 
 
 @router.post(
-    "/v1/maps/{name}/query", response_model=QueryOut, dependencies=Reader, responses=FILE_ERRORS,
+    "/v1/maps/{name}/query", response_model=QueryOut, dependencies=[*Reader, *FormFields], responses=FILE_ERRORS,
     openapi_extra=OPTIONAL_AUTH,
     summary="Top-k places of a map for an image or a point cloud (2D-3D, 3D-2D, 2D-2D, 3D-3D)",
     description="The query's modality is detected from the file. A prior (northing, easting, radius: all three)"
@@ -61,9 +61,9 @@ def query_file(
     file: Annotated[UploadFile, File(description=UPLOAD_DOC)],
     sensing: SensingFormDep,
     k: Annotated[int, Form(ge=1, le=MAX_K)] = 5,
-    prior_northing: OptionalForm = None,
-    prior_easting: OptionalForm = None,
-    prior_radius: Annotated[Radius | Absent, Form(allow_inf_nan=False)] = None,
+    prior_northing: OptionalCoordinate = None,
+    prior_easting: OptionalCoordinate = None,
+    prior_radius: Annotated[Radius | Absent, Form(allow_inf_nan=False)] = None,  # the bound inside: the spec has it
 ) -> QueryOut:
     with handler():
         record = retrieval.get_map(name)
@@ -75,7 +75,8 @@ def query_file(
             data = read_upload(file, settings.max_body_bytes)
         decoded = retrieval.decode(data, filename, how)
         hits = retrieval.query(record, retrieval.encode(decoded, how, filename), k, prior)
-        return QueryOut.of(record.name, decoded.modality, decoded.format, k, hits, decoded.layout)
+        warnings = camera_warnings(how.profile, record.profile) if decoded.modality == "image" else []
+        return QueryOut.of(record.name, decoded.modality, decoded.format, k, hits, decoded.layout, warnings)
 
 
 @router.post("/v1/maps/{name}/query/descriptor", response_model=QueryOut, dependencies=Reader,

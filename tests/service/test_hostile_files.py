@@ -9,8 +9,8 @@ instead of hanging it or eating the machine's memory.
 from __future__ import annotations
 
 import io
-import re
 import os
+import re
 import resource
 import signal
 import struct
@@ -51,8 +51,9 @@ def decode_bounded(tmp_path: Path, data: bytes, name: str = "hostile.las", max_p
     path = tmp_path / "upload"
     path.write_bytes(data)
     env = {**os.environ, "PYTHONPATH": str(REPOSITORY)}
-    result = subprocess.run([sys.executable, "-c", DECODE, str(path), str(max_points), name], capture_output=True,
-                            text=True, timeout=BOUND_S, preexec_fn=_limit_memory, cwd=REPOSITORY, env=env)
+    result = subprocess.run([sys.executable, "-c", DECODE, str(path), str(max_points), name], check=False,
+                            capture_output=True, text=True, timeout=BOUND_S, preexec_fn=_limit_memory,
+                            cwd=REPOSITORY, env=env)
     assert result.returncode == 0, result.stderr[-2000:]
     return result.stdout.strip()
 

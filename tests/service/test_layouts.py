@@ -108,7 +108,8 @@ def test_a_file_without_a_singling_signature_is_ambiguous() -> None:
     assert "xyz (12" not in message  # 160 is not a multiple of 12
     assert message.endswith("declare it with the point_layout form field (xyzi, xyzir or xyz)"
                             " or the map's point_layout")
-    assert decode(zeros, LIMITS, layout="xyzir").array.shape == (8, 4)
+    with pytest.raises(BadInput, match=r"all 8 points lie at one location \(0, 0, 0\)"):  # declared: read, refused
+        decode(zeros, LIMITS, layout="xyzir")
 
 
 def test_normalised_xyz_is_ambiguous_with_xyzi() -> None:
@@ -308,5 +309,5 @@ def test_ascii_precision_is_the_step_of_the_digits_written() -> None:
         decoded = decode(header + text, LIMITS)
         assert decoded.precision == pytest.approx(step, rel=1e-12), row_format
         assert np.abs(decoded.array - truth).max() <= step / 2 + 1e-9
-    zeros = decode(header + b"0 0 0\n0 0 0\n", LIMITS)
-    assert zeros.precision == np.spacing(0.0) and zeros.array.shape == (2, 3)  # no digits: float64 at 0
+    zeros = decode(header.replace(b"vertex 2", b"vertex 1") + b"0 0 0\n", LIMITS)
+    assert zeros.precision == np.spacing(0.0) and zeros.array.shape == (1, 3)  # no digits: float64 at 0

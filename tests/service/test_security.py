@@ -109,7 +109,7 @@ MALFORMED = {
     "NaN coordinates": (_nan_cloud, 422, "NaN"),
     "random bytes as an image": (lambda: b"\x89PNG\r\n\x1a\n" + bytes(range(256)) * 4, 422, "could not be decoded"),
     "empty file": (lambda: b"", 422, "empty"),
-    "cloud outside the range": (lambda: npy_of(np.full((10, 3), -100.0, np.float32)), 422,
+    "cloud outside the range": (lambda: npy_of(np.full((10, 3), -100.0, np.float32) - np.arange(10.0)[:, None]), 422,
                                 "inside the encoder's range"),
 }
 

@@ -220,13 +220,17 @@ def parse_pose(raw: dict[str, str | None], where: str, required: Sequence[str]) 
         except ValueError:
             raise BadInput(f"{where}: {name} {text!r} is not a number") from None
     try:
-        pose = check_pose(Pose(**values))  # type: ignore[arg-type]
-    except BadInput as err:  # NaN or infinite
+        return check_coordinates(check_pose(Pose(**values)))  # type: ignore[arg-type]
+    except BadInput as err:  # NaN, infinite or beyond MAX_COORDINATE_M
         raise BadInput(f"{where}: {err.message}") from None
+
+
+def check_coordinates(pose: Pose, prefix: str = "") -> Pose:
+    """The pose, if its northing, easting and height (those given) lie within MAX_COORDINATE_M."""
     for name in ("northing", "easting", "height"):
-        value = values[name]
+        value = getattr(pose, name)
         if value is not None and abs(value) > MAX_COORDINATE_M:
-            raise BadInput(f"{where}: {name} {value:g} is beyond the {MAX_COORDINATE_M:g} m a coordinate may reach")
+            raise BadInput(f"{prefix}{name} {value:g} is beyond the {MAX_COORDINATE_M:g} m a coordinate may reach")
     return pose
 
 

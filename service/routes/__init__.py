@@ -9,6 +9,7 @@ from fastapi import Depends, File, Form, Path, Request, UploadFile
 from pydantic import ValidationError
 from pydantic.json_schema import SkipJsonSchema
 
+from service.archives import check_coordinates
 from service.errors import BadInput
 from service.retrieval import Sensing
 from service.schemas import LAYOUT_DOC, NAME_PATTERN, Coordinate, ErrorBody, PointLayout, SensorProfile
@@ -76,11 +77,11 @@ async def sensing_form(  # async: no thread hand-off (service/deps.py)
     profile: Annotated[str | Absent, Form(description="A JSON SensorProfile (lidar_to_encoder, camera,"
                                           " virtual_lidar); its parts replace the map's, a part given as null"
                                           " clears the map's for this request.")] = None,
-    origin_northing: Annotated[Coordinate | Absent,
+    origin_northing: Annotated[float | Absent,
                                Form(allow_inf_nan=False, description=ORIGIN_DOC.format("northing"))] = None,
-    origin_easting: Annotated[Coordinate | Absent,
+    origin_easting: Annotated[float | Absent,
                               Form(allow_inf_nan=False, description=ORIGIN_DOC.format("easting"))] = None,
-    origin_height: Annotated[Coordinate | Absent,
+    origin_height: Annotated[float | Absent,
                              Form(allow_inf_nan=False, description=ORIGIN_DOC.format("height"))] = None,
     origin_yaw: Annotated[float | Absent, Form(
         allow_inf_nan=False,
@@ -120,7 +121,9 @@ def _profile(text: str | None) -> dict[str, Any] | None:
 
 def _origin(northing: float | None, easting: float | None, height: float | None, yaw: float | None) -> Pose | None:
     values = {"origin_northing": northing, "origin_easting": easting, "origin_height": height, "origin_yaw": yaw}
-    return Pose(northing, easting, height, yaw) if given_together(values, "a sensor origin") else None  # type: ignore[arg-type]
+    if not given_together(values, "a sensor origin"):
+        return None
+    return check_coordinates(Pose(northing, easting, height, yaw), "origin_")  # type: ignore[arg-type]
 
 
 def given_together(values: dict[str, float | None], what: str) -> bool:

@@ -42,7 +42,9 @@ from __future__ import annotations
 
 import io
 import math
+import struct
 import warnings
+import zlib
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Literal
@@ -51,6 +53,7 @@ import numpy as np
 from PIL import Image, UnidentifiedImageError
 
 from service.errors import BadInput, TooLarge, UnsupportedFormat
+from service.las import check_header
 
 Modality = Literal["image", "cloud"]
 # Given an image's width and height in the file, the smallest width and height its user needs (see decode).
@@ -154,6 +157,10 @@ def check_cloud(points: np.ndarray, max_points: int, name: str) -> np.ndarray:
     points = np.ascontiguousarray(points, dtype=np.float64)
     if not np.isfinite(points).all():
         raise BadInput(f"{name}: the point cloud has NaN or infinite coordinates")
+    low, high = points[:, :3].min(axis=0), points[:, :3].max(axis=0)
+    if points.shape[0] > 1 and (low == high).all():  # zeros read as points, or a placeholder: no shape at all
+        where = ", ".join(f"{v:g}" for v in low)
+        raise BadInput(f"{name}: all {points.shape[0]} points lie at one location ({where}); not a point cloud")
     return points
 
 
@@ -198,6 +205,8 @@ def _decode_image(data: bytes, limits: Limits, name: str, image_size: ImageSize 
                     f"{name}: {width} x {height} pixels exceed the limit of {limits.max_image_pixels}"
                     " (VXP_MAX_IMAGE_PIXELS)"
                 )
+            if image.format == "PNG":
+                _check_png_data(data, name, width, height)
             scale = 1.0
             if image_size is not None and width and height:
                 drafted = image.draft("RGB", image_size(width, height))
@@ -209,6 +218,40 @@ def _decode_image(data: bytes, limits: Limits, name: str, image_size: ImageSize 
     if rgb.shape[0] == 0 or rgb.shape[1] == 0:
         raise BadInput(f"{name}: the image has no pixels")
     return rgb, (width, height), scale
+
+
+_PNG_CHANNELS = {0: 1, 2: 3, 3: 1, 4: 2, 6: 4}  # colour type -> samples a pixel
+_ADAM7 = ((0, 0, 8, 8), (4, 0, 8, 8), (0, 4, 4, 8), (2, 0, 4, 4), (0, 2, 2, 4), (1, 0, 2, 2), (0, 1, 1, 2))
+
+
+def _check_png_data(data: bytes, name: str, width: int, height: int) -> None:
+    """Refuse a PNG whose image data inflates to fewer bytes than its pixels need: PIL decodes such a file (a
+    complete zlib stream of a few rows) without a word and leaves the other rows black. The inflated bytes are
+    counted in bounded pieces, never held; counting stops once the image's share is reached."""
+    depth, colour, interlace = data[24], data[25], data[28]  # IHDR, which PIL has just read
+    bits = depth * _PNG_CHANNELS.get(colour, 4)
+    passes = _ADAM7 if interlace else ((0, 0, 1, 1),)
+    needed = 0
+    for x0, y0, dx, dy in passes:
+        columns, rows = -(-max(width - x0, 0) // dx), -(-max(height - y0, 0) // dy)
+        if columns and rows:
+            needed += rows * (1 + -(-columns * bits // 8))
+    inflate, inflated, position = zlib.decompressobj(), 0, 8
+    while position + 8 <= len(data) and inflated < needed and not inflate.eof:
+        length, kind = struct.unpack_from(">I4s", data, position)
+        position += 8
+        if kind == b"IDAT":
+            pending = data[position:position + length]
+            while pending and inflated < needed and not inflate.eof:
+                try:
+                    inflated += len(inflate.decompress(pending, 1 << 20))
+                except zlib.error as err:
+                    raise BadInput(f"{name} could not be decoded as an image: {err}") from None
+                pending = inflate.unconsumed_tail
+        position += length + 4  # the payload and its CRC
+    if inflated < needed:
+        raise BadInput(f"{name}: the PNG's image data ends after {inflated} of the {needed} bytes its {width} x"
+                       f" {height} pixels need; the file is truncated")
 
 
 # --- headerless .bin ------------------------------------------------------------------------------------------
@@ -320,6 +363,9 @@ def _text_step(tokens: Sequence[str], magnitude: float) -> float:
 
 
 def _ascii_table(body: bytes, count: int, width: int, what: str) -> list[list[str]]:
+    if count * 2 * width > len(body) + 1:  # a value takes a digit and a separator at least
+        raise ValueError(f"the header announces {count} {what} of {width} values, more than the {len(body)} bytes of"
+                         " text can hold")
     rows = body.decode("ascii").split("\n", count)[:count]
     if len(rows) < count:
         raise ValueError(f"the header announces {count} {what}, the file holds {len(rows)}")
@@ -370,31 +416,37 @@ def _npy(data: bytes, max_points: int) -> _Parsed:
     return np.load(io.BytesIO(data), allow_pickle=False), [dtype] * 3, 0.0
 
 
+_LAZ_PIECE = 1 << 20  # points a LAZ file is decompressed at a time
+
+
 def _las(data: bytes, max_points: int) -> _Parsed:
     import laspy
     import lazrs
 
+    checked = check_header(data)  # every count and offset against the file's size, before laspy trusts them
+    _check_count(checked.point_count, max_points)
+    # LAZ packs its points, so its count cannot be checked against the size: read in pieces, memory grows only with
+    # the points the file really holds (one read would allocate the announced count up front).
+    step = _LAZ_PIECE if checked.compressed else max(checked.point_count, 1)
+    pieces: list[np.ndarray] = []
     try:
         with laspy.open(io.BytesIO(data)) as reader:
-            header = reader.header
-            _check_count(header.point_count, max_points)
-            compressed = header.are_points_compressed
-            if not compressed:
-                needed = header.offset_to_point_data + header.point_count * header.point_format.size
-                if needed > len(data):
-                    raise ValueError(
-                        f"the header announces {header.point_count} points ({needed} bytes) but the file has"
-                        f" {len(data)} bytes"
-                    )
-            points = reader.read_points(header.point_count)
+            for start in range(0, checked.point_count, step):
+                points = reader.read_points(min(step, checked.point_count - start))
+                # x, y, z are offset + scale * int32 in float64: exact to the scale, whatever the magnitude.
+                pieces.append(np.stack([np.asarray(points.x), np.asarray(points.y), np.asarray(points.z),
+                                        np.asarray(points.intensity, dtype=np.float64) / 65535.0], axis=1))
+                if len(points) < min(step, checked.point_count - start):
+                    break
     except (laspy.errors.LaspyException, lazrs.LazrsError) as err:
         raise ValueError(str(err)) from None
-    if len(points) != header.point_count:
-        raise ValueError(f"the header announces {header.point_count} points, the file holds {len(points)}")
-    # x, y, z are offset + scale * int32 in float64: exact to the scale, whatever the magnitude.
-    xyz = np.stack([np.asarray(points.x), np.asarray(points.y), np.asarray(points.z)], axis=1).astype(np.float64)
-    intensity = np.asarray(points.intensity, dtype=np.float64)[:, None] / 65535.0
-    return np.hstack([xyz, intensity]), [], float(np.max(np.abs(header.scales)))
+    cloud = np.concatenate(pieces) if pieces else np.zeros((0, 4))
+    if len(cloud) != checked.point_count:
+        raise ValueError(f"the header announces {checked.point_count} points, the file holds {len(cloud)}")
+    factors = np.array([checked.horizontal_unit[1]] * 2 + [checked.vertical_unit[1]])  # to metres
+    if (factors != 1.0).any():
+        cloud[:, :3] *= factors
+    return cloud, [], float(np.max(np.abs(np.array(checked.scales) * factors)))
 
 
 _PLY_TYPES = {

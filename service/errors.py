@@ -2,6 +2,15 @@
 
 from __future__ import annotations
 
+import errno
+import os
+import sqlite3
+from pathlib import Path
+
+# What a write meets on a full, over-quota, read-only or failing disk: storage, not a bug and not the client's fault.
+STORAGE_ERRNOS = frozenset({errno.ENOSPC, errno.EDQUOT, errno.EROFS, errno.EIO})
+SQLITE_STORAGE_MESSAGES = ("database or disk is full", "disk i/o error", "attempt to write a readonly database")
+
 
 class ServiceError(Exception):
     """A request the service refuses; never a bug. `status` is the HTTP status of the response."""
@@ -45,6 +54,28 @@ class Conflict(ServiceError):
 
 class NotReady(ServiceError):
     status = 503
+
+
+class InsufficientStorage(ServiceError):
+    """A write failed for want of storage (507); the message names the folder and what to do."""
+
+    status = 507
+
+    @classmethod
+    def of(cls, err: BaseException, folder: Path, what: str = "the store") -> InsufficientStorage:
+        reason = os.strerror(err.errno) if isinstance(err, OSError) and err.errno else str(err)
+        return cls(f"cannot write to {what} {folder}: {reason}; free space on its disk (or make it writable again),"
+                   " then retry (the service goes on by itself: nothing acknowledged was lost)")
+
+
+def storage_fault(err: BaseException | None) -> bool:
+    """Whether `err` is a storage error: an OSError of STORAGE_ERRNOS, or SQLite's 'database or disk is full' and
+    kin (sqlite3.OperationalError is no OSError)."""
+    if isinstance(err, OSError):
+        return err.errno in STORAGE_ERRNOS
+    if isinstance(err, sqlite3.OperationalError):
+        return any(message in str(err).lower() for message in SQLITE_STORAGE_MESSAGES)
+    return False
 
 
 class ConfigError(Exception):

@@ -8,10 +8,13 @@ VXP_* environment variables, see service/settings.py).
 from __future__ import annotations
 
 import logging
+import sqlite3
+import tempfile
 import threading
 import time
 from collections.abc import AsyncIterator, Sequence
 from contextlib import asynccontextmanager
+from pathlib import Path
 from typing import get_type_hints
 
 from fastapi import FastAPI, Request
@@ -24,7 +27,7 @@ from starlette.routing import BaseRoute, Match
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from service import metrics, timing
-from service.errors import ServiceError, TooLarge
+from service.errors import InsufficientStorage, ServiceError, TooLarge, storage_fault
 from service.jobs import JobRunner
 from service.retrieval import Retrieval
 from service.routes import Archive, jobs, maps, places, query, system
@@ -199,8 +202,22 @@ def install_error_handlers(app: FastAPI) -> None:
     async def http_error(request: Request, err: HTTPException) -> JSONResponse:
         if isinstance(err.__cause__, ServiceError):  # FastAPI wraps errors raised while reading the body
             return JSONResponse({"error": err.__cause__.message}, status_code=err.__cause__.status)
+        if storage_fault(err.__cause__):  # spooling a large upload to the temporary folder failed
+            folder = Path(tempfile.gettempdir())
+            return await service_error(request, InsufficientStorage.of(err.__cause__, folder, "the temporary folder"
+                                                                       " (uploads beyond VXP_MAX_BODY_BYTES are"
+                                                                       " spooled there; TMPDIR sets it)"))
         headers = _allow_header(request, err) if err.status_code == 405 else err.headers
         return JSONResponse({"error": str(err.detail)}, status_code=err.status_code, headers=headers)
+
+    # Storage errors are 507: a full disk is the operator's to fix, not a bug (and not a reset connection).
+    @app.exception_handler(OSError)
+    @app.exception_handler(sqlite3.Error)
+    async def storage_error(request: Request, err: Exception) -> JSONResponse:
+        if not storage_fault(err):
+            return await internal_error(request, err)
+        log.error("%s %s: %s", request.method, request.url.path, err)
+        return await service_error(request, InsufficientStorage.of(err, request.app.state.settings.store))
 
     @app.exception_handler(Exception)
     async def internal_error(request: Request, err: Exception) -> JSONResponse:

@@ -29,7 +29,7 @@ from service.georef import georeferenced_message, move_to_sensor, plainly_georef
 from service.index import INDEX_KINDS, MapIndex, exact_search
 from service.profiles import check_profile, decode_size, fit_image, merge, to_encoder_frame
 from service.settings import Settings
-from service.store import MapRecord, PlaceRecord, Pose, Store, check_map_name, check_pose
+from service.store import JobProgress, MapRecord, PlaceRecord, Pose, Store, check_map_name, check_pose
 from service.timing import stage
 
 log = logging.getLogger("vxp.service")
@@ -126,6 +126,7 @@ class Retrieval:
         remove_temporaries(self.index_folder)  # the store lock is held: no other writer can own them
         self._indexes: dict[int, MapIndex] = {}
         self._indexes_lock = threading.Lock()
+        self._save_failing = False  # the last save_indexes failed (logged once until one succeeds)
         self.ready = threading.Event()
         for record in self.store.list_maps():
             self._indexes[record.id] = self._new_index(record)
@@ -147,10 +148,24 @@ class Retrieval:
             metrics.INDEX_SIZE.set(index.size, map=record.name)
 
     def save_indexes(self, force: bool = False) -> None:
+        """Write back the indexes that changed. A failed save (a full disk, say) is logged, not raised: the index is
+        derived data, the record has every place, and a later save (or the next start's rebuild) catches up."""
         with self._indexes_lock:
             indexes = list(self._indexes.values())
+        failures, wrote = [], False
         for index in indexes:
-            index.save_if_changed(force)
+            try:
+                wrote = index.save_if_changed(force) or wrote
+            except (OSError, RuntimeError) as err:  # a full disk; FAISS's own errors
+                failures.append(f"{index.path.name}: {err}")
+        if failures:
+            if not self._save_failing:
+                log.error("saving the indexes failed (retried at each save; logged once until one succeeds): %s",
+                          "; ".join(failures))
+            self._save_failing = True
+        elif wrote and self._save_failing:
+            log.warning("saving the indexes succeeds again")
+            self._save_failing = False
 
     def _new_index(self, record: MapRecord) -> MapIndex:
         return MapIndex(record, self.store, self.index_folder, self.settings.search_batch,
@@ -236,10 +251,11 @@ class Retrieval:
 
     def add_place(
         self, record: MapRecord, data: bytes, pose: Pose, tags: dict[str, str], name: str = "file",
-        sensing: Sensing | None = None,
+        sensing: Sensing | None = None, job: JobProgress | None = None,
     ) -> tuple[PlaceRecord, bool]:
         """Decode, encode and durably record one place; returns it and whether it is new (not a duplicate).
-        `sensing` defaults to the map's layout and profile."""
+        `sensing` defaults to the map's layout and profile; `job`: the progress of the bulk job adding it, written
+        with the place (service/store.py add_place)."""
         self.check_model(record)
         check_pose(pose)
         sensing = sensing or Sensing.of(record)
@@ -254,7 +270,7 @@ class Retrieval:
         if existing is not None:  # a retried or resumed upload: no need to encode it again
             return existing, False
         descriptor = self.encode(decoded, sensing, name)
-        place, created = self.store.add_place(record.id, digest, pose, tags, descriptor)
+        place, created = self.store.add_place(record.id, digest, pose, tags, descriptor, job)
         index = self.index_of(record)
         index.add(place.id, descriptor)
         metrics.INDEX_SIZE.set(index.size, map=record.name)

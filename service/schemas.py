@@ -210,26 +210,42 @@ class JobError(BaseModel):
     error: str
 
 
+JOB_STATUS_DOC = ("queued, running; paused: a storage error (a full disk) stopped it, it retries by itself and goes on"
+                  " when writes succeed again (`note` says why); then done, failed (the cause is an error of line 0),"
+                  " cancelled (by POST /v1/jobs/{id}/cancel; the places it added stay), or map deleted (the map was"
+                  " deleted before the job finished; the job's record stays).")
+JobStatus = Literal["queued", "running", "paused", "done", "failed", "cancelled", "map deleted"]
+
+
 class JobOut(BaseModel):
     id: str
     map: str
     kind: Literal["places", "georeferenced"] = Field(description="places: files and places.csv; georeferenced:"
                                                      " point-cloud tiles and trajectory.csv, cut per pose.")
-    status: Literal["queued", "running", "done", "failed", "map deleted"] = Field(
-        description="map deleted: the map was deleted before the job finished (the job's record stays).")
+    status: JobStatus = Field(description=JOB_STATUS_DOC)
+    note: str | None = Field(None, description="Why a paused job waits (the storage error, naming the folder).")
     total: int = Field(description="Rows in the manifest.")
-    processed: int
-    added: int
+    processed: int = Field(description="Rows done, in archive order; never goes back, also across restarts.")
+    added: int = Field(description="Places the job added (recorded with its id); they stay if it is cancelled.")
     existing: int = Field(description="Rows whose place was already in the map (same file and pose).")
-    failed: int
+    failed: int = Field(description="Rows that failed; added + existing + failed = processed.")
     errors: list[JobError] = Field(description="The first rows that failed, with the reason.")
     starts: int = Field(description="Times the job was started; above 1 after a restart resumed it.")
     created_at: float
     finished_at: float | None
 
     @classmethod
-    def of(cls, job: JobRecord) -> JobOut:
-        return cls(id=job.id, map=job.map_name, kind=job.kind, status=job.status, total=job.total,  # type: ignore[arg-type]
-                   processed=job.processed, added=job.added, existing=job.existing, failed=job.failed,
-                   errors=[JobError(**e) for e in job.errors], starts=job.starts, created_at=job.created_at,
-                   finished_at=job.finished_at)
+    def of(cls, job: JobRecord, paused: str | None = None) -> JobOut:
+        """The job as its record has it; `paused`: the storage error a running job waits on (JobRunner.paused)."""
+        status = "paused" if paused is not None and job.status == "running" else job.status
+        return cls(id=job.id, map=job.map_name, kind=job.kind, status=status, total=job.total,  # type: ignore[arg-type]
+                   note=paused if status == "paused" else None, processed=job.processed, added=job.added,
+                   existing=job.existing, failed=job.failed, errors=[JobError(**e) for e in job.errors],
+                   starts=job.starts, created_at=job.created_at, finished_at=job.finished_at)
+
+
+class JobList(BaseModel):
+    jobs: list[JobOut] = Field(description="Newest first.")
+    total: int = Field(description="Jobs that match the filters.")
+    offset: int
+    limit: int

@@ -48,6 +48,9 @@ class Settings:
     seed_archive: Path | None = None  # a bulk archive (places.csv + files) to fill `seed_map` on first start
     seed_map: str = "demo"
     seed_modality: str = "cloud"
+    # Jobs (issue 34): a job whose last N starts each ended with the process (killed, crashed) before it made
+    # progress is ended 'failed' at its next start instead of bringing the service down again.
+    job_max_stalled_starts: int = 3
 
     @classmethod
     def from_env(cls, environ: dict[str, str] | None = None) -> Settings:

@@ -84,7 +84,8 @@ MIGRATIONS = (
     """,
     # 2 -> 3: each descriptor's checksum (`descriptor_checksum`), so a damaged row is found; the job that added a
     # place, so a job's counts are read from the record after restarts; jobs keep their record (and the map's name)
-    # when their map is deleted: the table is rebuilt without the cascading foreign key.
+    # when their map is deleted: the table is rebuilt without the cascading foreign key; a job's starts in a row that
+    # made no progress (`stalled_starts`), so a job that brings the service down on every start ends failed.
     """
     ALTER TABLE places ADD COLUMN descriptor_checksum INTEGER NOT NULL DEFAULT 0;
     UPDATE places SET descriptor_checksum = vxp_descriptor_checksum(content_hash, descriptor);
@@ -105,7 +106,8 @@ MIGRATIONS = (
         starts INTEGER NOT NULL DEFAULT 0,
         created_at REAL NOT NULL,
         finished_at REAL,
-        kind TEXT NOT NULL DEFAULT 'places'
+        kind TEXT NOT NULL DEFAULT 'places',
+        stalled_starts INTEGER NOT NULL DEFAULT 0
     );
     INSERT INTO jobs_v3 (id, map_id, map_name, archive, status, total, processed, added, existing, failed, errors,
         starts, created_at, finished_at, kind)
@@ -162,6 +164,7 @@ class PlaceRecord:
     pose: Pose
     tags: dict[str, str]
     created_at: float
+    job_id: str | None = None  # the bulk job that added it, if one did
 
 
 @dataclass(frozen=True)
@@ -170,7 +173,7 @@ class JobRecord:
     map_id: int
     map_name: str  # kept when the map is deleted
     archive: str
-    status: str  # queued, running, done, failed, map deleted
+    status: str  # one of UNFINISHED or FINISHED
     total: int
     processed: int
     added: int
@@ -181,6 +184,30 @@ class JobRecord:
     created_at: float
     finished_at: float | None
     kind: str  # 'places' (files + places.csv) or 'georeferenced' (tiles + trajectory.csv)
+    stalled_starts: int  # starts in a row that ended (the process died) before the job recorded progress
+
+
+UNFINISHED = ("queued", "running")  # a job the runner resumes at start
+FINISHED = ("done", "failed", "cancelled", "map deleted")
+
+
+@dataclass(frozen=True)
+class JobProgress:
+    """A job's counts once its first `processed` rows are done (in archive order), written to its record with the
+    place a row adds, in one transaction: a resumed job goes on from `processed` and counts no row twice."""
+
+    job_id: str
+    processed: int
+    added: int
+    existing: int
+    failed: int
+    errors: list[dict[str, Any]]
+
+    def after(self, outcome: str) -> JobProgress:
+        """The counts after one more row with this outcome ('added', 'existing' or 'failed')."""
+        counts = {"added": self.added, "existing": self.existing, "failed": self.failed}
+        counts[outcome] += 1
+        return JobProgress(self.job_id, self.processed + 1, errors=self.errors, **counts)
 
 
 def check_map_name(name: str) -> str:
@@ -354,11 +381,13 @@ class Store:
 
     def add_place(
         self, map_id: int, content_hash: str, pose: Pose, tags: dict[str, str], descriptor: np.ndarray,
-        job_id: str | None = None,
+        job: JobProgress | None = None,
     ) -> tuple[PlaceRecord, bool]:
-        """Insert a place (durable on return), recording the job that added it if any; the same content hash in the
-        same map returns the existing one."""
+        """Insert a place (durable on return); the same content hash in the same map returns the existing one. A
+        place a job adds records the job, and the job's progress (`job`, its counts with this place added) is written
+        in the same transaction."""
         blob = np.asarray(descriptor, dtype="<f4").tobytes()
+        job_id = job.job_id if job else None
         with self._write() as conn:
             if conn.execute("SELECT 1 FROM maps WHERE id = ?", (map_id,)).fetchone() is None:
                 raise NotFound(f"map {map_id} was deleted")
@@ -371,6 +400,8 @@ class Store:
                  time.time()),
             )
             created = cursor.rowcount == 1
+            if created and job is not None:
+                _write_progress(conn, job)
             row = conn.execute(
                 f"SELECT {_PLACE_COLUMNS} FROM places WHERE map_id = ? AND content_hash = ?", (map_id, content_hash)
             ).fetchone()
@@ -457,12 +488,36 @@ class Store:
             )
         return self.get_job(job_id)
 
-    def update_job(self, job_id: str, **values: Any) -> None:
-        if "errors" in values:
-            values["errors"] = json.dumps(values["errors"])
-        assignments = ", ".join(f"{key} = ?" for key in values)
+    def start_job(self, job_id: str) -> JobRecord | None:
+        """Count one more start of an unfinished job (status running); None if it is finished (cancelled, say)."""
         with self._write() as conn:
-            conn.execute(f"UPDATE jobs SET {assignments} WHERE id = ?", (*values.values(), job_id))
+            cursor = conn.execute(
+                "UPDATE jobs SET status = 'running', starts = starts + 1, stalled_starts = stalled_starts + 1"
+                f" WHERE id = ? AND status IN {UNFINISHED}", (job_id,))
+        return self.get_job(job_id) if cursor.rowcount else None
+
+    def record_progress(self, progress: JobProgress) -> None:
+        """Write a job's counts (whatever its status: a row that ends after a cancel still counts)."""
+        with self._write() as conn:
+            _write_progress(conn, progress)
+
+    def unstall_job(self, job_id: str, stalled_starts: int) -> None:
+        """Set back the stalled starts of a job stopped cleanly before it made progress (that start did not fail)."""
+        with self._write() as conn:
+            conn.execute("UPDATE jobs SET stalled_starts = ? WHERE id = ?", (stalled_starts, job_id))
+
+    def finish_job(self, job_id: str, status: str, error: str | None = None) -> bool:
+        """End an unfinished job with `status` (one of FINISHED), adding a job-wide error if given; False if it had
+        ended already (cancelled, or its map deleted, meanwhile)."""
+        with self._write() as conn:
+            row = conn.execute(f"SELECT errors FROM jobs WHERE id = ? AND status IN {UNFINISHED}",
+                               (job_id,)).fetchone()
+            if row is None:
+                return False
+            errors = json.loads(row[0]) + ([{"line": 0, "file": "", "error": error}] if error else [])
+            conn.execute("UPDATE jobs SET status = ?, errors = ?, finished_at = ? WHERE id = ?",
+                         (status, json.dumps(errors), time.time(), job_id))
+        return True
 
     def get_job(self, job_id: str) -> JobRecord:
         row = self._conn().execute("SELECT * FROM jobs WHERE id = ?", (job_id,)).fetchone()
@@ -470,12 +525,39 @@ class Store:
             raise NotFound(f"job {job_id!r} does not exist")
         return _job(row)
 
+    def list_jobs(self, map_name: str | None, statuses: tuple[str, ...], offset: int,
+                  limit: int) -> tuple[list[JobRecord], int]:
+        """Jobs newest first, of one map (by name, deleted maps included) and of the given statuses (all if none);
+        and how many match in all."""
+        where, values = ["1"], []
+        if map_name is not None:
+            where.append("map_name = ?")
+            values.append(map_name)
+        if statuses:
+            where.append(f"status IN ({','.join('?' * len(statuses))})")
+            values += statuses
+        condition = " AND ".join(where)
+        conn = self._conn()
+        total = conn.execute(f"SELECT COUNT(*) FROM jobs WHERE {condition}", values).fetchone()[0]
+        rows = conn.execute(f"SELECT * FROM jobs WHERE {condition} ORDER BY created_at DESC, id LIMIT ? OFFSET ?",
+                            (*values, limit, offset))
+        return [_job(row) for row in rows], total
+
     def unfinished_jobs(self) -> list[JobRecord]:
-        rows = self._conn().execute("SELECT * FROM jobs WHERE status IN ('queued', 'running') ORDER BY created_at")
+        rows = self._conn().execute(f"SELECT * FROM jobs WHERE status IN {UNFINISHED} ORDER BY created_at")
         return [_job(row) for row in rows]
 
 
-_PLACE_COLUMNS = "id, map_id, content_hash, northing, easting, height, yaw, timestamp, tags, created_at"
+def _write_progress(conn: sqlite3.Connection, progress: JobProgress) -> None:
+    """A job's counts; progress past its last start clears its stalled starts."""
+    conn.execute(
+        "UPDATE jobs SET processed = ?, added = ?, existing = ?, failed = ?, errors = ?,"
+        " stalled_starts = CASE WHEN ? > processed THEN 0 ELSE stalled_starts END WHERE id = ?",
+        (progress.processed, progress.added, progress.existing, progress.failed, json.dumps(progress.errors),
+         progress.processed, progress.job_id))
+
+
+_PLACE_COLUMNS = "id, map_id, content_hash, northing, easting, height, yaw, timestamp, tags, created_at, job_id"
 
 
 def _place(row: sqlite3.Row) -> PlaceRecord:
@@ -486,6 +568,7 @@ def _place(row: sqlite3.Row) -> PlaceRecord:
         pose=Pose(row["northing"], row["easting"], row["height"], row["yaw"], row["timestamp"]),
         tags=json.loads(row["tags"]),
         created_at=row["created_at"],
+        job_id=row["job_id"],
     )
 
 

@@ -37,6 +37,8 @@ _DESCRIPTIONS = {
     415: "The file's format is not recognised.",
     422: "The request or the file's content is invalid.",
     503: "The service is still loading its indexes.",
+    507: "Insufficient storage: the store's disk (or the temporary folder an archive is spooled to) is full or cannot"
+         " be written; the message names the folder. Free space and retry.",
 }
 
 
@@ -46,7 +48,7 @@ def errors(*codes: int) -> dict[int | str, dict[str, Any]]:
 
 READ_ERRORS = (401, 403, 404, 422, 503)
 BODY_ERROR = 400  # operations that read a body
-WRITE_ERRORS = (401, 403, 404, 409, 413, 415, 422, 503)
+WRITE_ERRORS = (401, 403, 404, 409, 413, 415, 422, 503, 507)
 
 # Reads are open unless VXP_READ_TOKEN is set. The spec is one document whatever the settings, so it makes the bearer
 # token optional on reads: FastAPI lists {"HTTPBearer": []} from the dependency and openapi_extra appends {} to it.

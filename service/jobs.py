@@ -219,13 +219,14 @@ class JobRunner:
                 if progress.processed == job.processed:  # this start made no progress, but did not fail either
                     self.store.unstall_job(job.id, job.stalled_starts - 1)
                 return True
-            self.paused.pop(job.id, None)
             progress, outcome = self._do(line, file, add, progress)
             metrics.JOB_PLACES.inc(outcome=outcome)
             unrecorded = 0 if outcome == "added" else unrecorded + 1
             if unrecorded >= PROGRESS_EVERY:
                 self.store.record_progress(progress)
                 unrecorded = 0
+            if not unrecorded:  # a write succeeded: a paused job goes on
+                self.paused.pop(job.id, None)
         if unrecorded:
             self.store.record_progress(progress)
         self.store.finish_job(job.id, "done")

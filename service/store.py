@@ -317,10 +317,13 @@ class Store:
             conn.execute("BEGIN IMMEDIATE")
             try:
                 yield conn
+                conn.execute("COMMIT")
             except BaseException:
-                conn.execute("ROLLBACK")
+                # A COMMIT that fails (SQLITE_FULL: a full disk) may leave the transaction open, which would refuse
+                # every later write on this connection; one SQLite rolled back itself needs no ROLLBACK.
+                if conn.in_transaction:
+                    conn.execute("ROLLBACK")
                 raise
-            conn.execute("COMMIT")
 
     def close(self) -> None:
         with self._connections_lock:

@@ -72,15 +72,17 @@ class Server:
 
 
 class Uploader(threading.Thread):
-    """Uploads place i (cloud seed i at northing i) for i = start, start+1, ... until the server dies."""
+    """Uploads place i (cloud seed i at northing i) for i = start, start+1, ... until the server dies (or `stop` is
+    set: then the last upload is acknowledged before it returns)."""
 
-    def __init__(self, url: str, start: int, acknowledged: dict[int, int]) -> None:
+    def __init__(self, url: str, start: int, acknowledged: dict[int, int], stop: threading.Event | None = None) -> None:
         super().__init__(daemon=True)
         self.url, self.next, self.acknowledged = url, start, acknowledged
+        self.stop = stop or threading.Event()
 
     def run(self) -> None:
-        with httpx.Client(base_url=self.url, headers=HEADERS, timeout=10) as client:
-            while True:
+        with httpx.Client(base_url=self.url, headers=HEADERS, timeout=30) as client:
+            while not self.stop.is_set():
                 try:
                     response = client.post("/v1/maps/m/places", files={"file": ("c.npy", npy_bytes(self.next, n=64))},
                                            data={"northing": self.next, "easting": 0.0})

@@ -129,10 +129,15 @@ def test_a_full_disk_is_507_and_a_job_pauses_then_finishes_exactly(
     assert client.get("/v1/maps/m").status_code == 200
     assert client.get(f"/v1/jobs/{job_id}").json()["status"] == "paused"  # still waiting, not failed
 
+    paused_at = client.get(f"/v1/jobs/{job_id}").json()["processed"]
     for path in disk.glob("fill*"):
         path.unlink()  # space returns: the job goes on by itself and finishes exactly
+    freed = time.monotonic()
     wait_for("the job to finish", lambda: client.get(f"/v1/jobs/{job_id}").json()["status"] in FINISHED)
     job = client.get(f"/v1/jobs/{job_id}").json()
+    print(f"disk full: job paused after {paused_at}/{ROWS} rows, {singles} single uploads got through before the"
+          f" first 507, 5 more writes 507, done {time.monotonic() - freed:.1f} s after space returned,"
+          f" counts {job['added']}/{job['existing']}/{job['failed']} of {job['total']}")
     assert (job["status"], job["processed"], job["added"], job["existing"], job["failed"], job["starts"]) == (
         "done", ROWS, ROWS, 0, 0, 1)
     assert job_places(store, job_id) == ROWS and job["errors"] == []

@@ -155,12 +155,12 @@ class JobRunner:
     def _process(self, job_id: str) -> None:
         """Start the job and run it to its end; a storage error pauses it, and it goes on from its record once writes
         succeed again (the retries are not starts)."""
-        delay, job = PAUSE_FIRST_SECONDS, None
+        delay, job, started = PAUSE_FIRST_SECONDS, None, None
         while True:
             try:
-                if job is None:
-                    job = self.store.start_job(job_id)
-                    if job is None:  # cancelled, or its map deleted, while queued
+                if started is None:
+                    job = started = self.store.start_job(job_id)
+                    if started is None:  # cancelled, or its map deleted, while queued
                         break
                     if job.stalled_starts > self.settings.job_max_stalled_starts:
                         self._fail(job_id, f"the service stopped on each of the job's last {job.stalled_starts - 1}"
@@ -171,7 +171,7 @@ class JobRunner:
                     job = self.store.get_job(job_id)
                     if job.status not in UNFINISHED:
                         break
-                if self._run(job):
+                if self._run(job, started):
                     return  # stopped with the service: the next start resumes it
                 break
             except Cancelled:
@@ -194,14 +194,17 @@ class JobRunner:
                 with self._wake:
                     self._wake.wait_for(lambda: self._stop.is_set() or self._cancelled, timeout=delay)
                 if self._stop.is_set():
+                    if started is not None:
+                        self._stopped(started)
                     return
                 delay = min(2 * delay, PAUSE_MAX_SECONDS)
         record = self.store.get_job(job_id)
         Path(record.archive).unlink(missing_ok=True)  # a finished job is not run again
         fsync_folder(self.folder)
 
-    def _run(self, job: JobRecord) -> bool:
-        """Do the job's rows from its last recorded one; True if the service is stopping (the job stays running)."""
+    def _run(self, job: JobRecord, started: JobRecord) -> bool:
+        """Do the job's rows from its last recorded one (`job`: its record now; `started`: as this start found it);
+        True if the service is stopping (the job stays running)."""
         record = self.store.get_map(self.store.map_name(job.map_id))
         # Checked again, as on submission: a restart may bring other artifacts or limits, the archive may be damaged.
         self.retrieval.check_model(record)
@@ -216,8 +219,7 @@ class JobRunner:
                     self.store.record_progress(progress)
                 if self._cancelled:
                     raise Cancelled
-                if progress.processed == job.processed:  # this start made no progress, but did not fail either
-                    self.store.unstall_job(job.id, job.stalled_starts - 1)
+                self._stopped(started)
                 return True
             progress, outcome = self._do(line, file, add, progress)
             metrics.JOB_PLACES.inc(outcome=outcome)
@@ -231,6 +233,17 @@ class JobRunner:
             self.store.record_progress(progress)
         self.store.finish_job(job.id, "done")
         return False
+
+    def _stopped(self, started: JobRecord) -> None:
+        """The service stops while the job runs: a start that made no progress did not fail either, and is not
+        counted as stalled (on a disk still full the write fails, and it is)."""
+        try:
+            if self.store.get_job(started.id).processed == started.processed:
+                self.store.unstall_job(started.id, started.stalled_starts - 1)
+        except Exception as err:
+            if not storage_fault(err):
+                raise
+            log.warning("bulk job %s: its start could not be uncounted: %s", started.id, err)
 
     def _file_steps(self, record: MapRecord, path: Path, skip: int) -> Iterator[Step]:
         """(line, file, add) per places.csv row, in archive order, from row `skip` on (the rows before are done)."""

@@ -56,6 +56,9 @@ class Settings:
     decode_memory_bytes: int = 1024 * MIB  # memory one decode may take in its worker (413 above)
     decode_budget_bytes: int = 2048 * MIB  # estimated memory of all decodes at once (more wait, then 503)
     decode_wait_seconds: float = 5.0  # how long a decode waits for room in the budget before its 503
+    # Jobs (issue 34): a job whose last N starts each ended with the process (killed, crashed) before it made
+    # progress is ended 'failed' at its next start instead of bringing the service down again.
+    job_max_stalled_starts: int = 3
 
     @classmethod
     def from_env(cls, environ: dict[str, str] | None = None) -> Settings:

@@ -24,7 +24,6 @@ import os
 import queue
 import resource
 import signal
-import struct
 import traceback
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
@@ -37,6 +36,7 @@ from PIL import Image
 from common.manifest import Camera
 from service.errors import BadInput, ServiceError, TooLarge
 from service.formats import Decoded, Limits, decode
+from service.las import check_header
 from service.profiles import decode_size, fit_image
 
 T = TypeVar("T")
@@ -50,7 +50,6 @@ IMAGE_BYTES_PER_PIXEL = 14
 CLOUD_BYTES_PER_BYTE = 8
 ASCII_BYTES_PER_BYTE = 24
 LAZ_BYTES_PER_POINT = 96  # a compressed LAS: its points are counted in the header, not in its bytes
-_LAS_COMPRESSED = 0x80  # bit 7 of the point data format byte: LAZ
 
 
 @dataclass(frozen=True)
@@ -91,12 +90,13 @@ def decode_cost(data: bytes, fit: ImageFit) -> int:
         except (OSError, SyntaxError, ValueError, ServiceError):  # the decode says why, cheaply
             return len(data)
         return max(len(data), width * height * IMAGE_BYTES_PER_PIXEL // reduction**2)
-    if data.startswith(b"LASF") and len(data) >= 111 and data[104] & _LAS_COMPRESSED:
-        # the legacy point count (LAS 1.0-1.4), and the 64-bit one of LAS 1.4, whichever is larger
-        count = struct.unpack_from("<I", data, 107)[0]
-        if data[25] >= 4 and len(data) >= 255:
-            count = max(count, struct.unpack_from("<Q", data, 247)[0])
-        return max(len(data) * CLOUD_BYTES_PER_BYTE, count * LAZ_BYTES_PER_POINT)
+    if data.startswith(b"LASF"):
+        try:
+            header = check_header(data)
+        except ValueError:  # the decode says why, cheaply
+            return len(data)
+        if header.compressed:
+            return max(len(data) * CLOUD_BYTES_PER_BYTE, header.point_count * LAZ_BYTES_PER_POINT)
     head = data[:4096]
     if head.startswith((b"ply", b"# .PCD", b"VERSION")) and b"ascii" in head.lower():
         return len(data) * ASCII_BYTES_PER_BYTE

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import threading
 
+import numpy as np
 import pytest
 
 from service.admission import Admission
@@ -72,3 +73,21 @@ def test_a_patient_holder_waits_for_room_instead_of_503() -> None:
         assert not admitted.wait(0.2)  # still waiting, not refused
     waiter.join(timeout=30)
     assert admitted.is_set()
+
+
+def test_a_compressed_las_costs_the_points_its_header_announces() -> None:
+    import struct
+
+    from common.manifest import Camera
+    from service.decoding import CLOUD_BYTES_PER_BYTE, LAZ_BYTES_PER_POINT, ImageFit, decode_cost
+    from tests.service.formats_util import las_bytes
+
+    identity = tuple(tuple(float(i == j) for j in range(4)) for i in range(4))
+    fit = ImageFit(32, 24, Camera(32, 24, 0.5, 0.5, 0.5, 0.5, identity))
+    points = np.random.default_rng(0).uniform(0, 10, (100, 4))
+    laz = bytearray(las_bytes(points, compress=True))
+    assert decode_cost(bytes(laz), fit) == max(len(laz) * CLOUD_BYTES_PER_BYTE, 100 * LAZ_BYTES_PER_POINT)
+    struct.pack_into("<I", laz, 107, 50_000_000)  # a compressed file's point count cannot be checked by its size
+    assert decode_cost(bytes(laz), fit) == 50_000_000 * LAZ_BYTES_PER_POINT
+    plain = las_bytes(points)
+    assert decode_cost(plain, fit) == len(plain) * CLOUD_BYTES_PER_BYTE

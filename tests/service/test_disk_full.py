@@ -114,14 +114,24 @@ def test_a_full_disk_is_507_and_a_job_pauses_then_finishes_exactly(
         assert answer.status_code == 201 and singles < 100, answer.text
         singles += 1
     assert str(store) in answer.json()["error"] and "free space" in answer.json()["error"]
-    # Every write is 507, naming the folder; reads still answer.
-    for answer in (add_place(client, 2),
-                   client.post("/v1/maps", json={"name": "other", "modality": "cloud"}, headers=admin()),
-                   client.delete("/v1/maps/m/places/1", headers=admin()),
-                   submit(client, tar_archive({"c.npy": npy_bytes(3), "places.csv": b"file,northing,easting\n"
-                                                                                   b"c.npy,1,2\n"}))):
-        assert answer.status_code == 507, answer.text
-        assert str(store) in answer.json()["error"] and "free space" in answer.json()["error"]
+    # Each other write is 507 naming the folder, or done where it still fits in pages SQLite already holds (a map's
+    # row is smaller than a place's); never a 500. Reads still answer.
+    writes = {
+        "place": (lambda: add_place(client, 2), 201),
+        "map": (lambda: client.post("/v1/maps", json={"name": "other", "modality": "cloud"}, headers=admin()), 201),
+        "delete": (lambda: client.delete("/v1/maps/m/places/1", headers=admin()), 204),
+        "job": (lambda: submit(client, tar_archive({"c.npy": npy_bytes(3), "places.csv": b"file,northing,easting\n"
+                                                                                          b"c.npy,1,2\n"})), 202),
+    }
+    done = set()
+    for what, (write, success) in writes.items():
+        answer = write()
+        assert answer.status_code in (success, 507), (what, answer.text)
+        if answer.status_code == 507:
+            assert str(store) in answer.json()["error"] and "free space" in answer.json()["error"]
+        else:
+            done.add(what)
+    print(f"disk full: writes still done after the first 507: {sorted(done) or 'none'}")
     spooled = submit(client, tar_archive({"big.bin": os.urandom(2 * MIB), "c.npy": npy_bytes(3),
                                           "places.csv": b"file,northing,easting\nc.npy,1,2\n"}, mode="w"))
     assert spooled.status_code == 507, spooled.text
@@ -141,9 +151,9 @@ def test_a_full_disk_is_507_and_a_job_pauses_then_finishes_exactly(
     assert (job["status"], job["processed"], job["added"], job["existing"], job["failed"], job["starts"]) == (
         "done", ROWS, ROWS, 0, 0, 1)
     assert job_places(store, job_id) == ROWS and job["errors"] == []
-    assert client.get("/v1/maps/m").json()["size"] == ROWS + 1 + singles
-    assert add_place(client, 2).status_code == 201
-    assert archives(store) == []
+    assert client.get("/v1/maps/m").json()["size"] == ROWS + 1 + singles + ("place" in done) - ("delete" in done)
+    assert add_place(client, 2).status_code == (200 if "place" in done else 201)
+    wait_for("every job's archive to be deleted", lambda: archives(store) == [])  # one accepted on the full disk too
 
 
 def test_the_index_save_thread_survives_a_full_disk_and_shutdown_completes(

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import shutil
 import sqlite3
+from contextlib import closing
 from pathlib import Path
 
 import numpy as np
@@ -23,20 +24,26 @@ TOWN_DAY_PROFILES = {1: {}, 2: {"lidar_to_encoder": [[0.0, -1.0, 0.0, 0.0], [1.0
 ALL_PLACES = "SELECT id, map_id, content_hash, northing, tags, descriptor FROM places ORDER BY id"
 
 
+def _read_only(path: Path) -> sqlite3.Connection:
+    """A connection that writes nothing beside the file: no -wal or -shm appears next to a committed fixture while a
+    test running beside this one copies its folder."""
+    return sqlite3.connect(f"file:{path}?immutable=1", uri=True)
+
+
 def _schema(path: Path) -> list[tuple[str, str]]:
-    with sqlite3.connect(path) as conn:
+    with closing(_read_only(path)) as conn:
         rows = conn.execute("SELECT name, sql FROM sqlite_master WHERE sql IS NOT NULL ORDER BY name").fetchall()
     return [(name, " ".join(sql.split())) for name, sql in rows]
 
 
 def _old_store(tmp_path: Path, version: int = 1) -> Path:
     folder = tmp_path / f"store_v{version}"
-    shutil.copytree(OLD_STORES[version], folder)
+    shutil.copytree(OLD_STORES[version], folder, ignore=shutil.ignore_patterns("*-wal", "*-shm"))
     return folder
 
 
 def test_the_fixture_is_a_version_1_store() -> None:
-    with sqlite3.connect(OLD_STORES[1] / "vxp.sqlite3") as conn:
+    with closing(_read_only(OLD_STORES[1] / "vxp.sqlite3")) as conn:
         assert conn.execute("PRAGMA user_version").fetchone()[0] == 0
         assert schema_version(conn) == 1
         columns = [row[1] for row in conn.execute("PRAGMA table_info(maps)")]
@@ -44,7 +51,7 @@ def test_the_fixture_is_a_version_1_store() -> None:
 
 
 def test_the_second_fixture_is_a_version_2_store() -> None:
-    with sqlite3.connect(OLD_STORES[2] / "vxp.sqlite3") as conn:
+    with closing(_read_only(OLD_STORES[2] / "vxp.sqlite3")) as conn:
         assert schema_version(conn) == 2
         columns = [row[1] for row in conn.execute("PRAGMA table_info(places)")]
     assert "descriptor_checksum" not in columns
@@ -85,9 +92,9 @@ def test_a_migrated_store_has_each_descriptors_checksum_and_keeps_jobs_of_a_dele
     store = Store(folder)
     try:
         images = store.get_map("town-images")
-        (job_id,) = [row[0] for row in sqlite3.connect(folder / "vxp.sqlite3").execute("SELECT id FROM jobs")]
+        (job,) = store.list_jobs("town-images", (), 0, 10)[0]
         store.delete_map(images.id)
-        job = store.get_job(job_id)  # version 2 deleted a map's jobs with it
+        job = store.get_job(job.id)  # version 2 deleted a map's jobs with it
         assert (job.map_name, job.status, job.added) == ("town-images", "done", 4)
     finally:
         store.close()

@@ -91,9 +91,11 @@ def test_a_full_disk_is_507_and_a_job_pauses_then_finishes_exactly(
     disk = tmpfs(tmp_path / "disk", "8m")
     spool = disk / "tmp"
     spool.mkdir()
-    monkeypatch.setattr(tempfile, "tempdir", str(spool))  # where Starlette spools an upload past max_body_bytes
     store = disk / "store"
     client = make_client(store=str(store), max_body_bytes=str(MIB), index_save_seconds="0.1")
+    # Where Starlette spools an upload past max_body_bytes; set after the start, as the decode workers' forkserver
+    # (one per process, for every later test too) puts its socket in the temporary folder of its start.
+    monkeypatch.setattr(tempfile, "tempdir", str(spool))
     make_map(client, "m", "cloud")
     assert add_place(client, 1).status_code == 201
     archive = job_archive()

@@ -31,8 +31,8 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "bench": (
         "vxp.bench",
         (
-            "run a benchmark (synthetic, training, encoders, service, jpeg, georef, sensitivity, sparse, gpu)"
-            " and write its report under benchmarks/"
+            "run a benchmark (synthetic, training, encoders, service, faults, jpeg, georef, sensitivity, sparse,"
+            " gpu) and write its report under benchmarks/"
         ),
     ),
     "export": ("export.cli", "turn a trained run into the artifact folder the service loads, checking parity"),

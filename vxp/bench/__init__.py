@@ -1,5 +1,5 @@
-"""`vxp bench synthetic|training|encoders|service|jpeg|georef|sensitivity|sparse|gpu`: the benchmarks, each a
-script that writes a report under benchmarks/.
+"""`vxp bench synthetic|training|encoders|service|faults|jpeg|georef|sensitivity|sparse|gpu`: the benchmarks, each
+a script that writes a report under benchmarks/.
 
 The drivers sit outside the runtime packages (they import whatever they measure); a driver's module is imported only
 when it is chosen, so `vxp bench service` never loads the training code.
@@ -22,6 +22,11 @@ BENCHMARKS: dict[str, tuple[str, str]] = {
         "vxp.bench.encoders", "CPU speed of the exported encoders: eager vs ONNX Runtime / TorchScript, int8, threads"
     ),
     "service": ("vxp.bench.service", "FAISS search and HTTP query latency of the retrieval service"),
+    "faults": (
+        "vxp.bench.faults",
+        "what hostile and costly inputs cost the service: huge headers, lying LAS headers, slow and large decodes,"
+        " a gzip bomb, integrity checks",
+    ),
     "georef": ("vxp.bench.georef", "retrieval from a georeferenced LAZ map of a synthetic town vs per-scan maps"),
     "sensitivity": (
         "vxp.bench.sensitivity",

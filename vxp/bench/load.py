@@ -16,6 +16,7 @@ from __future__ import annotations
 import asyncio
 import io
 import os
+import socket
 import subprocess
 import sys
 import tempfile
@@ -156,6 +157,13 @@ def bare_ms(artifacts: Path, files: dict[str, list[bytes]], settings: Settings, 
         out[kind] = (1e3 * float(np.median(decodes)), 1e3 * float(np.median(encodes)))
     encoders.close()
     return out
+
+
+def free_port() -> int:
+    """A loopback port free now, for a server started next."""
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return sock.getsockname()[1]
 
 
 @contextmanager

@@ -17,7 +17,6 @@ import argparse
 import io
 import json
 import os
-import socket
 import subprocess
 import sys
 import tempfile
@@ -41,6 +40,7 @@ from vxp.bench.load import (
     PATHS,
     bare_ms,
     fill_map,
+    free_port,
     image_size,
     local_server,
     measure,
@@ -134,12 +134,6 @@ def faiss_rows(sizes: list[int], dim: int, queries: int) -> list[dict[str, objec
     return rows
 
 
-def _free_port() -> int:
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        return sock.getsockname()[1]
-
-
 def http_rows(artifacts: Path, http_queries: int, clients: int) -> list[dict[str, object]]:
     """Latency and throughput over loopback against a fresh server process with a 200-place cloud map."""
     import httpx
@@ -165,7 +159,7 @@ def http_rows(artifacts: Path, http_queries: int, clients: int) -> list[dict[str
     headers = {"Authorization": f"Bearer {token}"}
     with tempfile.TemporaryDirectory(prefix="vxp-bench-") as store:
         # A separate process, so the clients' threads do not share the server's interpreter lock.
-        port = _free_port()
+        port = free_port()
         url = f"http://127.0.0.1:{port}"
         env = {**os.environ, "VXP_ADMIN_TOKEN": token}
         server = subprocess.Popen([sys.executable, "-m", "service", "--artifacts", str(artifacts), "--store", store,
@@ -282,7 +276,7 @@ def run_http(args: argparse.Namespace) -> int:
             # the settings the path's server reads, parsed as the server parses them
             settings = Settings.from_env({**os.environ, **env, "VXP_ARTIFACTS": str(args.artifacts), "VXP_STORE": "."})
             threads[path] = settings.threads
-            with local_server(args.artifacts, env, _free_port()) as (url, pid):
+            with local_server(args.artifacts, env, free_port()) as (url, pid):
                 fill_map(url, args.map, args.places)
                 results[path] = measure(url, args.kinds, files, manifest.descriptor_dim, args.map, args.clients,
                                         args.seconds, args.lone, pid)

@@ -41,7 +41,7 @@ from service.profiles import decode_size, fit_image
 
 T = TypeVar("T")
 
-# Peak memory of a decode per unit of its input, measured with benchmarks/decode_faults.py (a worker's peak RSS
+# Peak memory of a decode per unit of its input, measured ad hoc with the pool (a worker's peak RSS
 # minus its RSS at rest): an image about this many bytes per pixel decoded (PNG 7000 x 7000 RGB, fitted: PIL's
 # 4-byte bitmap, the RGB array, the resize's copy); a binary point file (npy, .bin, binary PLY and PCD, LAS) about
 # this many bytes per byte of the file (the bytes sent to the worker, the parsed table, the float64 cloud), an ASCII

@@ -4,14 +4,13 @@ with a read token, /metrics, the details of /v1/ready and Server-Timing are only
 from __future__ import annotations
 
 import asyncio
-import contextlib
-import socket
 from pathlib import Path
 
 import pytest
 
 from tests.service.conftest import ADMIN, READER, npy_bytes
 from tests.service.test_durability import Server
+from vxp.bench.faults import exchange
 
 BOUNDARY = "vxpboundary"
 CHUNK = 64 * 1024
@@ -86,19 +85,6 @@ def server(artifacts: Path, tmp_path_factory: pytest.TempPathFactory):
     running.start()
     yield running
     running.stop()
-
-
-def exchange(url: str, request: bytes, timeout: float = 30.0) -> bytes:
-    """Send raw bytes (as far as the server takes them) and return what it answers before it closes or pauses."""
-    host, port = url.removeprefix("http://").split(":")
-    with socket.create_connection((host, int(port)), timeout=timeout) as sock:
-        with contextlib.suppress(BrokenPipeError, ConnectionResetError):
-            sock.sendall(request)  # a server that stops reading closes: its answer, if any, is read below
-        answer = b""
-        with contextlib.suppress(ConnectionResetError):
-            while b"\r\n\r\n" not in answer and (data := sock.recv(65536)):
-                answer += data
-        return answer
 
 
 def test_an_anonymous_upload_is_refused_before_its_body_is_sent(server) -> None:

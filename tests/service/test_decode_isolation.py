@@ -13,7 +13,6 @@ import os
 import signal
 import subprocess
 import sys
-import tarfile
 import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
@@ -26,6 +25,7 @@ from PIL import Image
 from service.archives import list_members
 from tests.service.conftest import ADMIN, png_bytes
 from tests.service.test_durability import Server
+from vxp.bench.faults import gzip_bomb, memory
 
 HEADERS = {"Authorization": f"Bearer {ADMIN}"}
 MIB = 1 << 20
@@ -81,16 +81,6 @@ def test_a_decode_over_the_whole_budget_is_413_naming_it(make_client) -> None:
     assert "huge.png" in response.json()["error"] and "VXP_DECODE_BUDGET_BYTES" in response.json()["error"]
 
 
-def _status(pid: int) -> dict[str, int]:
-    """VmRSS and VmHWM (peak RSS) of a process, in bytes."""
-    values = {}
-    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-        key, _, rest = line.partition(":")
-        if key in ("VmRSS", "VmHWM"):
-            values[key] = int(rest.split()[0]) * 1024
-    return values
-
-
 def test_eight_concurrent_7000_pixel_pngs_stay_inside_the_budget(artifacts: Path, tmp_path: Path) -> None:
     """Each costs some 650 MiB to decode; decoded in the server's threads, eight of them took GiBs (issue item 6).
     In workers, under a 1 GiB budget, the server's own peak RSS stays below its baseline plus the budget, and every
@@ -103,14 +93,14 @@ def test_eight_concurrent_7000_pixel_pngs_stay_inside_the_budget(artifacts: Path
         assert server.process is not None
         with httpx.Client(base_url=server.url, timeout=120) as client:
             assert encode(client, png_bytes(0)).status_code == 200
-            baseline = _status(server.process.pid)["VmRSS"]
+            baseline = memory(server.process.pid)["VmRSS"]
             data = big_png()
             with ThreadPoolExecutor(8) as threads:
                 responses = list(threads.map(lambda _: encode(client, data), range(8)))
         assert all(r.status_code in (200, 503) for r in responses), [r.text for r in responses]
         assert any(r.status_code == 200 for r in responses)
         assert all("retry-after" in r.headers for r in responses if r.status_code == 503)
-        assert _status(server.process.pid)["VmHWM"] < baseline + budget
+        assert memory(server.process.pid)["VmHWM"] < baseline + budget
     finally:
         server.stop()
 
@@ -149,32 +139,10 @@ def test_sigterm_during_a_stuck_decode_ends_the_server(artifacts: Path, tmp_path
     assert not isinstance(answer, httpx.Response) or answer.status_code == 422, answer
 
 
-def _bomb(path: Path, zeros: int) -> Path:
-    """A tar.gz of a valid places.csv and one member of `zeros` zero bytes (gzip packs them some 1000 to 1)."""
-
-    class Zeros:
-        left = zeros
-
-        def read(self, size: int) -> bytes:
-            size = min(size, self.left)
-            self.left -= size
-            return bytes(size)
-
-    with tarfile.open(path, "w:gz", compresslevel=1) as archive:
-        manifest = b"file,northing,easting\nzeros.npy,0,0\n"
-        info = tarfile.TarInfo("places.csv")
-        info.size = len(manifest)
-        archive.addfile(info, io.BytesIO(manifest))
-        info = tarfile.TarInfo("zeros.npy")
-        info.size = zeros
-        archive.addfile(info, Zeros())  # type: ignore[arg-type]
-    return path
-
-
 def test_a_gzip_bomb_is_refused_at_its_listing(make_client, tmp_path: Path) -> None:
     """256 MiB of zeros in an archive of a few hundred KB: within the unpacked limit (8 GiB), but the listing would
     decompress it all in the request; it is refused at the member's header instead."""
-    bomb = _bomb(tmp_path / "bomb.tar.gz", 256 * MIB)
+    bomb = gzip_bomb(tmp_path / "bomb.tar.gz", 256 * MIB)
     assert bomb.stat().st_size < 2 * MIB
     with pytest.raises(Exception, match="times its size"):
         list_members(bomb, 100_000, 8192 * MIB)

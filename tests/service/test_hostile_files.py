@@ -25,6 +25,7 @@ import pytest
 from tests.service.conftest import ADMIN, cloud_array
 from tests.service.formats_util import las_bytes, npy_of, ply_bytes
 from tests.service.test_durability import Server
+from vxp.bench.faults import MIB, memory, vlr_bomb
 
 BOUND_S = 30  # generous: each refusal takes milliseconds; a parser that obeys the header never answers
 REPOSITORY = Path(__file__).resolve().parents[2]
@@ -76,11 +77,6 @@ def patched(data: bytearray, offset: int, fmt: str, *values: object) -> bytes:
     return bytes(data)
 
 
-def vlr_bomb() -> bytes:
-    """The issue's file: a 3 KB LAS whose header announces 0xFFFFFFFF VLRs."""
-    return patched(las(), 100, "<I", 0xFFFFFFFF)
-
-
 @pytest.mark.parametrize(("data", "problem"), [
     (vlr_bomb(), r"announces 4294967295 VLRs"),
     (patched(las(compress=True), 100, "<I", 0xFFFFFFFF), r"announces 4294967295 VLRs"),
@@ -128,13 +124,6 @@ def test_a_truncated_npy_is_refused(tmp_path: Path) -> None:
     assert answer.startswith("422 hostile.npy is not a valid NPY point cloud: the header announces shape"), answer
 
 
-def _rss_mib(pid: int) -> float:
-    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-        if line.startswith("VmRSS:"):
-            return int(line.split()[1]) / 1024
-    raise AssertionError("no VmRSS")
-
-
 @pytest.fixture
 def server(artifacts: Path, tmp_path: Path):
     served = Server(artifacts, tmp_path / "store", tmp_path / "server.log")
@@ -152,7 +141,7 @@ def test_the_vlr_bomb_is_answered_4xx_on_every_upload_path_in_bounded_time_and_m
         good = las_bytes(cloud_array(1).astype(np.float64))
         assert client.post("/v1/encode", files={"file": ("good.las", good)}).status_code == 200  # warm-up
         assert server.process is not None
-        before = _rss_mib(server.process.pid)
+        before = memory(server.process.pid)["VmRSS"] / MIB
         requests = [("/v1/encode", {}, {}), ("/v1/maps/m/query", {}, {}),
                     ("/v1/maps/m/places", {"northing": "1", "easting": "2"}, headers)]
         for path, form, auth in requests:
@@ -160,4 +149,4 @@ def test_the_vlr_bomb_is_answered_4xx_on_every_upload_path_in_bounded_time_and_m
             assert answer.status_code == 422, (path, answer.text)
             assert "bomb.las is not a valid LAS point cloud" in answer.json()["error"], answer.text
             assert "4294967295 VLRs" in answer.json()["error"], answer.text
-        assert _rss_mib(server.process.pid) - before <= 50  # MiB: the issue's target
+        assert memory(server.process.pid)["VmRSS"] / MIB - before <= 50  # MiB: the issue's target

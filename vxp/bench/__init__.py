@@ -24,8 +24,10 @@ BENCHMARKS: dict[str, tuple[str, str]] = {
     "service": ("vxp.bench.service", "FAISS search and HTTP query latency of the retrieval service"),
     "faults": (
         "vxp.bench.faults",
-        "what hostile and costly inputs cost the service: huge headers, lying LAS headers, slow and large decodes,"
-        " a gzip bomb, integrity checks",
+        (
+            "what hostile and costly inputs cost the service: huge headers, lying LAS headers, slow and large"
+            " decodes, a gzip bomb, integrity checks"
+        ),
     ),
     "georef": ("vxp.bench.georef", "retrieval from a georeferenced LAZ map of a synthetic town vs per-scan maps"),
     "sensitivity": (

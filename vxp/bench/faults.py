@@ -39,12 +39,15 @@ from collections.abc import Callable, Iterator
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
+import faiss
 import numpy as np
 from PIL import Image
 
 from common.report import command, relative, table, write_report
 from service.encoders import load_manifest
+from service.index import MapIndex, index_ids
 from service.settings import Settings
+from service.store import Store, descriptor_checksum
 from vxp.bench import machine
 from vxp.bench.load import TOKEN, free_port, local_server
 
@@ -104,8 +107,9 @@ def png(pixels: np.ndarray | Image.Image) -> bytes:
     return buffer.getvalue()
 
 
-def gzip_bomb(path: Path, size: int = BOMB_BYTES) -> None:
-    """A tar.gz of one member of `size` zero bytes and a places.csv naming it, streamed (never held whole)."""
+def gzip_bomb(path: Path, size: int = BOMB_BYTES) -> Path:
+    """A tar.gz of a valid places.csv and one member of `size` zero bytes, streamed (never held whole); gzip's
+    default level packs the zeros some 1000 to 1."""
 
     class Zeros:
         left = size
@@ -116,13 +120,14 @@ def gzip_bomb(path: Path, size: int = BOMB_BYTES) -> None:
             return bytes(n)
 
     with tarfile.open(path, "w:gz") as archive:
-        info = tarfile.TarInfo("zeros.npy")
-        info.size = size
-        archive.addfile(info, Zeros())  # type: ignore[arg-type]
         manifest = b"file,northing,easting\nzeros.npy,0,0\n"
         info = tarfile.TarInfo("places.csv")
         info.size = len(manifest)
         archive.addfile(info, io.BytesIO(manifest))
+        info = tarfile.TarInfo("zeros.npy")
+        info.size = size
+        archive.addfile(info, Zeros())  # type: ignore[arg-type]
+    return path
 
 
 # --- measuring ----------------------------------------------------------------------------------------------------
@@ -258,7 +263,7 @@ def deadline(args: argparse.Namespace) -> dict[str, object]:
     for seconds in (SHORT_DEADLINE_S, Settings.decode_seconds):
         with server(args.artifacts, decode_seconds=str(seconds)) as (url, pid), client_for(url) as client:
             encode(client, png(np.zeros((48, 64, 3), np.uint8)), "warm.png").raise_for_status()
-            before = memory(pid)["VmRSS"]
+            before, tree_before = memory(pid)["VmRSS"], tree_rss(pid)
             with sampled_peak(pid) as peak:
                 start = time.perf_counter()
                 response = encode(client, data, "slow.ply")
@@ -267,7 +272,8 @@ def deadline(args: argparse.Namespace) -> dict[str, object]:
             after_tree = tree_rss(pid)
             rows.append({"decode_seconds": seconds, "status": response.status_code, "seconds": took,
                          "message": error_text(response) if response.status_code != 200 else "",
-                         "rss_before": before, "rss_after": after, "tree_peak": peak[0], "tree_after": after_tree,
+                         "rss_before": before, "rss_after": after, "tree_before": tree_before, "tree_peak": peak[0],
+                         "tree_after": after_tree,
                          "next": encode(client, png(np.zeros((48, 64, 3), np.uint8)), "next.png").status_code})
     return {"bytes": len(data), "points": PLY_POINTS, "rows": rows}
 
@@ -277,7 +283,7 @@ def png8(args: argparse.Namespace) -> dict[str, object]:
     for workers in (str(Settings.decode_workers), "0"):
         with server(args.artifacts, decode_workers=workers) as (url, pid), client_for(url) as client:
             encode(client, png(np.zeros((48, 64, 3), np.uint8)), "warm.png").raise_for_status()
-            baseline = memory(pid)["VmRSS"]
+            baseline, tree_baseline = memory(pid)["VmRSS"], tree_rss(pid)
             reset_peak(pid)
             with sampled_peak(pid) as peak, ThreadPoolExecutor(PNG_CLIENTS) as threads:
                 start = time.perf_counter()
@@ -286,7 +292,8 @@ def png8(args: argparse.Namespace) -> dict[str, object]:
             rows.append({"workers": int(workers), "answers": answers([r.status_code for r in responses]),
                          "retry_after": all("retry-after" in r.headers for r in responses if r.status_code == 503),
                          "seconds": took, "baseline": baseline, "peak": memory(pid)["VmHWM"],
-                         "after": memory(pid)["VmRSS"], "tree_peak": peak[0]})
+                         "after": memory(pid)["VmRSS"], "tree_baseline": tree_baseline,
+                         "tree_peak": peak[0]})
     return {"bytes": len(data), "budget": Settings.decode_budget_bytes, "rows": rows}
 
 
@@ -318,8 +325,7 @@ def overhead(args: argparse.Namespace) -> dict[str, object]:
 
 def bomb(args: argparse.Namespace) -> dict[str, object]:
     with tempfile.TemporaryDirectory(prefix="vxp-bomb-") as folder:
-        path = Path(folder) / "bomb.tar.gz"
-        gzip_bomb(path)
+        path = gzip_bomb(Path(folder) / "bomb.tar.gz")
         with server(args.artifacts) as (url, _), client_for(url) as client:
             client.post("/v1/maps", json={"name": "m", "modality": "cloud"}, headers=ADMIN).raise_for_status()
             start = time.perf_counter()
@@ -332,11 +338,6 @@ def bomb(args: argparse.Namespace) -> dict[str, object]:
 
 def integrity(args: argparse.Namespace) -> dict[str, object]:
     """The checksums' cost: verified reads and loads against plain ones, best of 3 to 5 on the same data."""
-    import faiss
-
-    from service.index import MapIndex, index_ids
-    from service.store import Store, descriptor_checksum
-
     dim = load_manifest(args.artifacts).descriptor_dim
     with tempfile.TemporaryDirectory(prefix="vxp-integrity-") as tmp:
         store = Store(Path(tmp) / "store")
@@ -433,10 +434,11 @@ def section(name: str, r: dict) -> list[str]:
                  " under a short VXP_DECODE_SECONDS and under the default; server RSS before and after, the server"
                  " and its decode workers together (sampled), and the status of the next request."), "",
                 *table(["VXP_DECODE_SECONDS", "answer", "time", "server RSS before", "after",
-                        "server + workers peak", "after", "next request"],
+                        "server + workers before", "peak", "after", "next request"],
                        [[f"{row['decode_seconds']:g}", row["status"], f"{row['seconds']:.2f} s",
-                         mib(row["rss_before"]), mib(row["rss_after"]), mib(row["tree_peak"]),
-                         mib(row["tree_after"]), row["next"]] for row in r["rows"]], align="lrrrrrrr"),
+                         mib(row["rss_before"]), mib(row["rss_after"]), mib(row["tree_before"]),
+                         mib(row["tree_peak"]), mib(row["tree_after"]), row["next"]] for row in r["rows"]],
+                       align="lrrrrrrrr"),
                 "", *[f"- {row['decode_seconds']:g} s: `{row['message']}`" for row in r["rows"] if row["message"]]]
     if name == "png8":
         return [f"## {PNG_CLIENTS} concurrent {PNG_SIDE} x {PNG_SIDE} PNGs", "",
@@ -444,10 +446,11 @@ def section(name: str, r: dict) -> list[str]:
                  f" bytes), VXP_DECODE_BUDGET_BYTES {mib(r['budget'])} (the default); the server's RSS before, its"
                  " peak (VmHWM) and after, and the server with its decode workers (sampled)."), "",
                 *table(["VXP_DECODE_WORKERS", "answers", "503s with Retry-After", "time", "server RSS before",
-                        "server peak", "after", "server + workers peak"],
+                        "server peak", "after", "server + workers before", "peak"],
                        [[row["workers"], row["answers"], "yes" if row["retry_after"] else "no",
                          f"{row['seconds']:.2f} s", mib(row["baseline"]), mib(row["peak"]), mib(row["after"]),
-                         mib(row["tree_peak"])] for row in r["rows"]], align="rllrrrrr")]
+                         mib(row["tree_baseline"]), mib(row["tree_peak"])] for row in r["rows"]],
+                       align="rllrrrrrr")]
     if name == "overhead":
         workers, bare = r["settings"]
         return ["## What decoding in a worker costs a request", "",

@@ -41,8 +41,8 @@ from service.profiles import decode_size, fit_image
 
 T = TypeVar("T")
 
-# Peak memory of a decode per unit of its input, measured ad hoc with the pool (a worker's peak RSS
-# minus its RSS at rest): an image about this many bytes per pixel decoded (PNG 7000 x 7000 RGB, fitted: PIL's
+# Peak memory of a decode per unit of its input, measured with the pool (benchmarks/service-faults.md: a worker's
+# peak RSS minus its RSS at rest): an image about this many bytes per pixel decoded (PNG 7000 x 7000 RGB, fitted: PIL's
 # 4-byte bitmap, the RGB array, the resize's copy); a binary point file (npy, .bin, binary PLY and PCD, LAS) about
 # this many bytes per byte of the file (the bytes sent to the worker, the parsed table, the float64 cloud), an ASCII
 # one (PLY, PCD: a string per number) more.

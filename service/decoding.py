@@ -21,6 +21,7 @@ from __future__ import annotations
 import io
 import multiprocessing
 import os
+import pickle
 import queue
 import resource
 import signal
@@ -168,7 +169,7 @@ class DecodePool:
                 raise BadInput(f"decoding {name} took longer than {self.seconds:g} s (VXP_DECODE_SECONDS); it was"
                                " stopped")
             try:
-                outcome, value = worker.conn.recv()
+                outcome, value = _receive(worker.conn)
             except (EOFError, OSError):  # the worker died: the cap's doing, or a parser's crash on the file
                 worker.kill()
                 raise TooLarge(f"decoding {name} stopped its worker ({_death(worker.process.exitcode)}): it needs"
@@ -189,6 +190,28 @@ class DecodePool:
                 worker.kill()
                 self._all.discard(worker)
                 self._idle.put(self._start())
+
+
+def _send(conn: Connection, value: object) -> None:
+    """Send `value` with its arrays' bytes out of band (pickle protocol 5): a decoded cloud's array goes through the
+    pipe as it lies in memory, where a plain send would copy it into a pickle first (and the receiver out of one)."""
+    buffers: list[pickle.PickleBuffer] = []
+    head = pickle.dumps(value, protocol=5, buffer_callback=buffers.append)
+    raws = [buffer.raw() for buffer in buffers]
+    conn.send((head, [raw.nbytes for raw in raws]))
+    for raw in raws:
+        conn.send_bytes(raw)
+
+
+def _receive(conn: Connection) -> Any:
+    """What _send sent; each array in a writable buffer of its own."""
+    head, sizes = conn.recv()
+    buffers = []
+    for size in sizes:
+        buffer = bytearray(size)
+        conn.recv_bytes_into(buffer)
+        buffers.append(buffer)
+    return pickle.loads(head, buffers=buffers)
 
 
 def _death(exitcode: int | None) -> str:
@@ -217,9 +240,9 @@ def _serve(conn: Connection, memory_bytes: int) -> None:
         except Exception:  # noqa: BLE001 - a bug: sent back, the server logs it as an internal error
             reply = ("failed", traceback.format_exc())
         try:
-            conn.send(reply)
+            _send(conn, reply)
         except MemoryError:
-            conn.send(("memory", None))
+            _send(conn, ("memory", None))
 
 
 def _address_space() -> int:

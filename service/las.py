@@ -12,8 +12,8 @@ scales are finite and non-zero and the offsets finite. LAZ packs its points, so 
 Units: the CRS is read from the OGC WKT VLR (LASF_Projection 2112; preferred, as laspy prefers it) or the GeoTIFF
 GeoKeyDirectory (LASF_Projection 34735: ProjLinearUnitsGeoKey 3076, VerticalUnitsGeoKey 4099). Metres, feet and
 US survey feet (EPSG units 9001, 9002, 9003) are known; a unit this module does not know is refused rather than
-taken as metres. An EPSG code alone (ProjectedCSTypeGeoKey without a units key) is not resolved: without a CRS
-database its unit is unknown here, and it is taken as metres.
+taken as metres. An EPSG code alone (ProjectedCSTypeGeoKey without a units key) is resolved through the EPSG
+database pyproj ships (a US state plane zone in US survey feet, say); a code it does not know is refused.
 """
 
 from __future__ import annotations
@@ -33,7 +33,8 @@ _HEADER_SIZES = {0: 227, 1: 227, 2: 227, 3: 235, 4: 375, 5: 393}  # the smallest
 _POINT_SIZES = (20, 28, 26, 34, 57, 63, 30, 36, 38, 59, 67)  # record bytes of point formats 0..10
 PROJECTION = "LASF_Projection"
 WKT_RECORD, GEOKEYS_RECORD = 2112, 34735
-PROJ_LINEAR_UNITS, VERTICAL_UNITS = 3076, 4099
+PROJECTED_CS_TYPE, PROJ_LINEAR_UNITS, VERTICAL_UNITS = 3072, 3076, 4099
+USER_DEFINED = 32767  # a GeoKey value: the CRS is described by other keys, not by an EPSG code
 UNITS = {9001: ("metre", 1.0), 9002: ("foot", 0.3048), 9003: ("US survey foot", 1200 / 3937)}
 
 
@@ -141,8 +142,31 @@ def _geokey_units(payload: bytes) -> tuple[Unit, Unit]:
         key, location, _, value = shorts[i:i + 4]
         if location == 0:  # the value is in the entry itself (units are always so)
             keys[key] = value
-    return (_epsg_unit(keys.get(PROJ_LINEAR_UNITS, 9001), "ProjLinearUnitsGeoKey"),
-            _epsg_unit(keys.get(VERTICAL_UNITS, keys.get(PROJ_LINEAR_UNITS, 9001)), "VerticalUnitsGeoKey"))
+    if PROJ_LINEAR_UNITS in keys:
+        horizontal = _epsg_unit(keys[PROJ_LINEAR_UNITS], "ProjLinearUnitsGeoKey")
+    elif keys.get(PROJECTED_CS_TYPE, USER_DEFINED) != USER_DEFINED:
+        horizontal = _projected_crs_unit(keys[PROJECTED_CS_TYPE])
+    else:
+        horizontal = UNITS[9001]
+    vertical = _epsg_unit(keys[VERTICAL_UNITS], "VerticalUnitsGeoKey") if VERTICAL_UNITS in keys else horizontal
+    return horizontal, vertical
+
+
+def _projected_crs_unit(code: int) -> Unit:
+    """The linear unit of the projected CRS EPSG:code, from the EPSG database of pyproj (imported only here)."""
+    from pyproj import CRS
+    from pyproj.exceptions import CRSError
+
+    try:
+        crs = CRS.from_epsg(code)
+    except CRSError:
+        raise ValueError(f"the CRS is EPSG:{code} (ProjectedCSTypeGeoKey), which the EPSG database does not know;"
+                         " declare its unit (ProjLinearUnitsGeoKey) or store the tile in metres") from None
+    axis = crs.axis_info[0] if crs.is_projected and crs.axis_info else None
+    if axis is None or not math.isfinite(axis.unit_conversion_factor) or axis.unit_conversion_factor <= 0:
+        raise ValueError(f"the CRS EPSG:{code} ({crs.name}) given as ProjectedCSTypeGeoKey is not a projected CRS in"
+                         " a length unit; store the tile in a projected CRS")
+    return axis.unit_name, float(axis.unit_conversion_factor)
 
 
 def _epsg_unit(code: int, key: str) -> Unit:

@@ -123,8 +123,11 @@ def _las_with_vlr(points: np.ndarray, record_id: int, payload: bytes) -> bytes:
     return buffer.getvalue()
 
 
-def _geokeys(horizontal: int, vertical: int | None) -> bytes:
-    keys = [(1024, 0, 1, 1), (3076, 0, 1, horizontal)] + ([(4099, 0, 1, vertical)] if vertical else [])
+def _geokeys(horizontal: int | None, vertical: int | None, projected: int | None = None) -> bytes:
+    """A GeoKeyDirectory: projected model, then ProjectedCSTypeGeoKey, ProjLinearUnitsGeoKey, VerticalUnitsGeoKey
+    where given."""
+    keys = [(1024, 0, 1, 1)] + [(key, 0, 1, value) for key, value in ((3072, projected), (3076, horizontal),
+                                                                      (4099, vertical)) if value]
     return struct.pack(f"<{4 + 4 * len(keys)}H", 1, 1, 0, len(keys), *[v for key in keys for v in key])
 
 
@@ -142,7 +145,10 @@ WKT_FTUS = ('COMPD_CS["NAD83 / California zone 3 (ftUS) + NAVD88 height (ftUS)",
     (34735, _geokeys(9002, 9001), (0.3048, 1.0)),
     (2112, WKT_FTUS.encode() + b"\0", (0.304800609601219, 0.304800609601219)),
     (34735, _geokeys(9001, 9001), (1.0, 1.0)),
-], ids=["foot", "us-survey-foot-horizontal-only", "foot-over-metres", "wkt-us-survey-foot", "metres"])
+    (34735, _geokeys(None, None, projected=2227), (1200 / 3937, 1200 / 3937)),  # California zone 3 (ftUS)
+    (34735, _geokeys(None, None, projected=32633), (1.0, 1.0)),  # UTM zone 33N
+], ids=["foot", "us-survey-foot-horizontal-only", "foot-over-metres", "wkt-us-survey-foot", "metres",
+        "epsg-code-in-us-survey-feet", "epsg-code-in-metres"])
 def test_a_las_in_feet_is_converted_to_metres(record_id: int, payload: bytes, factors: tuple[float, float]) -> None:
     points = cloud_array(3).astype(np.float64)
     decoded = decode(_las_with_vlr(points, record_id, payload), LIMITS, "feet.las")
@@ -154,6 +160,14 @@ def test_a_las_in_feet_is_converted_to_metres(record_id: int, payload: bytes, fa
 def test_a_las_in_a_unit_it_cannot_convert_is_refused_naming_it() -> None:
     with pytest.raises(BadInput, match=r"k\.las is not a valid LAS .*ProjLinearUnitsGeoKey is unit code 9036"):
         decode(_las_with_vlr(cloud_array(3).astype(np.float64), 34735, _geokeys(9036, None)), LIMITS, "k.las")
+
+
+def test_a_las_whose_epsg_code_is_unknown_or_not_projected_is_refused() -> None:
+    points = cloud_array(3).astype(np.float64)
+    with pytest.raises(BadInput, match=r"EPSG:30000 \(ProjectedCSTypeGeoKey\), which the EPSG database does not know"):
+        decode(_las_with_vlr(points, 34735, _geokeys(None, None, projected=30000)), LIMITS, "x.las")
+    with pytest.raises(BadInput, match=r"EPSG:4326 .* is not a projected CRS"):
+        decode(_las_with_vlr(points, 34735, _geokeys(None, None, projected=4326)), LIMITS, "x.las")
 
 
 def test_a_query_cloud_wider_than_2_km_is_accepted_given_its_pose_as_a_job_cut_is(client) -> None:

@@ -43,6 +43,9 @@ KITTI = Path(__file__).resolve().parents[2] / "tests" / "data" / "kitti_object" 
 PATHS = {"new": {}, "old": {"VXP_JPEG_DRAFT": "false", "VXP_IMAGE_BATCH": "1", "VXP_SEARCH_BATCH": "1",
                             "VXP_THREADS": "4", "VXP_ONNX_SPINNING": "true", "OMP_WAIT_POLICY": "", "--http": "h11",
                             "--loop": "asyncio"}}
+# What a path may set: service settings, uvicorn options and the environment the libraries under it read (glibc's
+# malloc, OpenMP, Python's own: PYTHONPATH runs another checkout's service).
+SETTING_PREFIXES = ("VXP_", "--", "MALLOC_", "OMP_", "PYTHON")
 KINDS = ("image", "cloud", "descriptor")
 TOKEN = "bench-admin-token"
 
@@ -85,8 +88,9 @@ def path_settings(spec: str) -> tuple[str, dict[str, str]]:
         return spec, PATHS[spec]
     label, _, assignments = spec.partition(":")
     pairs = [a.partition("=") for a in assignments.split(",")]
-    if not label or not assignments or any(not key.startswith(("VXP_", "--")) or not eq for key, eq, _ in pairs):
-        raise VxpError(f"--paths {spec!r}: expected new, old or LABEL:VXP_SETTING=VALUE[,--SERVE_OPTION=VALUE...]")
+    if not label or not assignments or any(not key.startswith(SETTING_PREFIXES) or not eq for key, eq, _ in pairs):
+        raise VxpError(f"--paths {spec!r}: expected new, old or LABEL:VXP_SETTING=VALUE[,--SERVE_OPTION=VALUE...]"
+                       " (MALLOC_*, OMP_* and PYTHON* variables too)")
     return label, {key: value for key, _, value in pairs}
 
 

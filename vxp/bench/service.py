@@ -62,7 +62,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--artifacts", type=Path, help="artifact folder; with it, HTTP latency is measured too")
     parser.add_argument("--http-queries", type=int, default=100, help="HTTP queries per modality")
     parser.add_argument("--clients", type=int, default=8, help="concurrent HTTP clients for the throughput run")
-    parser.add_argument("--out", type=Path, help="report (default benchmarks/service.md; --http: service-load.md)")
+    parser.add_argument("--out", type=Path, help="report (default benchmarks/service.md; --http: service-load.md;"
+                        " --soak-seconds: service-soak.md)")
     load = parser.add_argument_group("load test (--http)")
     load.add_argument("--http", action="store_true",
                       help="load-test the service over HTTP instead: a server per --paths on loopback (--artifacts),"
@@ -72,7 +73,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     load.add_argument("--paths", nargs="+", type=path_settings, default=[path_settings(p) for p in PATHS],
                       metavar="PATH", help="service settings to compare: new (the defaults), old (whole JPEG decode, 4"
                       " threads, spinning ONNX threads, OpenMP's default wait policy, no micro-batching, h11 and"
-                      " asyncio) or LABEL:VXP_SETTING=VALUE,--SERVE_OPTION=VALUE[,...]"
+                      " asyncio) or LABEL:VXP_SETTING=VALUE,--SERVE_OPTION=VALUE[,...] (MALLOC_*, OMP_*, PYTHON*"
+                      " variables too)"
                       " (default: new old)")
     load.add_argument("--kinds", nargs="+", choices=list(KINDS), default=list(KINDS), help="query kinds")
     load.add_argument("--seconds", type=float, default=60.0, help="seconds of load per path and kind")
@@ -80,6 +82,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     load.add_argument("--image-size", type=image_size, default=(1600, 900), metavar="WxH",
                       help="size of the JPEG photo queries (default 1600x900)")
     load.add_argument("--places", type=int, default=100, help="cloud places in the map the server is filled with")
+    soak = parser.add_argument_group("soak test (--http --soak-seconds; vxp/bench/soak.py)")
+    soak.add_argument("--soak-seconds", type=float,
+                      help="instead of the load test: --clients clients, a mix of --kinds, for this long against a"
+                      " server per --paths, its RSS sampled (report default benchmarks/service-soak.md)")
+    soak.add_argument("--rss-every", type=float, default=10.0, help="seconds between the soak's RSS samples")
 
 
 def synthetic(n: int, dim: int, queries: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
@@ -319,6 +326,10 @@ def _load_options(args: argparse.Namespace) -> list[str]:
 
 
 def run(args: argparse.Namespace) -> int:
+    if args.http and args.soak_seconds is not None:
+        from vxp.bench import soak
+
+        return soak.run(args, _free_port)
     if args.http:
         return run_http(args)
     args.out = args.out or Path("benchmarks/service.md")

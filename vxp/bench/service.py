@@ -35,7 +35,7 @@ from model.errors import VxpError
 from service.encoders import load_manifest
 from service.index import HNSW_EF_SEARCH, INDEX_KINDS, IVF_NPROBE, build_index, set_search_parameters
 from service.settings import Settings
-from vxp.bench import machine
+from vxp.bench import machine, soak
 from vxp.bench.load import (
     KINDS,
     PATHS,
@@ -327,8 +327,6 @@ def _load_options(args: argparse.Namespace) -> list[str]:
 
 def run(args: argparse.Namespace) -> int:
     if args.http and args.soak_seconds is not None:
-        from vxp.bench import soak
-
         return soak.run(args, _free_port)
     if args.http:
         return run_http(args)

@@ -23,7 +23,7 @@ from starlette.formparsers import MultiPartParser
 from starlette.routing import BaseRoute, Match
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
-from service import metrics, timing
+from service import memory, metrics, timing
 from service.errors import ServiceError, TooLarge
 from service.jobs import JobRunner
 from service.retrieval import Retrieval
@@ -216,6 +216,10 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     # benchmarks/service-load.md). An archive larger than that still spools to disk. The setting is Starlette's,
     # for the whole process.
     MultiPartParser.spool_max_size = settings.max_body_bytes
+    # glibc's malloc otherwise keeps the large blocks that requests free in its arenas, one per thread: the RSS under
+    # load climbed for as long as the load lasted (service/memory.py, benchmarks/service-soak.md). Before the request
+    # threads start.
+    memory.tune_malloc()
     # operationId = the route's function name (create_map, query_file, ...): generated clients get those names.
     app = FastAPI(title="VXP place recognition service", version="1", description=DESCRIPTION, lifespan=lifespan,
                   generate_unique_id_function=lambda route: route.name)

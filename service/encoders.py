@@ -7,6 +7,7 @@ ONNX graph expects and the point-cloud range the TorchScript module crops to.
 from __future__ import annotations
 
 import hashlib
+import threading
 import time
 from pathlib import Path
 
@@ -102,6 +103,10 @@ class Encoders:
         torch.set_num_threads(threads)
         self._torch = torch
         self._cloud = torch.jit.load(str(folder / self.manifest.cloud_encoder.file), map_location="cpu").eval()
+        # At most `threads` cloud encodes at once: more take no core sooner and each holds its sparse tensors
+        # meanwhile; with one per concurrent request the heap's high-water mark under 50 clients, and the RSS, kept
+        # climbing (benchmarks/service-soak.md).
+        self._cloud_slots = threading.BoundedSemaphore(max(1, threads))
         self._images = MicroBatcher(self._run_images, image_batch, batch_window_s, "vxp-image-batches",
                                     lambda n: metrics.BATCH_SIZE.observe(n, stage="image encode"))
 
@@ -138,8 +143,8 @@ class Encoders:
                 f"no point of the cloud lies inside the encoder's range {list(box)}"
                 " (x_min, y_min, z_min, x_max, y_max, z_max in the LiDAR frame, metres)"
             )
-        start = time.perf_counter()
-        with self._torch.inference_mode():
+        with self._cloud_slots, self._torch.inference_mode():
+            start = time.perf_counter()
             tensor = self._torch.from_numpy(np.require(points, np.float32, ["C", "W"]))  # copies only if needed
             descriptor = self._cloud(tensor).numpy()
         return self._checked("cloud", descriptor), time.perf_counter() - start

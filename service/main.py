@@ -216,10 +216,9 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     # benchmarks/service-load.md). An archive larger than that still spools to disk. The setting is Starlette's,
     # for the whole process.
     MultiPartParser.spool_max_size = settings.max_body_bytes
-    # glibc's malloc otherwise keeps the large blocks that requests free in its arenas, one per thread: the RSS under
-    # load climbed for as long as the load lasted (service/memory.py, benchmarks/service-soak.md). Before the request
-    # threads start.
-    memory.tune_malloc()
+    # glibc's malloc otherwise gives each request thread an arena of its own, each keeping its high-water mark: the
+    # RSS under load climbed for as long as the load lasted (service/memory.py). Before the request threads start.
+    memory.limit_arenas()
     # operationId = the route's function name (create_map, query_file, ...): generated clients get those names.
     app = FastAPI(title="VXP place recognition service", version="1", description=DESCRIPTION, lifespan=lifespan,
                   generate_unique_id_function=lambda route: route.name)

@@ -1,19 +1,12 @@
-"""The C heap of the server process (glibc's malloc), tuned so that its RSS under a steady load stays flat.
+"""The C heap of the server process (glibc's malloc): the request threads share one arena per core.
 
-Two glibc defaults made the RSS of a server under 50 clients climb for as long as the load lasted
-(benchmarks/service-soak.md):
-- malloc serves a block from an mmap of its own only above a threshold that it raises to the size of every such
-  block freed (up to 32 MiB). After the first few requests, the request bodies, decoded arrays and encoder tensors
-  (hundreds of kB to a few MB each) all came from the arenas, where the freed space of one request stays resident
-  and fragmented by the small objects between them. A fixed threshold keeps them in mmaps, which go back to the
-  system when they are freed (and a fixed threshold also keeps the arenas' trim threshold fixed, so their free tops
-  go back too).
-- Each new thread gets an arena of its own, up to 8 per core: the request threads (40 in the thread pool), the
-  event loop's and the libraries' threads each kept their own high-water mark. One arena per core is as many as can
-  be busy at once.
+glibc gives each new thread an arena of its own, up to 8 per core, and an arena keeps the high-water mark of what
+its threads held at once (what they free stays resident, fragmented by the small objects between the blocks). Under
+50 clients the request threads (40 in the thread pool), the event loop's and the libraries' threads each kept their
+own: the server's RSS climbed for as long as the load lasted (benchmarks/service-soak.md). One arena per core is as
+many as can be busy at once.
 
-A value that the environment gives glibc itself (MALLOC_MMAP_THRESHOLD_, MALLOC_ARENA_MAX) is kept. Elsewhere than
-glibc nothing is changed.
+A value that the environment gives glibc itself (MALLOC_ARENA_MAX) is kept; elsewhere than glibc nothing is done.
 """
 
 from __future__ import annotations
@@ -23,12 +16,8 @@ import os
 
 from common.host import CORES
 
-# mallopt parameters, from glibc's malloc.h
-M_MMAP_THRESHOLD = -3
-M_ARENA_MAX = -8
-
-MMAP_THRESHOLD_BYTES = 128 << 10  # glibc's own starting threshold, kept fixed
-ENVIRONMENT = {M_MMAP_THRESHOLD: "MALLOC_MMAP_THRESHOLD_", M_ARENA_MAX: "MALLOC_ARENA_MAX"}
+M_ARENA_MAX = -8  # mallopt's parameter, from glibc's malloc.h
+ENVIRONMENT = "MALLOC_ARENA_MAX"
 
 
 def _glibc() -> ctypes.CDLL | None:
@@ -40,16 +29,12 @@ def _glibc() -> ctypes.CDLL | None:
         return None
 
 
-def tune_malloc(environ: dict[str, str] | None = None) -> dict[str, int]:
-    """Fix malloc's mmap threshold and limit its arenas to one per core (for the threads started from now on);
-    the parameters set, by their environment variable's name (none where the C library is not glibc)."""
+def limit_arenas(environ: dict[str, str] | None = None) -> int | None:
+    """Limit glibc's malloc to one arena per core, for the threads started from now on; the limit set (None: the
+    environment sets its own, or the C library is not glibc)."""
     environ = os.environ if environ is None else environ
     libc = _glibc()
-    if libc is None:
-        return {}
-    done = {}
-    for parameter, value in ((M_MMAP_THRESHOLD, MMAP_THRESHOLD_BYTES), (M_ARENA_MAX, max(1, CORES))):
-        name = ENVIRONMENT[parameter]
-        if not environ.get(name) and libc.mallopt(parameter, value) == 1:  # mallopt returns 1 on success
-            done[name] = value
-    return done
+    if libc is None or environ.get(ENVIRONMENT):
+        return None
+    count = max(1, CORES)
+    return count if libc.mallopt(M_ARENA_MAX, count) == 1 else None  # mallopt returns 1 on success

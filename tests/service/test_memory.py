@@ -1,6 +1,6 @@
-"""The server's C heap (service/memory.py): after the app is built, large blocks freed go back to the system and the
-threads share one arena per core. Each check runs in a fresh interpreter (glibc's malloc is set once per
-process), read through glibc's own mallinfo2 and malloc_info."""
+"""What bounds the server's memory under load: after the app is built its threads share one arena of glibc's malloc
+per core (service/memory.py; checked in a fresh interpreter, through glibc's own malloc_info), and no more cloud
+encodes run at once than the encoders have threads (service/encoders.py)."""
 
 from __future__ import annotations
 
@@ -10,8 +10,12 @@ import platform
 import subprocess
 import sys
 import textwrap
+import threading
+import time
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 REPOSITORY = Path(__file__).resolve().parents[2]
@@ -30,19 +34,6 @@ libc.malloc.restype = ctypes.c_void_p
 libc.fdopen.restype = ctypes.c_void_p
 libc.free.argtypes = [ctypes.c_void_p]
 
-
-class Info(ctypes.Structure):  # struct mallinfo2
-    _fields_ = [(n, ctypes.c_size_t) for n in ("arena", "ordblks", "smblks", "hblks", "hblkhd", "usmblks",
-                                                 "fsmblks", "uordblks", "fordblks", "keepcost")]
-
-
-libc.mallinfo2.restype = Info
-# A freed 4 MiB block, then a 3 MiB one: glibc's default raises its mmap threshold past 4 MiB on the free, and the
-# 3 MiB block comes from the heap, where its pages stay resident after it is freed.
-libc.free(libc.malloc(4 << 20))
-block = libc.malloc(3 << 20)
-mmapped = libc.mallinfo2().hblkhd
-libc.free(block)
 
 # Threads that allocate at the same time, each its first allocations: how many arenas they took.
 count = 4 * CORES + 4
@@ -64,7 +55,7 @@ with tempfile.TemporaryFile("w+") as out:
 barrier.wait()
 for thread in threads:
     thread.join()
-print(json.dumps({"mmapped": mmapped, "arenas": arenas, "cores": CORES}))
+print(json.dumps({"arenas": arenas, "cores": CORES}))
 """
 
 
@@ -77,16 +68,41 @@ def _probe(extra_env: dict[str, str] | None = None) -> dict[str, int]:
     return json.loads(done.stdout.splitlines()[-1])
 
 
-def test_the_app_returns_large_freed_blocks_and_shares_an_arena_per_core() -> None:
+def test_the_app_s_threads_share_an_arena_per_core() -> None:
     probe = _probe()
-    assert probe["mmapped"] >= 3 << 20  # the 3 MiB block is an mmap of its own, given back on free
     assert probe["arenas"] <= max(1, probe["cores"])  # glibc's default: up to 8 per core
 
 
 def test_what_the_environment_tells_glibc_is_kept() -> None:
-    from service.memory import tune_malloc
+    from service.memory import limit_arenas
 
-    # the process's own allocator is left alone here: the variables are given, so nothing is called
-    assert tune_malloc({"MALLOC_MMAP_THRESHOLD_": "65536", "MALLOC_ARENA_MAX": "4"}) == {}
+    # the process's own allocator is left alone here: the variable is given, so nothing is called
+    assert limit_arenas({"MALLOC_ARENA_MAX": "4"}) is None
     probe = _probe({"MALLOC_ARENA_MAX": "1"})
     assert probe["arenas"] == 1
+
+
+def test_no_more_cloud_encodes_run_at_once_than_the_encoders_have_threads(tmp_path) -> None:
+    from service.encoders import Encoders
+    from tests.service.conftest import build_artifacts, cloud_array
+
+    encoders = Encoders(build_artifacts(tmp_path / "artifacts"), threads=2)
+    lock, running, most = threading.Lock(), [0], [0]
+    network = encoders._cloud
+
+    def counted(tensor):
+        with lock:
+            running[0] += 1
+            most[0] = max(most[0], running[0])
+        time.sleep(0.2)  # long enough that the 8 callers overlap unless they are held back
+        with lock:
+            running[0] -= 1
+        return network(tensor)
+
+    encoders._cloud = counted
+    points = cloud_array(0)
+    with ThreadPoolExecutor(8) as pool:
+        descriptors = list(pool.map(lambda _: encoders.encode_cloud(points)[0], range(8)))
+    encoders.close()
+    assert most[0] == 2
+    assert all(np.array_equal(d, descriptors[0]) for d in descriptors)

@@ -26,7 +26,7 @@ from starlette.formparsers import MultiPartParser
 from starlette.routing import BaseRoute, Match
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
-from service import metrics, timing
+from service import memory, metrics, timing
 from service.auth import Authenticate, may_read, scope_credentials
 from service.errors import InsufficientStorage, ServiceError, TooLarge, storage_fault
 from service.jobs import JobRunner
@@ -238,6 +238,9 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     # benchmarks/service-load.md). An archive larger than that still spools to disk. The setting is Starlette's,
     # for the whole process.
     MultiPartParser.spool_max_size = settings.max_body_bytes
+    # glibc's malloc otherwise gives each request thread an arena of its own, each keeping its high-water mark: the
+    # RSS under load climbed for as long as the load lasted (service/memory.py). Before the request threads start.
+    memory.limit_arenas()
     # operationId = the route's function name (create_map, query_file, ...): generated clients get those names.
     app = FastAPI(title="VXP place recognition service", version="1", description=DESCRIPTION, lifespan=lifespan,
                   generate_unique_id_function=lambda route: route.name)

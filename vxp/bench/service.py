@@ -321,7 +321,7 @@ def _load_options(args: argparse.Namespace) -> list[str]:
 
 def run(args: argparse.Namespace) -> int:
     if args.http and args.soak_seconds is not None:
-        return soak.run(args, _free_port)
+        return soak.run(args)
     if args.http:
         return run_http(args)
     args.out = args.out or Path("benchmarks/service.md")

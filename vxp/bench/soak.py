@@ -29,7 +29,7 @@ from model.errors import VxpError
 from model.figures import save_png
 from service.encoders import load_manifest
 from vxp.bench import machine
-from vxp.bench.load import PATHS, Outcome, Prepared, fill_map, local_server, prepared_requests, query_files
+from vxp.bench.load import PATHS, Outcome, Prepared, fill_map, free_port, local_server, prepared_requests, query_files
 
 WARM_UP_S = 60.0  # the first minute: RSS after it is the steady state the target is about
 TARGET_SPREAD_MIB = 20.0  # issue 34: RSS after the first minute flat within 20 MiB, 0 errors
@@ -215,8 +215,8 @@ def options(args: argparse.Namespace) -> list[str]:
             *([command("--out", args.out)] if args.out else [])]
 
 
-def run(args: argparse.Namespace, free_port) -> int:
-    """The soak of each path (a server of its own), the report and its figure. free_port: a free loopback port."""
+def run(args: argparse.Namespace) -> int:
+    """The soak of each path (a server of its own), the report and its figure."""
     if args.url is not None or args.artifacts is None:
         raise VxpError("--soak-seconds needs --artifacts DIR (the server is started here, to read its memory),"
                        " not --url")

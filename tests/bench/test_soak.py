@@ -97,10 +97,10 @@ def test_a_path_may_set_the_allocator_s_and_python_s_environment() -> None:
 def test_a_soak_needs_a_server_of_its_own() -> None:
     args = argparse.Namespace(url="http://127.0.0.1:8000", artifacts=None, soak_seconds=60.0, rss_every=10.0)
     with pytest.raises(VxpError, match="needs --artifacts"):
-        run(args, lambda: 0)
+        run(args)
     args = argparse.Namespace(url=None, artifacts="x", soak_seconds=60.0, rss_every=0.0)
     with pytest.raises(VxpError, match="must be positive"):
-        run(args, lambda: 0)
+        run(args)
 
 
 @pytest.mark.slow

@@ -292,7 +292,7 @@ class Store:
         self.path = folder / "vxp.sqlite3"
         self._local = threading.local()
         self._write_lock = threading.Lock()
-        self._connections: list[sqlite3.Connection] = []
+        self._connections: dict[threading.Thread, sqlite3.Connection] = {}
         self._connections_lock = threading.Lock()
         try:
             migrate(self._conn(), self.path)
@@ -312,7 +312,10 @@ class Store:
             conn.row_factory = sqlite3.Row
             self._local.conn = conn
             with self._connections_lock:
-                self._connections.append(conn)
+                # A thread that ended (FastAPI's pool ends idle ones and starts new ones) no longer needs its own.
+                for thread in [t for t in self._connections if not t.is_alive()]:
+                    self._connections.pop(thread).close()
+                self._connections[threading.current_thread()] = conn
         return conn
 
     @contextmanager
@@ -333,7 +336,7 @@ class Store:
 
     def close(self) -> None:
         with self._connections_lock:
-            for conn in self._connections:
+            for conn in self._connections.values():
                 conn.close()
             self._connections.clear()
         self._local = threading.local()

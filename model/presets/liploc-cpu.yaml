@@ -3,7 +3,9 @@
 # cores), each with average pooling and the projection head. The range image follows the `small` synthetic town's
 # LiDAR, as the issue asks (32 beams, +10.67 / -30.67 degrees, 1,024 steps; the field of view widened by half a beam
 # spacing so that each beam fills one row): all 32 rows, the middle third (120 degrees) as the authors crop, resized
-# to 64 x 224 (the crop's aspect, a 4 x 14 map). Epochs: within `cpu`'s training time on 2 cores.
+# to 64 x 224 (the crop's aspect, a 4 x 14 map). Epochs: within `cpu`'s training time on 2 cores. The authors'
+# training recipe (cut-outs, AdamW per module, plateau schedule: model/presets/liploc.yaml) is available and not yet
+# screened here: this preset keeps Adam with the step decay and no cut-outs.
 extends: cpu
 method: liploc
 image:

@@ -3,8 +3,11 @@
 # 256, trained together with the CLIP loss on batches of image-scan pairs, only the same timestamp a positive. The
 # LiDAR input is the range image of the authors' KITTI setting: 64 x 900, +3 / -25 degrees, 50 m, cropped to the
 # top 32 rows and the middle third (120 degrees) for the camera's view, as 3 channels, resized to 224 x 224. The
-# batch, learning rate and epochs are not given (docs/reference.md#lip-loc): these are the CLIP recipe LIP-Loc builds
-# on (batch 32, Adam 1e-4).
+# paper gives no batch, learning rate or epochs (docs/reference.md#lip-loc); the training recipe is the authors'
+# public code's: random rectangular cut-outs with p = 0.9 on both inputs (their scale and ratio torchvision
+# RandomErasing's defaults), AdamW with the camera encoder's backbone at 1e-5, the LiDAR encoder's at 1e-4 and the
+# projection heads at 1e-3, weight decay 1e-3, and a plateau schedule (its factor and patience torch's defaults,
+# on the training loss: this stage has no validation loss). Batch 32 and 30 epochs are this project's choice.
 extends: paper
 method: liploc
 image:
@@ -31,9 +34,14 @@ liploc:
     descriptor_dim: 256
 train_liploc:
   epochs: 30
-  lr: 1.0e-4
-  weight_decay: 1.0e-6
-  lr_decay: 0.95
-  lr_decay_every: 2
+  optimizer: adamw
+  lr_image_encoder: 1.0e-5
+  lr_cloud_encoder: 1.0e-4
+  lr_heads: 1.0e-3
+  weight_decay: 1.0e-3
+  schedule: plateau
+  plateau_factor: 0.1
+  plateau_patience: 10
+  cutout: {p: 0.9, scale: [0.02, 0.33], ratio: [0.3, 3.3]}
   batch_size: 32
   temperature: 1.0

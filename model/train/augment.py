@@ -7,6 +7,8 @@ Clouds (stage 3): random rigid transform (+-1.5 m, yaw +-10 deg, pitch/roll +-2 
 image and cloud with p = 0.5 (image horizontal flip, cloud y -> -y).
 Scans (stage 2, not in the paper or its release; off unless a preset sets it): point dropout and intensity scaling,
 which leave every kept point where it was, so the voxels still project onto the pixels whose features they regress.
+Cut-outs (LIP-Loc's stage, off unless a preset sets it): per sample, with probability p, one random rectangle set to
+zero, drawn as torchvision's RandomErasing draws it (its scale and ratio defaults).
 All take an explicit torch.Generator so a run is reproducible.
 """
 
@@ -47,6 +49,21 @@ class ScanAugmentConfig:
             raise ValueError(f"point_dropout must be in [0, 1), got {self.point_dropout}")
         if not 0.0 <= self.intensity_scale < 1.0:
             raise ValueError(f"intensity_scale must be in [0, 1), got {self.intensity_scale}")
+
+
+@dataclass(frozen=True)
+class CutoutConfig:
+    p: float = 0.0  # the probability that a sample gets a cut-out (0: off)
+    scale: tuple[float, float] = (0.02, 0.33)  # the rectangle's share of the image area (torchvision's default)
+    ratio: tuple[float, float] = (0.3, 3.3)  # its height / width (torchvision's default)
+
+    def __post_init__(self) -> None:
+        if not 0.0 <= self.p <= 1.0:
+            raise ValueError(f"cutout.p must be in [0, 1], got {self.p}")
+        if not 0.0 < self.scale[0] <= self.scale[1] <= 1.0:
+            raise ValueError(f"cutout.scale must be 0 < low <= high <= 1, got {list(self.scale)}")
+        if not 0.0 < self.ratio[0] <= self.ratio[1]:
+            raise ValueError(f"cutout.ratio must be 0 < low <= high, got {list(self.ratio)}")
 
 
 def _uniform(g: torch.Generator, low: float, high: float, n: int | None = None) -> torch.Tensor:
@@ -165,4 +182,28 @@ def augment_scan(points: torch.Tensor, cfg: ScanAugmentConfig, g: torch.Generato
     if cfg.intensity_scale > 0:
         out = out.clone()
         out[:, 3] *= float(_uniform(g, 1.0 - cfg.intensity_scale, 1.0 + cfg.intensity_scale))
+    return out
+
+
+def random_cutout(images: torch.Tensor, cfg: CutoutConfig, g: torch.Generator) -> torch.Tensor:
+    """B x C x H x W: each image, with probability cfg.p, gets one rectangle set to zero. As torchvision's
+    RandomErasing: the area a share of H x W drawn from `scale`, the aspect ratio log-uniform in `ratio`, up to 10
+    draws until the rectangle fits, none when no draw does."""
+    if cfg.p == 0:
+        return images
+    out = images.clone()
+    _, _, h, w = images.shape
+    log_ratio = (math.log(cfg.ratio[0]), math.log(cfg.ratio[1]))
+    for k in range(len(images)):
+        if float(torch.rand((), generator=g)) >= cfg.p:
+            continue
+        for _ in range(10):
+            area = h * w * float(_uniform(g, *cfg.scale))
+            aspect = math.exp(float(_uniform(g, *log_ratio)))
+            eh, ew = round(math.sqrt(area * aspect)), round(math.sqrt(area / aspect))
+            if 0 < eh < h and 0 < ew < w:
+                top = int(torch.randint(0, h - eh + 1, (), generator=g))
+                left = int(torch.randint(0, w - ew + 1, (), generator=g))
+                out[k, :, top : top + eh, left : left + ew] = 0
+                break
     return out

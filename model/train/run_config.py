@@ -28,7 +28,7 @@ from model.nets.image_network import ImageNetworkConfig
 from model.nets.liploc_network import RangeImageNetworkConfig
 from model.nets.loaders import CONFIG_NAME, CloudNetworkConfigs, run_config_path
 from model.nets.voxel_network import SPARSE_BACKENDS
-from model.train.augment import CloudAugmentConfig, ScanAugmentConfig
+from model.train.augment import CloudAugmentConfig, CutoutConfig, ScanAugmentConfig
 from model.train.image_stage import ImageTrainConfig
 from model.train.runner import OptimizerConfig, check_precision
 
@@ -89,17 +89,38 @@ class GlobalTrainConfig(OptimizerConfig):
 @dataclass(frozen=True)
 class LipLocTrainConfig(OptimizerConfig):
     """LIP-Loc's one stage: both encoders trained together with the CLIP loss on batches of image-scan pairs, the
-    pair of the same timestamp the only positive (model/train/liploc_stage.py)."""
+    pair of the same timestamp the only positive (model/train/liploc_stage.py).
+    optimizer: "adam" (one learning rate, `lr`, for every parameter) or "adamw" with a learning rate per module, as
+    the authors' public code: the camera encoder's backbone at `lr_image_encoder`, the LiDAR encoder's backbone at
+    `lr_cloud_encoder`, everything else (the projection heads) at `lr_heads`, each group at `weight_decay`.
+    schedule: "step" (x lr_decay every lr_decay_every epochs) or "plateau" (torch's ReduceLROnPlateau on the epoch's
+    mean training loss, the stage having no validation loss: x plateau_factor after plateau_patience epochs
+    without improvement; the defaults are torch's).
+    cutout: a random rectangle of the camera image and, drawn independently, of the range image set to zero
+    (model/train/augment.py random_cutout; off by default)."""
 
     batch_size: int = 32
     temperature: float = 1.0
     precision: str = "fp32"  # autocast of both encoders' forward: fp32 | bf16 | fp16
+    optimizer: Literal["adam", "adamw"] = "adam"
+    lr_image_encoder: float = 1e-5  # the lr_* are optimizer adamw's
+    lr_cloud_encoder: float = 1e-4
+    lr_heads: float = 1e-3
+    schedule: Literal["step", "plateau"] = "step"
+    plateau_factor: float = 0.1
+    plateau_patience: int = 10
+    cutout: CutoutConfig = field(default_factory=CutoutConfig)
 
     def __post_init__(self) -> None:
         check_precision(self.precision, "train_liploc")
         if self.batch_size < 2 or self.temperature <= 0:
             raise VxpError(f"train_liploc: batch_size must be >= 2 and temperature > 0, got {self.batch_size} and "
                            f"{self.temperature}")
+        if min(self.lr_image_encoder, self.lr_cloud_encoder, self.lr_heads) <= 0:
+            raise VxpError("train_liploc: lr_image_encoder, lr_cloud_encoder and lr_heads must be > 0")
+        if not 0 < self.plateau_factor < 1 or self.plateau_patience < 0:
+            raise VxpError(f"train_liploc: plateau_factor must be in (0, 1) and plateau_patience >= 0, got "
+                           f"{self.plateau_factor} and {self.plateau_patience}")
 
 
 METHODS = ("vxp", "cattaneo", "liploc")

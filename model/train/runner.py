@@ -18,6 +18,7 @@ import random
 import time
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
+from functools import partial
 from pathlib import Path
 from typing import Any
 
@@ -133,11 +134,18 @@ class OptimizerConfig:
 
 
 def adam_with_step_decay(params, cfg: OptimizerConfig) -> tuple[torch.optim.Adam, torch.optim.lr_scheduler.LambdaLR]:
-    """The optimiser of every stage (docs/reference.md#optimisers): Adam, and a LambdaLR factor
-    lr_decay ** (epoch // lr_decay_every) that never takes the learning rate below 1e-6."""
+    """The optimiser of every stage (docs/reference.md#optimisers): Adam, and `step_decay`."""
     optimizer = torch.optim.Adam(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
-    factor = lambda epoch: max(cfg.lr_decay ** (epoch // cfg.lr_decay_every), 1e-6 / cfg.lr)  # noqa: E731
-    return optimizer, torch.optim.lr_scheduler.LambdaLR(optimizer, factor)
+    return optimizer, step_decay(optimizer, cfg)
+
+
+def step_decay(optimizer: torch.optim.Optimizer, cfg: OptimizerConfig) -> torch.optim.lr_scheduler.LambdaLR:
+    """A LambdaLR factor lr_decay ** (epoch // lr_decay_every) that never takes a parameter group's learning rate
+    below 1e-6."""
+    def factor(lr: float, epoch: int) -> float:
+        return max(cfg.lr_decay ** (epoch // cfg.lr_decay_every), 1e-6 / lr)
+
+    return torch.optim.lr_scheduler.LambdaLR(optimizer, [partial(factor, g["lr"]) for g in optimizer.param_groups])
 
 
 def shuffled_batches(indices: np.ndarray, batch_size: int, seed: int, epoch: int) -> list[np.ndarray]:
@@ -244,7 +252,7 @@ def fit(
     generator); step(batch) returns (loss to back-propagate or None to skip the update, row for losses.csv with at
     least "loss"). The state is checkpointed after each epoch (with `extra_state()`), so a resumed run repeats an
     uninterrupted one. The checkpoint's tensors load onto whichever device the model is on now. fp16 scales the
-    loss (`gradient_scaler`).
+    loss (`gradient_scaler`). A ReduceLROnPlateau scheduler steps on the epoch's mean training loss.
     """
     start_epoch, steps = 0, 0
     scaler = gradient_scaler(precision, run.device)
@@ -275,7 +283,10 @@ def fit(
                              if k not in ("epoch", "step", "lr")})
         if end_epoch is not None:
             end_epoch(rows)
-        scheduler.step()
+        if isinstance(scheduler, torch.optim.lr_scheduler.ReduceLROnPlateau):
+            scheduler.step(float(np.mean([row["loss"] for row in rows])))
+        else:
+            scheduler.step()
         run.checkpoint(
             {
                 "model": model.state_dict(),

@@ -4,7 +4,7 @@
 # LiDAR input is the range image of the authors' KITTI setting: 64 x 900, +3 / -25 degrees, 50 m, cropped to the
 # top 32 rows and the middle third (120 degrees) for the camera's view, as 3 channels, resized to 224 x 224. The
 # paper gives no batch, learning rate or epochs (docs/reference.md#lip-loc); the training recipe is the authors'
-# public code's: random rectangular cut-outs with p = 0.9 on both inputs (their scale and ratio torchvision
+# public code's, as issue 35 read it: random rectangular cut-outs with p = 0.9 on both inputs (their scale and ratio torchvision
 # RandomErasing's defaults), AdamW with the camera encoder's backbone at 1e-5, the LiDAR encoder's at 1e-4 and the
 # projection heads at 1e-3, weight decay 1e-3, and a plateau schedule (its factor and patience torch's defaults,
 # on the training loss: this stage has no validation loss). Batch 32 and 30 epochs are this project's choice.

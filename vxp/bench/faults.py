@@ -50,6 +50,7 @@ from service.settings import Settings
 from service.store import Store, descriptor_checksum
 from vxp.bench import machine
 from vxp.bench.load import TOKEN, free_port, local_server
+from vxp.bench.soak import tree_rss_mib
 
 MIB = 1 << 20
 ADMIN = {"Authorization": f"Bearer {TOKEN}"}
@@ -162,15 +163,8 @@ def reset_peak(pid: int) -> None:
 
 
 def tree_rss(pid: int) -> int:
-    """RSS of a process and its descendants (the decode workers), in bytes; a process that ends meanwhile counts 0."""
-    total, todo = 0, [pid]
-    while todo:
-        current = todo.pop()
-        with contextlib.suppress(OSError):
-            total += memory(current).get("VmRSS", 0)
-            for task in Path(f"/proc/{current}/task").iterdir():
-                todo += [int(child) for child in (task / "children").read_text().split()]
-    return total
+    """RSS of a process and its descendants (the decode workers), in bytes (vxp.bench.soak.tree_rss_mib)."""
+    return round(tree_rss_mib(pid) * MIB)
 
 
 @contextlib.contextmanager

@@ -40,6 +40,7 @@ IVF_NPROBE = 32  # lists probed, whatever nlist (4 sqrt(n)): meets the 1M-place 
 IVF_TRAIN_POINTS_PER_LIST = 64  # k-means sample, below FAISS's default 256 to keep a 1M-place build short
 SAVE_DUTY_FACTOR = 20  # periodic saves take at most ~1/20 of the time
 SIDECAR_FORMAT = "vxp-index/1"
+INDEX_FOLDER = "indexes"  # in the store folder
 
 log = logging.getLogger("vxp.service")
 
@@ -117,6 +118,11 @@ def _is_ivf(index: faiss.IndexIDMap2) -> bool:
     return isinstance(faiss.downcast_index(index.index), faiss.IndexIVFFlat)
 
 
+def index_path(folder: Path, map_id: int) -> Path:
+    """The saved index of map `map_id` in a store's index folder (the store's INDEX_FOLDER)."""
+    return folder / f"map_{map_id}.faiss"
+
+
 def sidecar_path(path: Path) -> Path:
     return path.with_name(path.name + ".json")
 
@@ -172,7 +178,7 @@ class MapIndex:
         self.name = record.name
         self.kind = record.index_kind
         self.dim = record.descriptor_dim
-        self.path = folder / f"map_{record.id}.faiss"
+        self.path = index_path(folder, record.id)
         self._store = store
         self._index: faiss.IndexIDMap2 | None = None  # None until loaded
         self._ids: set[int] = set()

@@ -27,7 +27,7 @@ from service.encoders import Encoders
 from service.errors import BadInput, Conflict, NotFound, NotReady
 from service.formats import Decoded, Limits, check_layout
 from service.georef import georeferenced_message, move_to_sensor, plainly_georeferenced
-from service.index import INDEX_KINDS, MapIndex, exact_search
+from service.index import INDEX_FOLDER, INDEX_KINDS, MapIndex, exact_search
 from service.profiles import check_profile, merge, to_encoder_frame
 from service.settings import Settings
 from service.store import JobProgress, MapRecord, PlaceRecord, Pose, Store, check_map_name, check_pose
@@ -115,7 +115,7 @@ class Retrieval:
                                  settings.batch_window_ms / 1e3, settings.onnx_spinning, settings.image_encoder)
         faiss.omp_set_num_threads(settings.threads)
         self.store = Store(settings.store)
-        self.index_folder = settings.store / "indexes"
+        self.index_folder = settings.store / INDEX_FOLDER
         self.index_folder.mkdir(exist_ok=True)
         remove_temporaries(self.index_folder)  # the store lock is held: no other writer can own them
         self._indexes: dict[int, MapIndex] = {}

@@ -19,7 +19,7 @@ import numpy as np
 
 from common.fsio import FolderInUse, FolderLock
 from model.errors import VxpError
-from service.index import IndexFileError, check_index_file, index_ids, sidecar_path
+from service.index import INDEX_FOLDER, IndexFileError, check_index_file, index_ids, index_path, sidecar_path
 from service.store import SCHEMA_VERSION, damaged_places, schema_version
 
 SHOWN = 10  # SQLite problems shown at most
@@ -86,7 +86,7 @@ def _check_map(conn: sqlite3.Connection, folder: Path, map_id: int, name: str, k
     damaged = damaged_places(conn, map_id, dim)
     problems = [f"map {name}: place {place_id}: {why} (the next start restores it if the index file holds a copy that"
                 " matches its checksum; else upload its file again, or delete it)" for place_id, why in damaged.items()]
-    path = folder / "indexes" / f"map_{map_id}.faiss"
+    path = index_path(folder / INDEX_FOLDER, map_id)
     if not path.is_file():
         state = "no index file (built at the next start)"
     elif not sidecar_path(path).is_file():

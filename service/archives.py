@@ -42,9 +42,6 @@ MAX_MANIFEST_BYTES = 64 << 20
 # an archive may unpack to at most MAX_UNPACK_RATIO times its size (listing stops at the member that crosses it).
 MAX_UNPACK_RATIO = 100
 UNPACK_RATIO_FLOOR = 64 << 20
-# Northing, easting and height beyond this many metres are refused: projected coordinates reach ~1e7 m (UTM's
-# false northing), so larger values are garbage (1e308 passed as finite and broke every distance computed from it).
-MAX_COORDINATE_M = 1e7
 # What zipfile, tarfile and their decompressors raise on a damaged archive,
 ARCHIVE_ERRORS = (zipfile.BadZipFile, tarfile.TarError, EOFError, OSError, zlib.error, lzma.LZMAError)
 # and on a member: NotImplementedError for a zip compression method zipfile lacks.
@@ -231,18 +228,9 @@ def parse_pose(raw: dict[str, str | None], where: str, required: Sequence[str]) 
         except ValueError:
             raise BadInput(f"{where}: {name} {text!r} is not a number") from None
     try:
-        return check_coordinates(check_pose(Pose(**values)))  # type: ignore[arg-type]
+        return check_pose(Pose(**values))  # type: ignore[arg-type]
     except BadInput as err:  # NaN, infinite or beyond MAX_COORDINATE_M
         raise BadInput(f"{where}: {err.message}") from None
-
-
-def check_coordinates(pose: Pose, prefix: str = "") -> Pose:
-    """The pose, if its northing, easting and height (those given) lie within MAX_COORDINATE_M."""
-    for name in ("northing", "easting", "height"):
-        value = getattr(pose, name)
-        if value is not None and abs(value) > MAX_COORDINATE_M:
-            raise BadInput(f"{prefix}{name} {value:g} is beyond the {MAX_COORDINATE_M:g} m a coordinate may reach")
-    return pose
 
 
 def parse_tags(text: str | None, where: str) -> dict[str, str]:

@@ -7,11 +7,10 @@ from typing import Annotated, Literal
 from pydantic import BaseModel, ConfigDict, Field
 from pydantic.json_schema import SkipJsonSchema
 
-from service.archives import MAX_COORDINATE_M
 from service.formats import LAYOUTS
 from service.index import MapIndex
 from service.retrieval import MAX_K, Hit
-from service.store import JobRecord, MapRecord, PlaceRecord
+from service.store import MAX_COORDINATE_M, JobRecord, MapRecord, PlaceRecord
 
 # Numbers that must be numbers: true/false are refused (pydantic's lax mode would read them as 1 and 0).
 StrictFinite = Annotated[float, Field(strict=True, allow_inf_nan=False)]

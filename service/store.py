@@ -147,12 +147,20 @@ class Pose:
     timestamp: float | None = None
 
 
-def check_pose(pose: Pose) -> Pose:
-    """The pose, if each of its values that is given is finite; else BadInput naming the value."""
+# Northing, easting and height beyond this many metres are refused: projected coordinates reach ~1e7 m (UTM's
+# false northing), so larger values are garbage (1e308 passed as finite and broke every distance computed from it).
+MAX_COORDINATE_M = 1e7
+
+
+def check_pose(pose: Pose, prefix: str = "") -> Pose:
+    """The pose, if each of its values that is given is finite and its northing, easting and height lie within
+    MAX_COORDINATE_M; else BadInput naming the value (`prefix` before its name: the form field's)."""
     for name in ("northing", "easting", "height", "yaw", "timestamp"):
         value = getattr(pose, name)
         if value is not None and not math.isfinite(value):
-            raise BadInput(f"{name} must be a finite number, got {value}")
+            raise BadInput(f"{prefix}{name} must be a finite number, got {value}")
+        if value is not None and name in ("northing", "easting", "height") and abs(value) > MAX_COORDINATE_M:
+            raise BadInput(f"{prefix}{name} {value:g} is beyond the {MAX_COORDINATE_M:g} m a coordinate may reach")
     return pose
 
 
@@ -584,7 +592,6 @@ def _write_progress(conn: sqlite3.Connection, progress: JobProgress) -> None:
         " stalled_starts = CASE WHEN ? > processed THEN 0 ELSE stalled_starts END WHERE id = ?",
         (progress.processed, progress.added, progress.existing, progress.failed, json.dumps(progress.errors),
          progress.processed, progress.job_id))
-
 
 
 _PLACE_COLUMNS = "id, map_id, content_hash, northing, easting, height, yaw, timestamp, tags, created_at, job_id"

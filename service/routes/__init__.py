@@ -8,12 +8,11 @@ from typing import Annotated, Any
 from fastapi import Depends, File, Form, Path, Request, UploadFile
 from pydantic import ValidationError
 
-from service.archives import check_coordinates
 from service.errors import BadInput
 from service.retrieval import Sensing
 from service.schemas import LAYOUT_DOC, NAME_PATTERN, Absent, Coordinate, ErrorBody, PointLayout, SensorProfile
 from service.settings import Settings
-from service.store import MapRecord, Pose
+from service.store import MapRecord, Pose, check_pose
 
 MapPath = Annotated[str, Path(pattern=NAME_PATTERN, description="The map's name.", examples=["town-day"])]
 # Optional form fields: a form cannot carry null, so an absent value is a field left out (schemas.Absent).
@@ -128,7 +127,7 @@ def _origin(northing: float | None, easting: float | None, height: float | None,
     values = {"origin_northing": northing, "origin_easting": easting, "origin_height": height, "origin_yaw": yaw}
     if not given_together(values, "a sensor origin"):
         return None
-    return check_coordinates(Pose(northing, easting, height, yaw), "origin_")  # type: ignore[arg-type]
+    return check_pose(Pose(northing, easting, height, yaw), "origin_")  # type: ignore[arg-type]
 
 
 def given_together(values: dict[str, float | None], what: str) -> bool:

@@ -205,8 +205,7 @@ def install_error_handlers(app: FastAPI) -> None:
     @app.exception_handler(HTTPException)
     async def http_error(request: Request, err: HTTPException) -> JSONResponse:
         if isinstance(err.__cause__, ServiceError):  # FastAPI wraps errors raised while reading the body
-            cause = err.__cause__
-            return JSONResponse({"error": cause.message}, status_code=cause.status, headers=cause.headers or None)
+            return await service_error(request, err.__cause__)
         if storage_fault(err.__cause__):  # spooling a large upload to the temporary folder failed
             folder = Path(tempfile.gettempdir())
             return await service_error(request, InsufficientStorage.of(err.__cause__, folder, "the temporary folder"
